@@ -1,0 +1,289 @@
+"""Wire contract of the planner: problem statement, solutions, progress and outcome.
+
+Shared by the planner (services/planning), the CLI (``capstan plan``), the HTTP service and
+the worker. Every model forbids unknown fields and rejects NaN/inf, so a malformed scene fails
+at the boundary with a field-level message instead of deep inside the numerical core.
+
+Conventions (SPEC sections 2 and 4):
+* units mm, mN, mN/mm, radians (angles on the wire that humans type are in degrees, ``*_deg``);
+* paths are reported base -> tip: s = 0 at the insertion site, s = L at the target;
+* a "tangent"/"direction" is the needle's forward (insertion) direction; it is normalised on
+  input, a zero vector is refused;
+* clearance is measured from the needle's *surface*: an obstacle is respected when the distance
+  from the centreline to it is at least ``outer_diameter_mm / 2 + clearance_mm``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, FiniteFloat, model_validator
+
+from schemas.forcemodel import FrictionParameters
+
+__all__ = [
+    "Cost",
+    "ForceProfile",
+    "InsertionSite",
+    "MeshRef",
+    "Needle",
+    "PlanOutcome",
+    "PlannerOptions",
+    "PlanningProblem",
+    "PlanningScene",
+    "Progress",
+    "SegmentCommands",
+    "SegmentOut",
+    "Solution",
+    "SphereObstacle",
+    "StructureClearance",
+    "Target",
+    "UnitVec3",
+    "Vec3",
+    "Workspace",
+]
+
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+"""A point or vector in mm (finite components)."""
+
+
+def _normalise(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if not n > 1e-12:
+        raise ValueError("direction must be a non-zero vector")
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+UnitVec3 = Annotated[Vec3, AfterValidator(_normalise)]
+"""A direction; normalised on input, zero refused."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class Workspace(_Model):
+    """Axis-aligned box the needle (and the tree's samples) must stay in."""
+
+    min_mm: Vec3
+    max_mm: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Workspace:
+        if not all(lo < hi for lo, hi in zip(self.min_mm, self.max_mm, strict=True)):
+            raise ValueError("workspace min_mm must be strictly below max_mm on every axis")
+        return self
+
+
+class SphereObstacle(_Model):
+    center_mm: Vec3
+    radius_mm: float = Field(gt=0.0, le=1e4)
+    name: str | None = Field(default=None, max_length=200)
+    """Reported in clearance_per_structure; default ``sphere[i]``."""
+
+
+class Target(_Model):
+    """Where the tip must end.
+
+    ``approach_direction`` fixes the tip's heading (goal pose); ``None`` leaves it free.
+    The planner roots its tree exactly at ``position_mm``; ``position_tolerance_mm`` is the
+    largest tip error a certified plan may have.
+    """
+
+    position_mm: Vec3
+    approach_direction: UnitVec3 | None = None
+    position_tolerance_mm: float = Field(default=0.5, ge=0.0, le=50.0)
+
+
+class InsertionSite(_Model):
+    """Where the needle enters (percutaneous skin point, or a bronchoscope exit on the airway wall).
+
+    The entry point is ``position_mm`` or any of ``candidates_mm`` (a patch on the skin) — the
+    planner chooses. ``direction`` with ``max_angle_deg`` bounds the insertion direction (the
+    tangent at s = 0); ``None`` leaves it free. ``entry_structure`` names an anatomy structure
+    the needle may touch or pass through during its first ``exemption_length_mm`` (issue 8);
+    every other structure keeps full clearance everywhere.
+    """
+
+    position_mm: Vec3
+    direction: UnitVec3 | None = None
+    max_angle_deg: float = Field(default=30.0, gt=0.0, le=90.0)
+    candidates_mm: list[Vec3] = Field(default_factory=list, max_length=10_000)
+    entry_structure: str | None = Field(default=None, max_length=200)
+    exemption_length_mm: float = Field(default=5.0, ge=0.0, le=100.0)
+
+    def entry_points_mm(self) -> list[Vec3]:
+        """All admissible entry points, ``position_mm`` first."""
+        return [self.position_mm, *self.candidates_mm]
+
+
+class Needle(_Model):
+    kappa_max_per_mm: float = Field(default=0.02, gt=0.0, le=10.0)
+    outer_diameter_mm: float = Field(default=1.0, gt=0.0, le=20.0)
+    clearance_mm: float = Field(default=1.0, ge=0.0, le=100.0)
+    max_length_mm: float = Field(default=300.0, gt=0.0, le=5000.0)
+
+    @property
+    def required_centreline_distance_mm(self) -> float:
+        """Distance the centreline must keep from every obstacle surface."""
+        return 0.5 * self.outer_diameter_mm + self.clearance_mm
+
+
+class PlannerOptions(_Model):
+    """Tuning knobs with the paper's defaults; ``algorithm`` picks the ALG inside Algorithm 1."""
+
+    algorithm: Literal["rg-rrt", "ompl-rrt"] = "rg-rrt"
+    goal_bias: float = Field(default=0.05, ge=0.0, le=1.0)
+    restart_iterations: int = Field(default=10_000, ge=100, le=100_000_000)
+    """Sampled tip positions without a solution before a random restart (SPEC: 10,000)."""
+    restart_growth: float = Field(default=0.05, ge=0.0, le=10.0)
+    """Growth of the restart limit per restart (SPEC: 5%)."""
+    reuse_tree: bool = True
+    """Keep the tree between rounds of Algorithm 1 (drop only nodes above the new bound)."""
+    max_step_mm: float = Field(default=0.0, ge=0.0, le=10_000.0)
+    """Longest edge the tree may add (0 = no limit: extend all the way to the sample)."""
+
+
+class PlanningProblem(_Model):
+    """One planning job (the anatomy's meshes travel separately, see ``PlanningScene``)."""
+
+    workspace: Workspace
+    spheres: list[SphereObstacle] = Field(default_factory=list, max_length=100_000)
+    target: Target
+    insertion: InsertionSite
+    needle: Needle = Field(default_factory=Needle)
+    objective: Literal["force", "length"] = "force"
+    friction: FrictionParameters | None = None
+    """Force-model parameters; required for ``objective="force"``; with ``length`` they are
+    used only to report each plan's force."""
+    time_limit_s: float = Field(default=10.0, gt=0.0, le=86_400.0)
+    epsilon: float = Field(default=1e-4, gt=0.0, le=10.0)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    options: PlannerOptions = Field(default_factory=PlannerOptions)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PlanningProblem:
+        if self.objective == "force" and self.friction is None:
+            raise ValueError("objective 'force' needs friction parameters")
+        lo, hi = self.workspace.min_mm, self.workspace.max_mm
+        for label, p in (
+            ("target.position_mm", self.target.position_mm),
+            ("insertion.position_mm", self.insertion.position_mm),
+        ):
+            if not all(a <= x <= b for a, x, b in zip(lo, p, hi, strict=True)):
+                raise ValueError(f"{label} {tuple(p)} lies outside the workspace")
+        return self
+
+
+class MeshRef(_Model):
+    """A mesh file named by a CLI scene (the HTTP API uploads meshes instead)."""
+
+    path: str = Field(min_length=1, max_length=4096)
+    """Relative paths are resolved against the scene file's directory."""
+    role: Literal["obstacle", "boundary"] = "obstacle"
+    structure: str = Field(min_length=1, max_length=200)
+
+
+class PlanningScene(PlanningProblem):
+    """``capstan plan SCENE.json``: the problem with spheres inline and meshes as file paths."""
+
+    meshes: list[MeshRef] = Field(default_factory=list, max_length=1000)
+
+
+# ---------------------------------------------------------------- results
+
+
+class SegmentCommands(_Model):
+    """What the robot does to execute one segment.
+
+    ``bevel_angle_change_rad``: signed rotation of the bevel about the tangent, at the
+    segment's start, from the bevel's current direction (carried along the path; the first
+    curved segment is measured from ``Solution.reference_bevel_direction``) to
+    ``bend_direction``; 0 for straight segments. ``duty_cycle`` = k / kappa_max (fraction of
+    time not spinning); ``spinning`` is True when the needle spins at all (duty cycle < 1).
+    """
+
+    bevel_angle_change_rad: float
+    duty_cycle: float = Field(ge=0.0, le=1.0)
+    spinning: bool
+
+
+class SegmentOut(_Model):
+    start_position_mm: Vec3
+    start_tangent: Vec3
+    bend_direction: Vec3
+    """Unit vector from the segment's start toward its centre of curvature; zero if straight."""
+    length_mm: float = Field(ge=0.0)
+    curvature_per_mm: float = Field(ge=0.0)
+    commands: SegmentCommands
+
+
+class Cost(_Model):
+    max_normal_force_mN_per_mm: float | None
+    """Peak modelled shaft-to-tissue normal force; None without friction parameters."""
+    length_mm: float
+    min_clearance_mm: float
+    """Smallest distance from the needle's surface to any obstacle surface, over the whole
+    path (structures exempt near the entry are excluded during their exemption)."""
+
+
+class ForceProfile(_Model):
+    """Axial force and normal force along the final shape, base -> tip, at segment ends."""
+
+    s_mm: list[float]
+    n_mN: list[float]
+    normal_force_mN_per_mm: list[float]
+
+
+class StructureClearance(_Model):
+    structure: str
+    role: Literal["obstacle", "boundary", "sphere"]
+    min_clearance_mm: float
+    """Over the whole path (needle surface to structure surface; for a boundary, to the
+    inside of the closed surface)."""
+    min_clearance_after_exemption_mm: float
+    """Over the path beyond the entry exemption length (equals the above when not exempt)."""
+
+
+class Solution(_Model):
+    index: int = Field(ge=0)
+    """0, 1, 2, ... in the order found; each strictly improves on the previous one."""
+    found_at_s: float = Field(ge=0.0)
+    iteration: int = Field(ge=0)
+    objective: Literal["force", "length"]
+    segments: list[SegmentOut]
+    points_mm: list[Vec3]
+    """Dense polyline base -> tip, spacing <= 0.5 mm."""
+    cost: Cost
+    profile: ForceProfile | None
+    clearance_per_structure: list[StructureClearance]
+    entry_point_mm: Vec3
+    insertion_direction: Vec3
+    insertion_angle_deg: float | None
+    """Angle between the insertion direction used and ``InsertionSite.direction`` (None if free)."""
+    reference_bevel_direction: Vec3
+    """Bevel direction at insertion (perpendicular to the insertion direction)."""
+    certified: bool = True
+    """Always True: a plan failing the independent re-check is never reported."""
+
+
+class Progress(_Model):
+    elapsed_s: float
+    iterations: int
+    restarts: int
+    solution_count: int
+    best_max_normal_force_mN_per_mm: float | None
+    best_length_mm: float | None
+    tree_size: int = 0
+    round: int = 0
+    """Round of Algorithm 1 (number of cost bounds tried so far)."""
+
+
+class PlanOutcome(_Model):
+    status: Literal["succeeded", "no_solution", "cancelled"]
+    """``succeeded`` if at least one solution was found and the job ran to its time limit;
+    ``cancelled`` if stopped on request (``solutions`` keeps what was found)."""
+    message: str
+    solutions: list[Solution]
+    progress: Progress
