@@ -1,0 +1,32 @@
+"""Shaft-to-tissue force model (SPEC section 2): pure numpy/numba, no I/O."""
+
+from services.forcemodel.evaluate import (
+    ForceEvaluation,
+    ForceProfile,
+    GeneralProfile,
+    evaluate,
+    general_profile,
+    insertion_force_curve,
+    peak_normal_force,
+    shear_depth,
+)
+from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
+from services.forcemodel.path import SegmentPath
+from services.forcemodel.presets import PRESET_NAMES, PRESETS, get_preset
+
+__all__ = [
+    "DEFAULT_KAPPA_MAX_PER_MM",
+    "PRESETS",
+    "PRESET_NAMES",
+    "ForceEvaluation",
+    "ForceProfile",
+    "FrictionModel",
+    "GeneralProfile",
+    "SegmentPath",
+    "evaluate",
+    "general_profile",
+    "get_preset",
+    "insertion_force_curve",
+    "peak_normal_force",
+    "shear_depth",
+]

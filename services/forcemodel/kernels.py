@@ -461,3 +461,53 @@ def insertion_force_curve_kernel(
                 lengths_mm, curvatures_per_mm, mu_norot, fc_norot, j + 1, tip, params[P_FP_NOROT]
             )
     return out
+
+
+@njit(cache=True, nogil=True)
+def dense_profile(
+    lengths_mm: np.ndarray,
+    curvatures_per_mm: np.ndarray,
+    mu_rot: np.ndarray,
+    fc_rot: np.ndarray,
+    mu_norot: np.ndarray,
+    fc_norot: np.ndarray,
+    n_distal: np.ndarray,
+    active: np.ndarray,
+    intervals: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample both chains' n(s) along a path, segment by segment, base -> tip.
+
+    Segment i gets intervals[i] + 1 points from its proximal to its distal end, so every
+    inner boundary appears twice (once per side) and jumps of f_perp are kept. Each value
+    is the step from the chain's distal-end value over the remaining distance, so the
+    proximal-end sample equals the chain state exactly. Returns (s_mm, n[2, P], segment).
+    """
+    m = lengths_mm.shape[0]
+    total = 0
+    for i in range(m):
+        total += intervals[i] + 1
+    s_out = np.empty(total)
+    n_out = np.full((2, total), np.nan)
+    seg_out = np.empty(total, dtype=np.int64)
+    start = 0.0
+    p = 0
+    for i in range(m):
+        q = intervals[i]
+        length = lengths_mm[i]
+        end = start + length
+        k = curvatures_per_mm[i]
+        for j in range(q + 1):
+            if j == q:
+                s_out[p] = end
+                dist = 0.0
+            else:
+                s_out[p] = start + length * (j / q)
+                dist = length if j == 0 else length * ((q - j) / q)
+            seg_out[p] = i
+            if active[0, i]:
+                n_out[0, p] = step_axial_force(n_distal[0, i], dist, k, mu_rot[i], fc_rot[i])
+            if active[1, i]:
+                n_out[1, p] = step_axial_force(n_distal[1, i], dist, k, mu_norot[i], fc_norot[i])
+            p += 1
+        start = end
+    return s_out, n_out, seg_out

@@ -1,0 +1,127 @@
+"""``capstan evaluate``: force profile of a path JSON file under a named parameter set.
+
+Contract (other tools call it): prints one JSON object (``ForceEvaluationOut``) on stdout
+and exits 0; any bad input exits 2 with exactly one line on stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any, NoReturn
+
+import typer
+from pydantic import ValidationError
+
+from schemas.forcemodel import ForceEvaluationOut, PathIn
+from services.forcemodel.evaluate import DEFAULT_SAMPLES_PER_MM, evaluate
+from services.forcemodel.presets import PRESET_NAMES, get_preset
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 1
+MAX_INPUT_BYTES = 64 * 1024 * 1024
+
+
+class InputError(Exception):
+    """A problem with the user's input, reported as one line."""
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
+    one_line = " ".join(message.split())
+    typer.echo(f"Error: {one_line}", err=True)
+    raise typer.Exit(code)
+
+
+def _reject_constant(name: str) -> Any:
+    raise InputError(f"invalid JSON: {name} is not a valid number (finite values only)")
+
+
+def format_validation_error(exc: ValidationError) -> str:
+    """One line for a pydantic error: first problem with its location, plus a count."""
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "input"
+    msg = first["msg"]
+    more = len(errors) - 1
+    suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+    return f"{loc}: {msg}{suffix}"
+
+
+def load_path_json(source: str) -> PathIn:
+    """Read and validate a path document from a file name, or '-' for stdin."""
+    try:
+        if source == "-":
+            raw = sys.stdin.buffer.read(MAX_INPUT_BYTES + 1)
+        else:
+            with open(Path(source), "rb") as fh:
+                raw = fh.read(MAX_INPUT_BYTES + 1)
+    except OSError as exc:
+        raise InputError(f"cannot read {source}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_INPUT_BYTES:
+        raise InputError(f"{source} is larger than {MAX_INPUT_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{source} is not UTF-8 text") from None
+    try:
+        data = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise InputError(
+            f"{source} is not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
+        ) from None
+    except RecursionError:
+        raise InputError(f"{source} is not valid JSON: nested too deeply") from None
+    try:
+        return PathIn.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(f"invalid path in {source}: {format_validation_error(exc)}") from None
+
+
+def evaluate_command(
+    path_json: Annotated[
+        str,
+        typer.Argument(
+            metavar="PATH.json",
+            help='Path file {"segments": [{"length_mm": .., "curvature_per_mm": ..}, ...]} '
+            "(base -> tip), or - for stdin.",
+            show_default=False,
+        ),
+    ],
+    parameter_set: Annotated[
+        str,
+        typer.Option(
+            "--parameter-set",
+            "-p",
+            help=f"Friction parameter preset: {', '.join(PRESET_NAMES)}.",
+        ),
+    ] = "shear-double",
+    kappa_max: Annotated[
+        float | None,
+        typer.Option(
+            "--kappa-max",
+            help="Needle maximum curvature (1/mm) for the double model's chain rules "
+            "[default: the preset's, 0.02].",
+            show_default=False,
+        ),
+    ] = None,
+    samples_per_mm: Annotated[
+        float,
+        typer.Option("--samples-per-mm", help="Density of the returned profile."),
+    ] = DEFAULT_SAMPLES_PER_MM,
+) -> None:
+    """Evaluate the shaft-to-tissue force model on a path; print the result as JSON."""
+    try:
+        model = get_preset(parameter_set)
+        if kappa_max is not None:
+            model = model.with_kappa_max(kappa_max)
+        path = load_path_json(path_json).to_domain()
+        result = evaluate(path, model, samples_per_mm=samples_per_mm)
+        out = ForceEvaluationOut.from_evaluation(result, model)
+    except (InputError, ValueError) as exc:
+        _fail(str(exc))
+    except Exception as exc:  # a bug, still reported as one line per the CLI contract
+        _fail(f"internal error: {type(exc).__name__}: {exc}", EXIT_INTERNAL)
+    sys.stdout.write(out.model_dump_json())
+    sys.stdout.write("\n")
+    sys.stdout.flush()

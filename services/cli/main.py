@@ -1,0 +1,61 @@
+"""Root of the ``capstan`` command line; subcommands register themselves below."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import typer
+from typer._click import core as click_core
+from typer._click import exceptions as click_exceptions
+from typer.core import TyperGroup
+
+
+class OneLineErrorGroup(TyperGroup):
+    """Report usage errors (bad option, missing argument) as one ``Error: ...`` line.
+
+    Other tools call this CLI; a single line on stderr is easier to relay than click's
+    usage block. (typer 0.29 vendors click as ``typer._click``; pinned in pyproject.)
+    """
+
+    def make_context(
+        self,
+        info_name: str | None,
+        args: list[str],
+        parent: click_core.Context | None = None,
+        **extra: Any,
+    ) -> click_core.Context:
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except click_exceptions.NoArgsIsHelpError:
+            raise
+        except click_exceptions.UsageError as exc:
+            raise click_exceptions.ClickException(exc.format_message()) from None
+
+    def invoke(self, ctx: click_core.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except click_exceptions.NoArgsIsHelpError:
+            raise
+        except click_exceptions.UsageError as exc:
+            raise click_exceptions.ClickException(exc.format_message()) from None
+
+
+app = typer.Typer(
+    name="capstan",
+    cls=OneLineErrorGroup,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    help="Capstan: force-aware steerable-needle planning.",
+)
+
+
+@app.callback()
+def _root() -> None:
+    """Capstan: force-aware steerable-needle planning."""
+
+
+from services.cli import evaluate as _evaluate  # noqa: E402
+
+app.command(name="evaluate")(_evaluate.evaluate_command)
