@@ -1,0 +1,279 @@
+"""Shared FastAPI app factory for the planning and fitting services.
+
+Both apps get the same: problem+json handlers, request IDs + structured access logs (no bodies,
+no file names, no free text), a request-body cap that also covers chunked uploads, Redis
+clients on ``app.state`` (``redis`` sync text, ``redis_bin`` sync bytes, ``aredis`` asyncio
+text), and ``/healthz`` + ``/readyz``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import AsyncIterator, Iterable, Sequence
+from contextlib import asynccontextmanager
+
+import structlog
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api.problems import (
+    Problem,
+    install_problem_handlers,
+    is_outage,
+    problem_response,
+    unhandled_exception_response,
+)
+from services.settings import Settings, get_settings
+from services.stores.keys import get_keys
+from services.stores.redis_conn import get_redis, make_async_redis
+from services.stores.workers import live_workers_async
+
+_logging_configured = False
+
+
+def configure_logging(level: str = "info") -> None:
+    """JSON lines via structlog; stdlib loggers (uvicorn) share the same handler."""
+    global _logging_configured
+    if _logging_configured:
+        return
+    _logging_configured = True
+    lvl = getattr(logging, level.upper(), logging.INFO)
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.format_exc_info,
+            structlog.processors.JSONRenderer(),
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(lvl),
+        cache_logger_on_first_use=True,
+    )
+    logging.getLogger("capstan").setLevel(lvl)
+    # uvicorn's own access log would print raw query strings; ours replaces it.
+    logging.getLogger("uvicorn.access").disabled = True
+
+
+class BodyLimitMiddleware:
+    """413 problem once a body exceeds the cap, counted as it streams (Content-Length may lie
+    or be absent with chunked transfer encoding)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = -1
+                if declared > self.max_bytes or declared < 0:
+                    await self._reject(scope, receive, send)
+                    return
+        received = 0
+        exceeded = False
+        rejected = False
+
+        async def limited_receive() -> Message:
+            nonlocal received, exceeded
+            if exceeded:
+                return {"type": "http.disconnect"}
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    # Frameworks wrap exceptions raised while parsing (FastAPI -> 400), so
+                    # end the body as a disconnect and replace whatever response follows.
+                    exceeded = True
+                    return {"type": "http.disconnect"}
+            return message
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal rejected
+            if exceeded:
+                if not rejected:
+                    rejected = True
+                    await self._reject(scope, receive, send)
+                return
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, guarded_send)
+        except Exception:
+            if not exceeded:
+                raise
+        if exceeded and not rejected:
+            await self._reject(scope, receive, send)
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
+        resp = problem_response(
+            "payload-too-large",
+            f"the request body exceeds {self.max_bytes} bytes (CAPSTAN_MAX_BODY_BYTES)",
+            instance=scope.get("path"),
+            headers={"Connection": "close"},
+        )
+        await resp(scope, receive, send)
+
+
+class RequestContextMiddleware:
+    """Request ID (X-Request-ID in and out) bound to structlog; one access-log line per request
+    with method, route template, status and duration; never bodies, query strings or names."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+        self.log = structlog.get_logger("capstan.access")
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = ""
+        for name, value in scope.get("headers", []):
+            if name == b"x-request-id":
+                candidate = value.decode("latin-1")[:64]
+                if candidate.replace("-", "").isalnum():
+                    rid = candidate
+        rid = rid or uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        status = 500
+        t0 = time.perf_counter()
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+                headers = list(message.get("headers", []))
+                headers.append((b"x-request-id", rid.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        started = False
+
+        async def send_tracking(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send_with_id(message)
+
+        structlog.contextvars.bind_contextvars(request_id=rid)
+        try:
+            await self.app(scope, receive, send_tracking)
+        except Exception as exc:
+            # Unhandled: answer a problem here (inside the request-id wrapper) instead of
+            # letting Starlette's ServerErrorMiddleware print a bare 500.
+            if started:
+                raise
+            resp = await unhandled_exception_response(scope, exc, rid)
+            await resp(scope, receive, send_with_id)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            self.log.info(
+                "request",
+                method=scope.get("method"),
+                route=path,
+                status=status,
+                duration_ms=round((time.perf_counter() - t0) * 1000, 2),
+            )
+            structlog.contextvars.unbind_contextvars("request_id")
+
+
+def health_router(ready_queues: Sequence[str]) -> APIRouter:
+    """``/healthz``: the process answers. ``/readyz``: Redis answers and a live worker
+    consumes each of ``ready_queues`` (worker heartbeats, see services/stores/workers.py)."""
+    router = APIRouter(tags=["health"])
+
+    @router.get("/healthz", summary="Liveness: the process is up")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @router.get(
+        "/readyz",
+        summary="Readiness: Redis and a worker for each queue are reachable",
+        responses={503: {"model": Problem, "description": "Not ready"}},
+    )
+    async def readyz(request: Request) -> JSONResponse:
+        settings: Settings = request.app.state.settings
+        checks: dict[str, str] = {}
+        try:
+            await request.app.state.aredis.ping()
+            checks["redis"] = "ok"
+            workers = await live_workers_async(
+                request.app.state.aredis, request.app.state.keys, settings.worker_heartbeat_ttl_s
+            )
+            for q in ready_queues:
+                n = sum(1 for qs in workers.values() if q in qs)
+                checks[f"workers:{q}"] = f"{n} alive" if n else "none alive"
+        except Exception as exc:
+            if not is_outage(exc):
+                raise
+            checks["redis"] = "unreachable"
+        ready = checks.get("redis") == "ok" and all(
+            not v.startswith("none") for k, v in checks.items() if k.startswith("workers:")
+        )
+        if ready:
+            return JSONResponse({"status": "ready", "checks": checks})
+        return problem_response(
+            "service-unavailable",
+            "not ready: " + ", ".join(f"{k} {v}" for k, v in checks.items() if v != "ok"),
+            headers={"Retry-After": "2"},
+            checks=checks,
+        )
+
+    return router
+
+
+def create_service_app(
+    *,
+    title: str,
+    description: str,
+    version: str,
+    routers: Iterable[APIRouter],
+    ready_queues: Sequence[str],
+    settings: Settings | None = None,
+    openapi_tags: list[dict[str, str]] | None = None,
+) -> FastAPI:
+    """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix."""
+    s = settings or get_settings()
+    configure_logging(s.log_level)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.aredis = make_async_redis(s)
+        try:
+            yield
+        finally:
+            await app.state.aredis.aclose()
+            app.state.redis.close()
+            app.state.redis_bin.close()
+
+    app = FastAPI(
+        title=title,
+        description=description,
+        version=version,
+        lifespan=lifespan,
+        openapi_url="/openapi.json",
+        docs_url="/docs",
+        redoc_url=None,
+        openapi_tags=openapi_tags,
+    )
+    app.state.settings = s
+    app.state.keys = get_keys()
+    app.state.redis = get_redis(s)
+    app.state.redis_bin = get_redis(s, binary=True)
+    install_problem_handlers(app)
+    app.include_router(health_router(ready_queues))
+    for r in routers:
+        app.include_router(r)
+    # Outermost first: request id wraps the body cap, so 413s carry an id too.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
+    app.add_middleware(RequestContextMiddleware)
+    return app

@@ -1,0 +1,113 @@
+"""Authentication, scopes and per-key rate limits: the single place every route goes through.
+
+Routes declare ``principal: Principal = Depends(require("plans:write"))`` and pass
+``principal.tenant`` to the stores, whose keys contain the tenant, so another hospital's IDs are
+simply not found (404, never 403). ``/healthz`` is the only unauthenticated route.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from fastapi import Depends, Request
+
+from api.problems import ProblemError
+from services.settings import ALL_SCOPES, Settings
+from services.stores import audit
+from services.stores.api_keys import ApiKeyStore, parse_token
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The authenticated caller: one tenant (hospital) and its granted scopes."""
+
+    key_id: str
+    tenant: str
+    scopes: frozenset[str]
+
+    def has(self, scope: str) -> bool:
+        return "admin" in self.scopes or scope in self.scopes
+
+
+def _settings(request: Request) -> Settings:
+    s: Settings = request.app.state.settings
+    return s
+
+
+async def authenticate(request: Request) -> Principal:
+    """Bearer API key -> Principal; 401 if missing/invalid/revoked, 429 past the rate limit."""
+    cached = getattr(request.state, "principal", None)
+    if isinstance(cached, Principal):
+        return cached
+    settings = _settings(request)
+    if settings.auth_disabled:
+        p = Principal("anonymous", settings.default_tenant, ALL_SCOPES)
+        request.state.principal = p
+        return p
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    challenge = {"WWW-Authenticate": 'Bearer realm="capstan"'}
+    if scheme.lower() != "bearer" or not token.strip():
+        raise ProblemError(
+            "unauthorized",
+            "send `Authorization: Bearer <API key>` (create one with `capstan keys create`)",
+            headers=challenge,
+        )
+    parsed = parse_token(token.strip())
+    if parsed is None:
+        raise ProblemError("unauthorized", "the API key is malformed", headers=challenge)
+    key_id, secret = parsed
+    r = request.app.state.aredis
+    k = request.app.state.keys
+    limit = settings.rate_limit_per_minute
+    window = int(time.time() // 60)
+    async with r.pipeline(transaction=False) as pipe:
+        pipe.hgetall(k.api_key(key_id))
+        if limit:
+            pipe.incr(k.rate_window(key_id, window))
+            pipe.expire(k.rate_window(key_id, window), 120)
+        results = await pipe.execute()
+    store = ApiKeyStore(request.app.state.redis, k)
+    rec = store.verify_hash(key_id, secret, results[0])
+    if rec is None:
+        raise ProblemError("unauthorized", "the API key is unknown or revoked", headers=challenge)
+    if limit and int(results[1]) > limit:
+        retry = max(1, math.ceil((window + 1) * 60 - time.time()))
+        raise ProblemError(
+            "rate-limited",
+            f"more than {limit} requests in this minute for this API key",
+            headers={"Retry-After": str(retry)},
+        )
+    p = Principal(rec.key_id, rec.tenant, rec.scopes)
+    request.state.principal = p
+    return p
+
+
+def require(*scopes: str) -> Callable[..., Awaitable[Principal]]:
+    """Dependency factory: authenticated and holding every listed scope (``admin`` holds all)."""
+    unknown = set(scopes) - ALL_SCOPES
+    if unknown:
+        raise ValueError(f"unknown scopes {unknown}")
+
+    async def dependency(principal: Principal = Depends(authenticate)) -> Principal:
+        missing = [s for s in scopes if not principal.has(s)]
+        if missing:
+            raise ProblemError("forbidden", f"this API key lacks the scope(s) {', '.join(missing)}")
+        return principal
+
+    return dependency
+
+
+async def audit_write(request: Request, principal: Principal, action: str, resource: str) -> None:
+    """Record a successful write in the audit stream (identifiers only, no payloads)."""
+    await audit.arecord(
+        request.app.state.aredis,
+        principal.key_id,
+        principal.tenant,
+        action,
+        resource,
+        keys=request.app.state.keys,
+    )

@@ -1,0 +1,31 @@
+"""The planning API: ``uvicorn --factory api.planning_app:create_app``."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, FastAPI
+
+from api.app_factory import create_service_app
+from services.settings import Settings
+
+DESCRIPTION = (
+    "Force-aware steerable-needle planning. Upload an anatomy, post a planning job, follow its "
+    "improving solutions over Server-Sent Events, cancel it, fetch the result. Every error is "
+    "RFC 9457 application/problem+json with a stable `type`."
+)
+
+
+def _routers() -> list[APIRouter]:
+    from api.routers import anatomies, force_profiles, plans
+
+    return [anatomies.router, plans.router, force_profiles.router]
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    return create_service_app(
+        title="Capstan planning API",
+        description=DESCRIPTION,
+        version="1.0.0",
+        routers=_routers(),
+        ready_queues=("planning",),
+        settings=settings,
+    )

@@ -1,0 +1,116 @@
+"""Every runtime setting of Capstan, in one place.
+
+Read from the environment by pydantic-settings so the same code runs embedded (`capstan serve`),
+under docker-compose and on scaled-out worker machines. ``REDIS_URL`` is a plain variable (the
+convention of every Redis host); everything else is ``CAPSTAN_<NAME>``.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ALL_SCOPES: frozenset[str] = frozenset(
+    {"plans:read", "plans:write", "anatomies:write", "models:read", "models:write", "admin"}
+)
+
+
+def _default_data_dir() -> Path:
+    """Per-user data directory (XDG), so `capstan serve` works on a fresh machine."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "capstan"
+
+
+class Settings(BaseSettings):
+    """Service configuration; see docker-compose.yml for the production values."""
+
+    model_config = SettingsConfigDict(env_prefix="CAPSTAN_", extra="ignore", frozen=True)
+
+    # --- Redis -----------------------------------------------------------------------------
+    redis_url: str | None = Field(
+        default=None,
+        validation_alias=AliasChoices("REDIS_URL", "CAPSTAN_REDIS_URL"),
+        description="redis://host:port/db; None starts an embedded Redis (capstan serve only).",
+    )
+    redis_socket_timeout_s: float = Field(default=5.0, gt=0)
+    redis_max_connections: int = Field(default=2000, ge=10)
+    key_prefix: str = Field(default="capstan", pattern=r"^[A-Za-z0-9_.-]+$")
+
+    # --- Local files -----------------------------------------------------------------------
+    data_dir: Path = Field(default_factory=_default_data_dir)
+    embedded_redis_port: int = Field(default=0, ge=0, le=65535, description="0 = any free port")
+
+    # --- HTTP --------------------------------------------------------------------------------
+    host: str = "127.0.0.1"
+    api_port: int = Field(default=8000, ge=0, le=65535)
+    fitting_port: int = Field(default=8001, ge=0, le=65535)
+    max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
+    sse_heartbeat_s: float = Field(default=15.0, gt=0)
+    page_limit_default: int = Field(default=50, ge=1)
+    page_limit_max: int = Field(default=500, ge=1)
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    # --- Security (issue 6) --------------------------------------------------------------------
+    auth_disabled: bool = Field(
+        default=False,
+        description="Development only: every request acts as `default_tenant` with all scopes.",
+    )
+    default_tenant: str = "default"
+    rate_limit_per_minute: int = Field(default=1200, ge=0, description="per API key; 0 = off")
+
+    # --- Limits --------------------------------------------------------------------------------
+    max_triangles_per_anatomy: int = Field(default=2_000_000, ge=1)
+    max_files_per_anatomy: int = Field(default=64, ge=1)
+    max_time_limit_s: float = Field(default=600.0, gt=0, description="cap on a job's time_limit_s")
+    max_queued_jobs_per_tenant: int = Field(default=200, ge=1)
+    idempotency_ttl_s: int = Field(default=24 * 3600, ge=60)
+
+    # --- Workers -----------------------------------------------------------------------------
+    # Backstops behind the planner's own deadline: soft = time_limit + margin, hard = soft + grace.
+    task_soft_margin_s: float = Field(default=60.0, gt=0)
+    task_hard_grace_s: float = Field(default=30.0, gt=0)
+    visibility_timeout_s: int = Field(default=3600, ge=60)
+    max_job_attempts: int = Field(default=3, ge=1, description="deliveries before `failed`")
+    worker_heartbeat_s: float = Field(default=2.0, gt=0)
+    worker_heartbeat_ttl_s: float = Field(default=10.0, gt=0)
+    cancel_poll_s: float = Field(default=0.05, gt=0)
+    fitting_max_time_s: float = Field(default=1800.0, gt=0)
+
+    @model_validator(mode="after")
+    def _visibility_above_longest_job(self) -> Settings:
+        """A broker redelivers after the visibility timeout: it must outlive every job."""
+        longest_s = max(self.max_time_limit_s, self.fitting_max_time_s)
+        longest_s += self.task_soft_margin_s + self.task_hard_grace_s
+        if self.visibility_timeout_s <= longest_s:
+            raise ValueError(
+                f"CAPSTAN_VISIBILITY_TIMEOUT_S={self.visibility_timeout_s} must exceed the longest "
+                f"job incl. backstops ({longest_s:.0f} s)"
+            )
+        if self.page_limit_default > self.page_limit_max:
+            raise ValueError("CAPSTAN_PAGE_LIMIT_DEFAULT must not exceed CAPSTAN_PAGE_LIMIT_MAX")
+        return self
+
+    def soft_time_limit_s(self, job_time_limit_s: float) -> float:
+        return job_time_limit_s + self.task_soft_margin_s
+
+    def hard_time_limit_s(self, job_time_limit_s: float) -> float:
+        return job_time_limit_s + self.task_soft_margin_s + self.task_hard_grace_s
+
+    @property
+    def grid_cache_dir(self) -> Path:
+        return self.data_dir / "grids"
+
+    @property
+    def redis_dir(self) -> Path:
+        return self.data_dir / "redis"
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Process-wide settings; tests call ``get_settings.cache_clear()`` after changing env."""
+    return Settings()

@@ -1,0 +1,164 @@
+"""Every Redis key Capstan uses, built in this one module.
+
+Tenant-owned resources carry the tenant inside the key (``{prefix}:t:{tenant}:...``), so a lookup
+with the caller's tenant simply cannot see another hospital's data: tenant scoping is enforced by
+construction where resources are loaded, not by per-route checks. Components are validated so a
+crafted ID can never produce another key.
+"""
+
+from __future__ import annotations
+
+import re
+import secrets
+from functools import lru_cache
+
+from services.settings import get_settings
+
+_TENANT_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,62}$")
+_ID_RE = re.compile(r"^[a-z]{2,4}_[0-9a-f]{16,40}$")
+_TOKEN_RE = re.compile(r"^[A-Za-z0-9_.:/@=+-]{1,200}$")
+
+ID_PREFIXES = {"plan": "pln", "anatomy": "ana", "apikey": "key", "fit": "fit", "pset": "pst"}
+
+
+class InvalidKeyComponentError(ValueError):
+    """A tenant or ID that must not reach a Redis key (callers answer 404/422)."""
+
+
+def new_id(kind: str) -> str:
+    """Random, unguessable resource ID, e.g. ``pln_3f2a...`` (96 bits)."""
+    return f"{ID_PREFIXES[kind]}_{secrets.token_hex(12)}"
+
+
+def is_valid_id(value: str, kind: str | None = None) -> bool:
+    if not _ID_RE.match(value):
+        return False
+    return kind is None or value.startswith(ID_PREFIXES[kind] + "_")
+
+
+def is_valid_tenant(value: str) -> bool:
+    return bool(_TENANT_RE.match(value))
+
+
+def _tenant(value: str) -> str:
+    if not _TENANT_RE.match(value):
+        raise InvalidKeyComponentError(f"invalid tenant {value!r}")
+    return value
+
+
+def _rid(value: str) -> str:
+    if not _ID_RE.match(value):
+        raise InvalidKeyComponentError("invalid resource id")
+    return value
+
+
+def _token(value: str) -> str:
+    if not _TOKEN_RE.match(value):
+        raise InvalidKeyComponentError("invalid key component")
+    return value
+
+
+class RedisKeys:
+    """Key builder bound to one prefix (``CAPSTAN_KEY_PREFIX``)."""
+
+    def __init__(self, prefix: str) -> None:
+        self.p = prefix
+
+    def _t(self, tenant: str) -> str:
+        return f"{self.p}:t:{_tenant(tenant)}"
+
+    # --- planning jobs ------------------------------------------------------------------------
+    def plan(self, tenant: str, plan_id: str) -> str:
+        """Hash: job state, problem, parameter-set record, progress, attempt fencing token."""
+        return f"{self._t(tenant)}:plan:{_rid(plan_id)}"
+
+    def plan_events(self, tenant: str, plan_id: str) -> str:
+        """Stream: progress/solution/status events; entry IDs are the SSE event IDs."""
+        return f"{self.plan(tenant, plan_id)}:events"
+
+    def plan_solutions(self, tenant: str, plan_id: str) -> str:
+        """List: improved solutions in order (index = sequence number)."""
+        return f"{self.plan(tenant, plan_id)}:solutions"
+
+    def plan_cancel(self, tenant: str, plan_id: str) -> str:
+        """String flag set by POST cancel, polled by the worker."""
+        return f"{self.plan(tenant, plan_id)}:cancel"
+
+    def plan_index(self, tenant: str) -> str:
+        """Sorted set of the tenant's plan IDs by creation time (listing)."""
+        return f"{self._t(tenant)}:plans"
+
+    def active_plans(self, tenant: str) -> str:
+        """Set of the tenant's queued/running plan IDs (queued-jobs cap)."""
+        return f"{self._t(tenant)}:plans:active"
+
+    def idempotency(self, tenant: str, key_sha256: str) -> str:
+        """String ``{body_sha256} {plan_id}`` for an Idempotency-Key (hashed: client text)."""
+        return f"{self._t(tenant)}:idem:{_token(key_sha256)}"
+
+    # --- anatomies ------------------------------------------------------------------------------
+    def anatomy(self, tenant: str, anatomy_id: str) -> str:
+        """Hash: metadata, status (processing/ready/failed), structures JSON."""
+        return f"{self._t(tenant)}:anatomy:{_rid(anatomy_id)}"
+
+    def anatomy_mesh(self, tenant: str, anatomy_id: str, index: int) -> str:
+        """String: raw bytes of the index-th uploaded mesh file."""
+        return f"{self.anatomy(tenant, anatomy_id)}:mesh:{int(index)}"
+
+    def anatomy_jobs(self, tenant: str, anatomy_id: str) -> str:
+        """Set of active plan IDs using this anatomy (DELETE refused while non-empty)."""
+        return f"{self.anatomy(tenant, anatomy_id)}:jobs"
+
+    def anatomy_index(self, tenant: str) -> str:
+        return f"{self._t(tenant)}:anatomies"
+
+    # --- parameter sets / fitting (used by services/stores/parameter_sets.py) -------------------
+    def tenant_scope(self, tenant: str) -> str:
+        """Base of a tenant's keys, for stores that add their own suffixes under it."""
+        return self._t(tenant)
+
+    def presets_scope(self) -> str:
+        """Base of keys shared by all tenants (literature presets)."""
+        return f"{self.p}:shared"
+
+    def fit_job(self, tenant: str, job_id: str) -> str:
+        return f"{self._t(tenant)}:fit:{_rid(job_id)}"
+
+    def fit_events(self, tenant: str, job_id: str) -> str:
+        return f"{self.fit_job(tenant, job_id)}:events"
+
+    def fit_index(self, tenant: str) -> str:
+        return f"{self._t(tenant)}:fits"
+
+    # --- security -------------------------------------------------------------------------------
+    def api_key(self, key_id: str) -> str:
+        """Hash: tenant, scopes, sha256 of the secret, created/revoked timestamps."""
+        return f"{self.p}:apikey:{_rid(key_id)}"
+
+    def api_key_index(self) -> str:
+        return f"{self.p}:apikeys"
+
+    def rate_window(self, key_id: str, window: int) -> str:
+        return f"{self.p}:rate:{_rid(key_id)}:{int(window)}"
+
+    def audit(self) -> str:
+        """Stream of every write: actor, tenant, action, resource, time."""
+        return f"{self.p}:audit"
+
+    # --- workers --------------------------------------------------------------------------------
+    def worker_heartbeats(self) -> str:
+        """Sorted set member=``hostname`` score=unix time of the last heartbeat."""
+        return f"{self.p}:workers"
+
+    def worker_queues(self, hostname: str) -> str:
+        """String: comma-separated queues the worker consumes (readiness per queue)."""
+        return f"{self.p}:worker:{_token(hostname)}:queues"
+
+
+@lru_cache(maxsize=4)
+def _keys_for(prefix: str) -> RedisKeys:
+    return RedisKeys(prefix)
+
+
+def get_keys() -> RedisKeys:
+    return _keys_for(get_settings().key_prefix)

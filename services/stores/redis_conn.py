@@ -1,0 +1,61 @@
+"""Redis client factories (sync for workers/CLI/stores, asyncio for the API's hot paths).
+
+One pool per process and URL; text clients decode to ``str``, the binary client is only for
+mesh bytes.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import redis
+import redis.asyncio as aredis
+
+from services.settings import Settings, get_settings
+
+
+class RedisNotConfiguredError(RuntimeError):
+    """No REDIS_URL and no embedded server started in this process tree."""
+
+
+def redis_url(settings: Settings | None = None) -> str:
+    url = (settings or get_settings()).redis_url
+    if not url:
+        raise RedisNotConfiguredError(
+            "REDIS_URL is not set; run `capstan serve` (embedded Redis) or export REDIS_URL"
+        )
+    return url
+
+
+@lru_cache(maxsize=8)
+def _sync_pool(url: str, decode: bool, timeout_s: float, max_conn: int) -> redis.ConnectionPool:
+    return redis.ConnectionPool.from_url(
+        url,
+        decode_responses=decode,
+        socket_timeout=timeout_s,
+        socket_connect_timeout=timeout_s,
+        health_check_interval=30,
+        max_connections=max_conn,
+    )
+
+
+def get_redis(settings: Settings | None = None, *, binary: bool = False) -> redis.Redis:
+    """Process-wide sync client; ``binary=True`` returns bytes (mesh files)."""
+    s = settings or get_settings()
+    pool = _sync_pool(redis_url(s), not binary, s.redis_socket_timeout_s, s.redis_max_connections)
+    return redis.Redis(connection_pool=pool)
+
+
+def make_async_redis(settings: Settings | None = None, *, binary: bool = False) -> aredis.Redis:
+    """New asyncio client with its own pool; owned (and closed) by the app lifespan.
+
+    No socket timeout: SSE uses blocking XREAD, bounded by its own ``block`` argument.
+    """
+    s = settings or get_settings()
+    return aredis.Redis.from_url(
+        redis_url(s),
+        decode_responses=not binary,
+        socket_connect_timeout=s.redis_socket_timeout_s,
+        health_check_interval=30,
+        max_connections=s.redis_max_connections,
+    )

@@ -1,0 +1,1 @@
+"""Planning tasks (filled in by issue 5 work)."""
