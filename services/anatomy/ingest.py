@@ -1,0 +1,590 @@
+"""Mesh ingest: parse an uploaded STL/OBJ/PLY and refuse anything the planner cannot trust.
+
+trimesh is lenient by design (an empty Scene for random bytes, truncated binary STL or an
+empty file; NaN vertices silently dropped with their faces on processing), so this module
+checks the raw bytes itself before and after trimesh parses them and raises
+``MeshValidationError`` with a message that says what to fix.  Messages never quote file
+content: STL headers and solid names often carry patient identifiers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import trimesh
+
+Role = Literal["obstacle", "boundary"]
+ROLES: tuple[Role, ...] = ("obstacle", "boundary")
+FORMATS = {".stl": "stl", ".obj": "obj", ".ply": "ply"}
+
+# Distinct non-zero attribute words above this are treated as colour data, not labels.
+MAX_LABELS = 64
+# A face whose doubled area is below this fraction of the squared bounding-box diagonal is
+# degenerate: it has no usable normal and breaks inside/outside tests.
+DEGENERATE_REL_AREA = 1e-12
+
+_BINARY_STL_HEADER = 84
+_BINARY_STL_RECORD = 50
+_STL_DTYPE = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+class MeshValidationError(ValueError):
+    """An uploaded mesh is unusable; ``message`` tells the user what to fix.
+
+    ``field`` names the offending request part (``file``, ``filename``, ``role``,
+    ``structure``, ``max_triangles``) so the API can point at it in a 422.
+    """
+
+    def __init__(self, message: str, *, field: str = "file") -> None:
+        super().__init__(message)
+        self.message = message
+        self.field = field
+
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """One validated anatomy structure (one uploaded file).
+
+    ``face_labels`` holds the binary-STL attribute word per triangle when the file uses it
+    (several structures in one file); ``label_names`` maps those words to names.
+    ``notes`` records accepted-but-noteworthy facts (e.g. an open obstacle surface).
+    """
+
+    name: str
+    role: Role
+    mesh: trimesh.Trimesh
+    triangle_count: int
+    bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
+    watertight: bool
+    content_sha256: str
+    source_format: str
+    face_labels: npt.NDArray[np.uint16] | None = None
+    label_names: tuple[tuple[int, str], ...] = ()
+    notes: tuple[str, ...] = ()
+
+    def label_name(self, label: int) -> str:
+        """Report name of the triangles carrying attribute word ``label``."""
+        for value, name in self.label_names:
+            if value == label:
+                return name
+        return self.name if label == 0 else f"{self.name}#{label}"
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """A named, separately reported piece of geometry (a structure or one label of it).
+
+    ``closed`` parts have a well-defined inside (watertight, outward-oriented); open
+    parts only have an unsigned distance.
+    """
+
+    name: str
+    structure: str
+    role: Role
+    vertices: FloatArray
+    faces: npt.NDArray[np.int32]
+    closed: bool
+
+    @property
+    def triangles(self) -> FloatArray:
+        """(M, 3, 3) float64 triangle corner coordinates in mm."""
+        return np.ascontiguousarray(self.vertices[self.faces], dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class Anatomy:
+    """An ordered set of uniquely named structures with a content hash (cache key)."""
+
+    structures: tuple[Structure, ...]
+    content_hash: str = field(default="")
+
+    @staticmethod
+    def from_structures(structures: Iterable[Structure]) -> Anatomy:
+        """Build an anatomy, refusing duplicate names; the hash covers names, roles, bytes."""
+        items = tuple(structures)
+        if not items:
+            raise MeshValidationError("an anatomy needs at least one structure", field="files")
+        seen: set[str] = set()
+        for s in items:
+            if s.name in seen:
+                raise MeshValidationError(
+                    f"structure name {s.name!r} is used twice; give each file its own name",
+                    field="structure",
+                )
+            seen.add(s.name)
+        digest = hashlib.sha256(b"capstan-anatomy-v1\n")
+        for s in items:
+            digest.update(f"{s.name}\0{s.role}\0{s.content_sha256}\0".encode())
+            for value, name in s.label_names:
+                digest.update(f"{value}={name}\0".encode())
+            digest.update(b"\n")
+        return Anatomy(items, digest.hexdigest())
+
+    def structure(self, name: str) -> Structure:
+        """The structure called ``name`` (KeyError if absent)."""
+        for s in self.structures:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    def parts(self) -> list[Part]:
+        """Split structures into reportable parts (per label when every label is closed)."""
+        out: list[Part] = []
+        for s in self.structures:
+            out.extend(structure_parts(s))
+        return out
+
+
+def structure_parts(s: Structure) -> list[Part]:
+    """Parts of one structure: one per label if each labelled piece is itself closed.
+
+    A label split that would open a closed surface is not done (the inside would be lost);
+    then the whole structure is one part.
+    """
+    verts = np.asarray(s.mesh.vertices, dtype=np.float64)
+    faces = np.asarray(s.mesh.faces, dtype=np.int32)
+    whole = Part(s.name, s.name, s.role, verts, faces, s.watertight)
+    if s.face_labels is None:
+        return [whole]
+    labels = np.unique(s.face_labels)
+    if len(labels) < 2:
+        return [Part(s.label_name(int(labels[0])), s.name, s.role, verts, faces, s.watertight)]
+    pieces: list[Part] = []
+    for label in labels:
+        sub_faces = faces[s.face_labels == label]
+        sub = trimesh.Trimesh(verts, sub_faces, process=False)
+        closed = bool(sub.is_watertight)
+        if s.watertight and not closed:
+            return [whole]
+        pieces.append(Part(s.label_name(int(label)), s.name, s.role, verts, sub_faces, closed))
+    return pieces
+
+
+# ---------------------------------------------------------------------------------------
+# raw-byte checks per format
+
+
+def _fail(message: str, field: str = "file") -> MeshValidationError:
+    return MeshValidationError(message, field=field)
+
+
+def _sniff(data: bytes) -> str:
+    """Guess the format from content alone: 'stl-binary', 'stl-ascii', 'ply', 'obj', '?'."""
+    if len(data) >= _BINARY_STL_HEADER:
+        count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+        if _BINARY_STL_HEADER + _BINARY_STL_RECORD * count == len(data):
+            return "stl-binary"
+    head = data[:4096].lstrip()
+    if re.match(rb"ply\r?\n", head):
+        return "ply"
+    if head[:5].lower() == b"solid" and re.search(rb"\bfacet\b", data[:65536], re.IGNORECASE):
+        return "stl-ascii"
+    if re.search(rb"(?m)^[ \t]*v[ \t]+[-+0-9.nNiI]", data[:65536]):
+        return "obj"
+    return "?"
+
+
+_KIND_NAMES = {
+    "stl-binary": "binary STL",
+    "stl-ascii": "ASCII STL",
+    "ply": "PLY",
+    "obj": "OBJ",
+}
+
+
+def _decode_text(data: bytes, what: str) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise _fail(
+            f"{what} file is not valid text (it contains non-UTF-8 bytes); "
+            "re-export it as plain ASCII or binary"
+        ) from None
+
+
+def _floats(tokens: Sequence[bytes] | Sequence[str], what: str) -> FloatArray:
+    try:
+        return np.asarray(tokens, dtype=np.float64)
+    except ValueError:
+        raise _fail(f"{what}: a vertex coordinate is not a number; re-export the mesh") from None
+
+
+def _require_finite(values: FloatArray, what: str) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        rows = np.flatnonzero(bad.reshape(len(values), -1).any(axis=1))
+        raise _fail(
+            f"{what}: {len(rows)} vertex coordinate(s) are NaN or infinite "
+            f"(first at vertex {int(rows[0])}); repair or re-export the mesh"
+        )
+
+
+def _check_count(count: int, max_triangles: int) -> None:
+    if count > max_triangles:
+        raise _fail(
+            f"mesh has {count} triangles, more than the allowed {max_triangles}; "
+            "decimate it (e.g. quadric edge collapse) and upload again",
+            field="file",
+        )
+
+
+def _binary_stl_raw(data: bytes, max_triangles: int) -> tuple[int, npt.NDArray[np.uint16]]:
+    count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+    _check_count(count, max_triangles)
+    records = np.frombuffer(data, dtype=_STL_DTYPE, count=count, offset=_BINARY_STL_HEADER)
+    _require_finite(records["vertices"].reshape(-1, 3).astype(np.float64), "binary STL")
+    return count, records["attr"].copy()
+
+
+def _ascii_stl_raw(data: bytes, max_triangles: int) -> int:
+    text = _decode_text(data, "ASCII STL").lower()
+    if "endsolid" not in text:
+        raise _fail("ASCII STL is truncated: no 'endsolid' line; re-export the mesh")
+    facets = len(re.findall(r"\bfacet\s+normal\b", text))
+    ends = len(re.findall(r"\bendfacet\b", text))
+    if facets != ends:
+        raise _fail("ASCII STL is malformed: facet/endfacet lines do not pair up")
+    _check_count(facets, max_triangles)
+    coords = re.findall(r"\bvertex[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)", text)
+    vertex_lines = len(re.findall(r"\bvertex\b", text))
+    if vertex_lines != len(coords) or len(coords) != 3 * facets:
+        raise _fail("ASCII STL is malformed: every facet needs exactly three 'vertex x y z' lines")
+    if coords:
+        _require_finite(_floats(coords, "ASCII STL"), "ASCII STL")
+    return facets
+
+
+_OBJ_V = re.compile(r"(?m)^[ \t]*v[ \t]+([^\r\n#]*)")
+_OBJ_F = re.compile(r"(?m)^[ \t]*f[ \t]+([^\r\n#]*)")
+
+
+def _obj_raw(data: bytes, max_triangles: int) -> int:
+    text = _decode_text(data, "OBJ")
+    rows = [line.split() for line in _OBJ_V.findall(text)]
+    if not rows:
+        raise _fail("OBJ has no vertices ('v x y z' lines)")
+    if any(len(r) < 3 for r in rows):
+        raise _fail("OBJ is malformed: a 'v' line has fewer than three coordinates")
+    nv = len(rows)
+    coords = _floats([r[:3] for r in rows], "OBJ")
+    _require_finite(coords, "OBJ")
+    # colours or w after xyz must be numbers too; a NaN there still signals corruption
+    extra = [tok for r in rows for tok in r[3:]]
+    if extra:
+        _require_finite(_floats(extra, "OBJ").reshape(-1, 1), "OBJ")
+    triangles = 0
+    for line in _OBJ_F.findall(text):
+        refs = line.split()
+        if len(refs) < 3:
+            raise _fail("OBJ is malformed: a face ('f' line) has fewer than three vertices")
+        for ref in refs:
+            head = ref.split("/", 1)[0]
+            try:
+                idx = int(head)
+            except ValueError:
+                raise _fail("OBJ is malformed: a face refers to a non-integer vertex") from None
+            if idx == 0 or idx > nv or idx < -nv:
+                raise _fail(
+                    f"OBJ face refers to vertex {idx} but the file has {nv} vertices; "
+                    "re-export the mesh"
+                )
+        triangles += len(refs) - 2
+    _check_count(triangles, max_triangles)
+    return triangles
+
+
+def _ply_raw(data: bytes, max_triangles: int) -> tuple[int, bool]:
+    """Check the PLY header; for ASCII bodies scan every vertex number.
+
+    Returns (declared face count, exact) where exact means the declared faces are all
+    triangles (so trimesh's count must match), else a lower bound.
+    """
+    end = re.search(rb"end_header[ \t]*\r?\n", data)
+    if end is None:
+        raise _fail("PLY header is incomplete (no 'end_header'); re-export the mesh")
+    try:
+        header = data[: end.start()].decode("ascii")
+    except UnicodeDecodeError:
+        raise _fail("PLY header is not ASCII text; re-export the mesh") from None
+    fmt = None
+    elements: list[tuple[str, int, list[list[str]]]] = []
+    for raw in header.splitlines()[1:]:
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                elements.append((words[1], int(words[2]), []))
+            except ValueError:
+                raise _fail("PLY header declares a non-integer element count") from None
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise _fail("PLY header has no valid 'format' line")
+    by_name = {name: (count, props) for name, count, props in elements}
+    if "vertex" not in by_name or by_name["vertex"][0] == 0:
+        raise _fail("PLY declares no vertices")
+    if "face" not in by_name or by_name["face"][0] == 0:
+        raise _fail("PLY declares no faces; upload a triangle mesh, not a point cloud")
+    face_count = by_name["face"][0]
+    _check_count(face_count, max_triangles)
+    if fmt != "ascii":
+        return face_count, False
+    body = _decode_text(data[end.end() :], "PLY").splitlines()
+    lines = [ln for ln in body if ln.strip()]
+    cursor = 0
+    exact = True
+    triangles = 0
+    for name, count, props in elements:
+        chunk = lines[cursor : cursor + count]
+        if len(chunk) != count:
+            raise _fail(f"PLY is truncated: the header declares {count} '{name}' rows")
+        cursor += count
+        if name == "vertex":
+            xyz = [i for i, p in enumerate(props) if p and p[-1] in ("x", "y", "z")]
+            if len(xyz) != 3:
+                raise _fail("PLY vertices lack x, y, z properties")
+            try:
+                rows = [ln.split() for ln in chunk]
+                coords = np.asarray([[r[i] for i in xyz] for r in rows], dtype=np.float64)
+            except (ValueError, IndexError):
+                raise _fail("PLY vertex rows are malformed; re-export the mesh") from None
+            _require_finite(coords, "PLY")
+        elif name == "face":
+            try:
+                sizes = [int(ln.split(None, 1)[0]) for ln in chunk]
+            except ValueError:
+                raise _fail("PLY face rows are malformed; re-export the mesh") from None
+            if any(k < 3 for k in sizes):
+                raise _fail("PLY has a face with fewer than three vertices")
+            triangles = sum(k - 2 for k in sizes)
+    _check_count(triangles, max_triangles)
+    return triangles, exact
+
+
+# ---------------------------------------------------------------------------------------
+# the public entry point
+
+
+def _as_single_mesh(loaded: object) -> trimesh.Trimesh:
+    if isinstance(loaded, trimesh.Trimesh):
+        return loaded
+    if isinstance(loaded, trimesh.Scene):
+        meshes = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        meshes = [m for m in meshes if len(m.faces)]
+        if not meshes:
+            raise _fail("the file contains no triangles; upload a surface mesh")
+        if len(meshes) == 1:
+            return meshes[0]
+        verts: list[FloatArray] = []
+        faces: list[IntArray] = []
+        offset = 0
+        for m in meshes:
+            verts.append(np.asarray(m.vertices, dtype=np.float64))
+            faces.append(np.asarray(m.faces, dtype=np.int64) + offset)
+            offset += len(m.vertices)
+        return trimesh.Trimesh(np.vstack(verts), np.vstack(faces), process=False)
+    raise _fail("the file contains no triangle mesh (only points, lines or images)")
+
+
+def load_mesh(
+    data: bytes,
+    filename: str,
+    *,
+    role: Role,
+    structure: str,
+    max_triangles: int,
+    label_names: Mapping[int, str] | None = None,
+) -> Structure:
+    """Parse and validate one uploaded mesh file (units: mm).
+
+    Format comes from the extension and must match the content.  Rejects: empty, garbage
+    or truncated files, NaN/inf coordinates, no faces, out-of-range indices, degenerate
+    (zero-area) triangles, more than ``max_triangles`` triangles, and open (non-watertight)
+    surfaces for ``role="boundary"``.  Open obstacles are accepted and noted.
+    """
+    if role not in ROLES:
+        raise _fail(f"role must be one of {', '.join(ROLES)}", field="role")
+    if not structure or not structure.strip() or len(structure) > 200:
+        raise _fail("structure name must be 1-200 characters", field="structure")
+    if max_triangles <= 0:
+        raise _fail("max_triangles must be positive", field="max_triangles")
+    ext = "." + filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
+    if ext not in FORMATS:
+        raise _fail("file name must end in .stl, .obj or .ply", field="filename")
+    fmt = FORMATS[ext]
+    if not data:
+        raise _fail("file is empty")
+
+    kind = _sniff(data)
+    expected_kinds = {"stl": ("stl-binary", "stl-ascii"), "obj": ("obj",), "ply": ("ply",)}[fmt]
+    if kind not in expected_kinds:
+        if kind != "?":
+            raise _fail(
+                f"file content is {_KIND_NAMES[kind]} but the name ends in {ext}; "
+                "rename the file to match its format",
+                field="filename",
+            )
+        if fmt == "stl" and len(data) >= _BINARY_STL_HEADER:
+            count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+            need = _BINARY_STL_HEADER + _BINARY_STL_RECORD * count
+            raise _fail(
+                f"not a readable STL: as binary STL the header declares {count} triangles "
+                f"({need} bytes) but the file has {len(data)} bytes (truncated or corrupt), "
+                "and it is not ASCII STL either; upload the complete file"
+            )
+        raise _fail(f"file is not a readable {fmt.upper()} mesh (corrupt or wrong format)")
+
+    attrs: npt.NDArray[np.uint16] | None = None
+    exact_count = True
+    if kind == "stl-binary":
+        expected, attrs = _binary_stl_raw(data, max_triangles)
+    elif kind == "stl-ascii":
+        expected = _ascii_stl_raw(data, max_triangles)
+    elif kind == "obj":
+        expected = _obj_raw(data, max_triangles)
+    else:
+        expected, exact_count = _ply_raw(data, max_triangles)
+    if expected == 0:
+        raise _fail("the file contains no triangles; upload a surface mesh")
+
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False)
+    except Exception:
+        # never echo the parser's message: it may quote header text
+        raise _fail(f"the {_KIND_NAMES[kind]} file could not be parsed; re-export it") from None
+    raw = _as_single_mesh(loaded)
+    verts = np.asarray(raw.vertices, dtype=np.float64)
+    faces = np.asarray(raw.faces, dtype=np.int64)
+    got = len(faces)
+    if (exact_count and got != expected) or got < expected:
+        raise _fail(
+            f"only {got} of the {expected} declared triangles could be read; "
+            "the file is inconsistent, re-export it"
+        )
+    _check_count(got, max_triangles)
+    if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise _fail("the file does not describe a triangle mesh")
+    _require_finite(verts, _KIND_NAMES[kind])
+    if faces.min() < 0 or faces.max() >= len(verts):
+        raise _fail("a face refers to a vertex that does not exist; re-export the mesh")
+    _check_degenerate(verts, faces)
+
+    mesh = trimesh.Trimesh(verts, faces, process=True)  # merge duplicates for topology
+    if len(mesh.faces) != got:
+        raise _fail("internal error: triangle count changed while merging vertices")
+    merged = np.asarray(mesh.faces)
+    repeated = (
+        (merged[:, 0] == merged[:, 1])
+        | (merged[:, 1] == merged[:, 2])
+        | (merged[:, 0] == merged[:, 2])
+    )
+    if repeated.any():
+        idx = np.flatnonzero(repeated)
+        raise _fail(
+            f"{len(idx)} triangle(s) collapse to a line or point once coincident vertices "
+            f"are merged (first at triangle {int(idx[0])}); remove degenerate faces"
+        )
+
+    notes: list[str] = []
+    watertight = bool(mesh.is_watertight)
+    if watertight:
+        _orient_outward(mesh)
+    if role == "boundary" and not watertight:
+        raise _fail(
+            "a boundary surface must be closed (watertight: every edge shared by exactly two "
+            "triangles) so its inside is defined; close the holes (e.g. 'fill holes') and "
+            "upload again"
+        )
+    if not watertight:
+        notes.append("open surface: no inside is defined; only its distance is used")
+
+    face_labels, names = _labels(attrs, label_names, structure, notes)
+    bounds = np.asarray(mesh.bounds, dtype=np.float64)
+    return Structure(
+        name=structure,
+        role=role,
+        mesh=mesh,
+        triangle_count=len(mesh.faces),
+        bounds_mm=(
+            (float(bounds[0, 0]), float(bounds[0, 1]), float(bounds[0, 2])),
+            (float(bounds[1, 0]), float(bounds[1, 1]), float(bounds[1, 2])),
+        ),
+        watertight=watertight,
+        content_sha256=hashlib.sha256(data).hexdigest(),
+        source_format=kind,
+        face_labels=face_labels,
+        label_names=names,
+        notes=tuple(notes),
+    )
+
+
+def _check_degenerate(verts: FloatArray, faces: IntArray) -> None:
+    tri = verts[faces]
+    doubled_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    diag = float(np.linalg.norm(verts.max(axis=0) - verts.min(axis=0)))
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2])
+    repeated |= faces[:, 0] == faces[:, 2]
+    bad = repeated | (doubled_area <= DEGENERATE_REL_AREA * diag * diag)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise _fail(
+            f"{len(idx)} triangle(s) have zero area (first at triangle {int(idx[0])}); "
+            "remove degenerate faces (e.g. MeshLab 'Remove Zero Area Faces') and re-export"
+        )
+
+
+def _orient_outward(mesh: trimesh.Trimesh) -> None:
+    """Make a closed mesh consistently wound with outward normals (inside tests need it)."""
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+    if mesh.volume < 0:
+        mesh.invert()
+
+
+def _labels(
+    attrs: npt.NDArray[np.uint16] | None,
+    label_names: Mapping[int, str] | None,
+    structure: str,
+    notes: list[str],
+) -> tuple[npt.NDArray[np.uint16] | None, tuple[tuple[int, str], ...]]:
+    names = tuple(sorted((int(k), str(v)) for k, v in (label_names or {}).items()))
+    if attrs is None or not attrs.any():
+        if label_names:
+            raise _fail(
+                "label names were given but the file carries no per-triangle labels "
+                "(binary STL attribute words are all zero)",
+                field="label_names",
+            )
+        return None, ()
+    distinct = np.unique(attrs)
+    if len(distinct) > MAX_LABELS:
+        notes.append(
+            f"binary STL attribute words look like colours ({len(distinct)} distinct values);"
+            " ignored as labels"
+        )
+        return None, ()
+    unknown = [int(v) for v in distinct if label_names and int(v) not in label_names]
+    if label_names and unknown:
+        raise _fail(
+            f"triangles carry label(s) {unknown} that have no name in label_names",
+            field="label_names",
+        )
+    used = [n for _, n in names] + [structure]
+    if len(set(used)) != len(used):
+        raise _fail(
+            "label names must be unique and differ from the structure name", field="label_names"
+        )
+    return attrs.astype(np.uint16), names
