@@ -223,9 +223,10 @@ class Cost(_Model):
     max_normal_force_mN_per_mm: float | None
     """Peak modelled shaft-to-tissue normal force; None without friction parameters."""
     length_mm: float
-    min_clearance_mm: float
+    min_clearance_mm: float | None
     """Smallest distance from the needle's surface to any obstacle surface, over the whole
-    path (structures exempt near the entry are excluded during their exemption)."""
+    path (structures exempt near the entry are excluded during their exemption); None if
+    the scene has no obstacles."""
 
 
 class ForceProfile(_Model):

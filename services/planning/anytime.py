@@ -1,0 +1,251 @@
+"""Algorithm 1 (anytime bottleneck planner, SPEC section 4) around a bounded ALG.
+
+    c_max = inf
+    while time allows:
+        path = ALG(c_max);  c_max = C(path) / (1 + eps);  report path
+
+ALG is the native backward RG-RRT (:class:`services.planning.search.RgRrtSearch`) or an OMPL
+planner (:mod:`services.planning.ompl_alg`). Every path is certified independently
+(:func:`services.planning.verify.certify_plan`) before it is reported; one that fails is
+dropped from the tree and never reported. The search runs in short compiled batches so the
+time limit (hard, honoured within ~100 ms), cancellation and progress callbacks stay live.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Literal, Protocol
+
+from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
+from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
+from services.planning.search import FoundPlan, RgRrtSearch
+from services.planning.solution import build_solution
+from services.planning.verify import certify_plan
+
+if TYPE_CHECKING:
+    from services.anatomy.ingest import Anatomy
+
+__all__ = ["InvalidProblemError", "run_anytime"]
+
+log = logging.getLogger(__name__)
+
+PROGRESS_INTERVAL_S = 0.2
+BATCH_TARGET_S = 0.01
+MIN_BATCH = 32
+MAX_BATCH = 1 << 20
+
+
+class Alg(Protocol):
+    name: str
+    iterations: int
+    restarts: int
+    n: int
+
+    def try_root(self) -> FoundPlan | None: ...
+    def step(self, n_iterations: int) -> FoundPlan | None: ...
+    def set_bound(self, c_max: float, reuse: bool) -> None: ...
+    def restart(self) -> None: ...
+    def drop(self, node: int) -> None: ...
+
+
+def _make_alg(prep: PreparedProblem) -> Alg:
+    algo = prep.problem.options.algorithm
+    if algo == "rg-rrt":
+        return RgRrtSearch(prep, prep.problem.seed)
+    from services.planning.ompl_alg import OmplRrtSearch
+
+    return OmplRrtSearch(prep, prep.problem.seed)
+
+
+def _objective_lower_bound(prep: PreparedProblem) -> float:
+    """No plan can cost less (used to stop once the optimum is provably reached)."""
+    if prep.objective == "force":
+        return 0.0
+    import numpy as np
+
+    return float(np.min(np.linalg.norm(prep.entries - prep.root[None, :], axis=1)))
+
+
+def run_anytime(
+    problem: PlanningProblem,
+    anatomy: Anatomy | None = None,
+    *,
+    on_solution: Callable[[Solution], None] | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    initial_cost_bound: float = math.inf,
+    grid_cache_dir: str | None = None,
+) -> PlanOutcome:
+    """Plan until the time limit; report each strictly improved certified solution.
+
+    Raises :class:`InvalidProblemError` for scenes that cannot be planned.
+    """
+    t0 = time.monotonic()
+    mesh_fields = None
+    if anatomy is not None and len(anatomy.structures) > 0:
+        from services.planning.meshes import MeshFields
+
+        mesh_fields = MeshFields.build(anatomy, problem, cache_dir=grid_cache_dir)
+    prep = prepare(problem, mesh_fields)
+    return _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound).run()
+
+
+class _Runner:
+    def __init__(
+        self,
+        prep: PreparedProblem,
+        t0: float,
+        on_solution: Callable[[Solution], None] | None,
+        on_progress: Callable[[Progress], None] | None,
+        should_cancel: Callable[[], bool] | None,
+        initial_cost_bound: float,
+    ) -> None:
+        self.prep = prep
+        self.problem = prep.problem
+        self.t0 = t0
+        self.deadline = t0 + self.problem.time_limit_s
+        self.on_solution = on_solution
+        self.on_progress = on_progress
+        self.should_cancel = should_cancel
+        self.best_cost = initial_cost_bound
+        self.solutions: list[Solution] = []
+        self.rejected = 0
+        self.rounds = 0
+        self.alg = _make_alg(prep)
+        self.best_force: float | None = None
+        self.best_length: float | None = None
+        opts = self.problem.options
+        self.restart_base = opts.restart_iterations
+        self.restart_limit = float(opts.restart_iterations)
+        self.since = 0
+
+    # ------------------------------------------------------------------ helpers
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    def c_max(self) -> float:
+        if math.isinf(self.best_cost):
+            return math.inf
+        return self.best_cost / (1.0 + self.problem.epsilon)
+
+    def progress(self) -> Progress:
+        return Progress(
+            elapsed_s=self.elapsed(),
+            iterations=self.alg.iterations,
+            restarts=self.alg.restarts,
+            solution_count=len(self.solutions),
+            best_max_normal_force_mN_per_mm=self.best_force,
+            best_length_mm=self.best_length,
+            tree_size=self.alg.n,
+            round=self.rounds,
+        )
+
+    def handle(self, found: FoundPlan) -> None:
+        cert = certify_plan(
+            self.prep, found.segments, claimed_cost=found.cost, cost_bound=self.best_cost
+        )
+        if not cert.ok:
+            self.rejected += 1
+            log.warning("plan rejected by certification: %s", "; ".join(cert.reasons))
+            self.alg.drop(found.node)
+            return
+        value = (
+            cert.max_normal_force_mN_per_mm if self.prep.objective == "force" else cert.length_mm
+        )
+        assert value is not None
+        sol = build_solution(
+            index=len(self.solutions),
+            found_at_s=self.elapsed(),
+            iteration=self.alg.iterations,
+            objective=self.prep.objective,
+            segments=found.segments,
+            cert=cert,
+            kappa_max_per_mm=self.problem.needle.kappa_max_per_mm,
+        )
+        self.solutions.append(sol)
+        self.best_cost = value
+        self.best_force = cert.max_normal_force_mN_per_mm
+        self.best_length = cert.length_mm
+        if self.on_solution is not None:
+            self.on_solution(sol)
+        self.rounds += 1
+        self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
+        self.since = 0
+        self.restart_limit = float(self.restart_base)
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> PlanOutcome:
+        alg = self.alg
+        alg.set_bound(self.c_max(), True)
+        lower = _objective_lower_bound(self.prep)
+        cancelled = False
+        optimal = False
+        root_tried = False
+        batch = 256
+        next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+        while True:
+            now = self.elapsed()
+            if now >= self.problem.time_limit_s:
+                break
+            if self.should_cancel is not None and self.should_cancel():
+                cancelled = True
+                break
+            if self.best_cost <= lower:
+                optimal = True
+                break
+            if not root_tried:
+                root_tried = True
+                found = alg.try_root()
+                if found is not None:
+                    self.handle(found)
+                continue
+            it0 = alg.iterations
+            t_batch = time.monotonic()
+            remaining = self.problem.time_limit_s - now
+            found = alg.step(batch)
+            dt = time.monotonic() - t_batch
+            done = alg.iterations - it0
+            self.since += done
+            if found is not None:
+                self.handle(found)
+            elif self.since >= self.restart_limit:
+                alg.restart()
+                self.since = 0
+                self.restart_limit *= 1.0 + self.problem.options.restart_growth
+            if done > 0 and dt > 0.0:
+                rate = done / dt
+                target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
+                batch = int(min(MAX_BATCH, max(MIN_BATCH, rate * target)))
+            if self.on_progress is not None and self.elapsed() >= next_progress:
+                self.on_progress(self.progress())
+                next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+        progress = self.progress()
+        if self.on_progress is not None:
+            self.on_progress(progress)
+        n = len(self.solutions)
+        summary = (
+            f"{n} solution(s) in {progress.elapsed_s:.2f} s, {progress.iterations} iterations, "
+            f"{progress.restarts} restart(s)"
+        )
+        if self.rejected:
+            summary += f"; {self.rejected} plan(s) rejected by certification"
+        if optimal:
+            summary += "; stopped early: no plan can cost less"
+        if self.prep.notes:
+            summary += "; " + "; ".join(self.prep.notes)
+        status: Literal["succeeded", "no_solution", "cancelled"]
+        if cancelled:
+            status = "cancelled"
+            message = "cancelled: " + summary
+        elif n:
+            status = "succeeded"
+            message = summary
+        else:
+            status = "no_solution"
+            message = "no plan found: " + summary
+        return PlanOutcome(
+            status=status, message=message, solutions=self.solutions, progress=progress
+        )  # type: ignore[arg-type]

@@ -1,0 +1,184 @@
+"""Turn a validated :class:`PlanningProblem` into the flat arrays the compiled planner reads.
+
+Also the semantic checks the schema cannot do (target inside an obstacle, entry too close to
+an obstacle, target out of reach...), raised as :class:`InvalidProblemError` with one clear
+message so the CLI and the API can refuse the scene instead of searching forever.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.planning import PlanningProblem
+from services.forcemodel.model import FrictionModel
+from services.planning import rgrrt
+
+__all__ = ["PLANNER_MARGIN_MM", "InvalidProblemError", "PreparedProblem", "prepare"]
+
+PLANNER_MARGIN_MM = 1e-3
+"""Extra clearance the search keeps beyond the required one, so that a plan built by the
+compiled checks never fails the independent certification on round-off."""
+
+GOAL_RADIUS_MM = 10.0
+MIN_EDGE_MM = 0.05
+GRID_STEP_MIN_MM = 0.02
+
+
+class InvalidProblemError(ValueError):
+    """The scene is well-formed but cannot be planned (message says why)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+@dataclass
+class PreparedProblem:
+    problem: PlanningProblem
+    friction: FrictionModel | None
+    root: np.ndarray
+    approach: np.ndarray | None
+    entries: np.ndarray
+    entry_ok: list[bool]
+    spheres_eff: np.ndarray
+    sphere_names: list[str]
+    gmeta: np.ndarray
+    goff: np.ndarray
+    gvals: np.ndarray
+    prm: np.ndarray
+    fparams: np.ndarray
+    required_mm: float
+    notes: list[str] = field(default_factory=list)
+    mesh_checker: object | None = None
+    """Exact mesh certification (services.planning.meshes.MeshChecker) when meshes are used."""
+
+    @property
+    def objective(self) -> str:
+        return self.problem.objective
+
+    def with_cmax(self, c_max: float) -> np.ndarray:
+        self.prm[rgrrt.P_CMAX] = c_max
+        return self.prm
+
+
+def _sphere_clearances(spheres: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Centre distance minus (radius + required): negative = violates clearance."""
+    if spheres.shape[0] == 0:
+        return np.zeros(0)
+    return np.linalg.norm(spheres[:, :3] - p[None, :], axis=1) - spheres[:, 3]
+
+
+def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> PreparedProblem:
+    """Validate semantics and build the planner's arrays (meshes: see services.planning.meshes)."""
+    needle = problem.needle
+    req = needle.required_centreline_distance_mm
+    kmax = needle.kappa_max_per_mm
+    root = np.array(problem.target.position_mm, dtype=np.float64)
+    approach = (
+        None
+        if problem.target.approach_direction is None
+        else np.array(problem.target.approach_direction, dtype=np.float64)
+    )
+    spheres = np.array(
+        [[*s.center_mm, s.radius_mm + req + PLANNER_MARGIN_MM] for s in problem.spheres],
+        dtype=np.float64,
+    ).reshape(-1, 4)
+    names = [s.name or f"sphere[{i}]" for i, s in enumerate(problem.spheres)]
+    notes: list[str] = []
+
+    clear_t = _sphere_clearances(spheres, root)
+    if clear_t.size and clear_t.min() < 0.0:
+        i = int(np.argmin(clear_t))
+        raise InvalidProblemError(
+            f"target {tuple(root)} is inside {names[i]} or closer to it than the required "
+            f"{req:g} mm (needle radius + clearance)"
+        )
+    entries_all = np.array(problem.insertion.entry_points_mm(), dtype=np.float64).reshape(-1, 3)
+    ok: list[bool] = []
+    reasons: list[str] = []
+    lo = np.array(problem.workspace.min_mm)
+    hi = np.array(problem.workspace.max_mm)
+    for e in entries_all:
+        c = _sphere_clearances(spheres, e)
+        if c.size and c.min() < 0.0:
+            ok.append(False)
+            reasons.append(f"entry {tuple(e)} is inside or too close to {names[int(np.argmin(c))]}")
+        elif not (np.all(e >= lo) and np.all(e <= hi)):
+            ok.append(False)
+            reasons.append(f"entry {tuple(e)} lies outside the workspace")
+        elif np.linalg.norm(e - root) < 1e-6:
+            ok.append(False)
+            reasons.append(f"entry {tuple(e)} coincides with the target")
+        elif np.linalg.norm(e - root) > needle.max_length_mm:
+            ok.append(False)
+            reasons.append(
+                f"entry {tuple(e)} is {np.linalg.norm(e - root):.1f} mm from the target, "
+                f"beyond max_length_mm {needle.max_length_mm:g}"
+            )
+        else:
+            ok.append(True)
+    if not any(ok):
+        raise InvalidProblemError("no usable insertion point: " + "; ".join(reasons))
+    if not all(ok):
+        notes.append(f"{ok.count(False)} insertion candidate(s) unusable: " + "; ".join(reasons))
+    entries = entries_all[np.array(ok)]
+
+    friction: FrictionModel | None = None
+    if problem.friction is not None:
+        friction = problem.friction.to_model().with_kappa_max(kmax)
+    fparams = friction.kernel_params() if friction is not None else np.zeros(0)
+
+    if mesh_fields is None:
+        gmeta = np.zeros((0, rgrrt.N_GMETA))
+        goff = np.zeros(0, dtype=np.int64)
+        gvals = np.zeros(0, dtype=np.float32)
+        checker = None
+    else:
+        from services.planning.meshes import MeshFields
+
+        assert isinstance(mesh_fields, MeshFields)
+        gmeta, goff, gvals = mesh_fields.arrays(problem)
+        mesh_fields.check_endpoints(root, entries, problem)
+        checker = mesh_fields
+
+    ins = problem.insertion
+    prm = np.zeros(rgrrt.N_PRM)
+    prm[rgrrt.P_KMAX] = kmax
+    prm[rgrrt.P_MAX_LEN] = needle.max_length_mm
+    prm[rgrrt.P_CMAX] = math.inf
+    prm[rgrrt.P_OBJECTIVE] = rgrrt.OBJ_FORCE if problem.objective == "force" else rgrrt.OBJ_LENGTH
+    prm[rgrrt.P_GOAL_BIAS] = problem.options.goal_bias
+    prm[rgrrt.P_MAX_STEP] = problem.options.max_step_mm
+    prm[rgrrt.P_WLO : rgrrt.P_WLO + 3] = lo
+    prm[rgrrt.P_WHI : rgrrt.P_WHI + 3] = hi
+    if ins.direction is not None:
+        prm[rgrrt.P_HAS_DIR] = 1.0
+        prm[rgrrt.P_DIR : rgrrt.P_DIR + 3] = ins.direction
+        prm[rgrrt.P_COS_MAX] = math.cos(math.radians(ins.max_angle_deg))
+    prm[rgrrt.P_ROOT_FREE] = 1.0 if approach is None else 0.0
+    prm[rgrrt.P_GOAL_RADIUS] = GOAL_RADIUS_MM
+    prm[rgrrt.P_INFORMED] = 1.0 if problem.objective == "length" else 0.0
+    prm[rgrrt.P_MIN_EDGE] = MIN_EDGE_MM
+    prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0
+    prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM
+    return PreparedProblem(
+        problem=problem,
+        friction=friction,
+        root=root,
+        approach=approach,
+        entries=entries,
+        entry_ok=ok,
+        spheres_eff=spheres,
+        sphere_names=names,
+        gmeta=gmeta,
+        goff=goff,
+        gvals=gvals,
+        prm=prm,
+        fparams=fparams,
+        required_mm=req,
+        notes=notes,
+        mesh_checker=checker,
+    )

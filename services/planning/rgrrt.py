@@ -1,0 +1,639 @@
+"""Backward reachability-guided RRT (RG-RRT) with a bottleneck-cost bound, compiled with numba.
+
+The tree is rooted at the target pose and grows toward the insertion site (SPEC section 4):
+each new edge is a *proximal* segment of the eventual insertion, so the force-model chain
+state of a new node follows from its parent's in O(1) (``extend_chain_state``). The path
+found is reversed into an insertion plan base -> tip.
+
+Direction conventions. Every node stores ``u`` = the *backward* direction (pointing from the
+tip toward the base, i.e. minus the needle's forward tangent). An edge from node q toward a
+point x is the arc leaving q along ``u_q`` and reaching x; the forward segment of the plan is
+the same arc traversed from x to q. The node at x stores the forward segment's data: its
+curvature, length and forward bend direction (toward the centre of curvature).
+
+Storage is struct-of-arrays in one float64 matrix ``F[row, node]`` so the nearest-reachable
+scan streams contiguous rows. Python (``services.planning.anytime``) owns the arrays, calls
+:func:`grow` in short batches (so callbacks, cancellation and the time limit stay responsive)
+and reallocates when the tree is full.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from services.forcemodel.kernels import extend_chain_state
+from services.planning.arcs import _offsets, arc_point_distance, arc_to_point
+from services.planning.rng import normal, uniform
+
+# ---- rows of F
+PX, PY, PZ = 0, 1, 2
+UX, UY, UZ = 3, 4, 5  # backward unit direction at the node (= - forward tangent)
+PLEN = 6  # path length node -> root (tip)
+COST = 7  # objective value of the path node -> root (peak force or length)
+CH_NROT, CH_NNOROT, CH_SROT, CH_SNOROT, CH_PEAK = 8, 9, 10, 11, 12
+EK = 13  # curvature of the forward segment node -> parent
+EL = 14  # its length
+ENX, ENY, ENZ = 15, 16, 17  # its forward bend direction at the node (zero if straight)
+N_ROWS = 18
+
+# ---- problem scalars (prm)
+P_KMAX = 0
+P_MAX_LEN = 1
+P_CMAX = 2
+P_OBJECTIVE = 3  # 0 force, 1 length
+P_GOAL_BIAS = 4
+P_MAX_STEP = 5  # 0: extend to the sample
+P_WLO = 6  # 6, 7, 8
+P_WHI = 9  # 9, 10, 11
+P_HAS_DIR = 12
+P_DIR = 13  # 13, 14, 15 insertion direction (forward)
+P_COS_MAX = 16
+P_ROOT_FREE = 17  # 1: target heading free (root edges are straight in any direction)
+P_GOAL_RADIUS = 18  # radius of the near-entry sampling ball used by half the goal samples
+P_INFORMED = 19  # 1: sample the ellipsoid |x-root| + |x-e| <= c_max (length objective)
+P_MIN_EDGE = 20  # shortest edge added (mm)
+P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
+P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declaring contact
+N_PRM = 24
+
+OBJ_FORCE = 0.0
+OBJ_LENGTH = 1.0
+
+# ---- grow() status
+ST_BUDGET = 0
+ST_SOLUTION = 1
+ST_FULL = 2
+
+# ---- obstacle grids (conservative clearance lookups, see services.anatomy.sdf)
+# ``gmeta[g]``: origin x,y,z, spacing, nx, ny, nz, required distance, exempt-until-s (mm of
+# arc length from the entry during which grid g is ignored; -1 = never exempt), kind (0
+# obstacle: value = distance lower bound outside; 1 boundary: value = distance to the
+# boundary surface, positive inside). Values live in ``gvals`` at offset ``goff[g]``.
+G_OX, G_OY, G_OZ, G_H, G_NX, G_NY, G_NZ, G_REQ, G_EXEMPT, G_KIND = range(10)
+N_GMETA = 10
+
+
+@njit(cache=True, nogil=True)
+def _grid_value(gvals: np.ndarray, off: int, gm: np.ndarray, x: float, y: float, z: float) -> float:
+    """Conservative clearance lower bound at (x, y, z): min of the 8 surrounding grid values
+    minus half the cell diagonal (values are distances, Lipschitz 1). -inf outside the grid
+    for boundaries (outside = not inside), +inf outside the grid for obstacles only if the
+    grid covers a margin; we return the nearest-face bound, i.e. treat outside conservatively.
+    """
+    h = gm[G_H]
+    nx = int(gm[G_NX])
+    ny = int(gm[G_NY])
+    nz = int(gm[G_NZ])
+    fx = (x - gm[G_OX]) / h
+    fy = (y - gm[G_OY]) / h
+    fz = (z - gm[G_OZ]) / h
+    ix = math.floor(fx)
+    iy = math.floor(fy)
+    iz = math.floor(fz)
+    if ix < 0 or iy < 0 or iz < 0 or ix >= nx - 1 or iy >= ny - 1 or iz >= nz - 1:
+        return -math.inf  # outside the grid: unknown, refuse
+    best = math.inf
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                v = gvals[off + ((ix + dx) * ny + (iy + dy)) * nz + (iz + dz)]
+                if v < best:
+                    best = v
+    return best - 0.8660254037844387 * h
+
+
+@njit(cache=True, nogil=True)
+def arc_free(
+    px: float,
+    py: float,
+    pz: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    nx: float,
+    ny: float,
+    nz: float,
+    k: float,
+    length: float,
+    ex: float,
+    ey: float,
+    ez: float,
+    s_from_entry_at_end: float,
+    spheres: np.ndarray,
+    gmeta: np.ndarray,
+    goff: np.ndarray,
+    gvals: np.ndarray,
+    prm: np.ndarray,
+) -> bool:
+    """True if the backward arc (p, u, n, k, L) ending at e keeps clearance everywhere.
+
+    Spheres: exact arc-point distance against (radius + required distance), after a bounding
+    sphere cull (an arc with central angle <= pi lies in the ball on its chord). Meshes:
+    sphere tracing on conservative grids. Workspace: the chord ball or samples every 2 mm.
+    ``s_from_entry_at_end``: arc length from the entry to e (the arc's end), used for the
+    entry-structure exemption; the arc's start is then at s_from_entry_at_end + length.
+    """
+    mx = 0.5 * (px + ex)
+    my = 0.5 * (py + ey)
+    mz = 0.5 * (pz + ez)
+    hx = ex - px
+    hy = ey - py
+    hz = ez - pz
+    half = 0.5 * math.sqrt(hx * hx + hy * hy + hz * hz)
+    # workspace
+    lo0 = prm[P_WLO]
+    lo1 = prm[P_WLO + 1]
+    lo2 = prm[P_WLO + 2]
+    hi0 = prm[P_WHI]
+    hi1 = prm[P_WHI + 1]
+    hi2 = prm[P_WHI + 2]
+    if not (
+        mx - half >= lo0
+        and my - half >= lo1
+        and mz - half >= lo2
+        and mx + half <= hi0
+        and my + half <= hi1
+        and mz + half <= hi2
+    ):
+        m = max(1, math.ceil(length / 2.0))
+        for j in range(m + 1):
+            s = length * j / m
+            a, b = _offsets(k, s)
+            qx = px + ux * a + nx * b
+            qy = py + uy * a + ny * b
+            qz = pz + uz * a + nz * b
+            if qx < lo0 or qy < lo1 or qz < lo2 or qx > hi0 or qy > hi1 or qz > hi2:
+                return False
+    # spheres
+    for i in range(spheres.shape[0]):
+        cx = spheres[i, 0]
+        cy = spheres[i, 1]
+        cz = spheres[i, 2]
+        r = spheres[i, 3]
+        dx = cx - mx
+        dy = cy - my
+        dz = cz - mz
+        lim = r + half
+        if dx * dx + dy * dy + dz * dz > lim * lim:
+            continue
+        d = arc_point_distance(px, py, pz, ux, uy, uz, nx, ny, nz, k, length, cx, cy, cz)
+        if d < r:
+            return False
+    # meshes: sphere tracing along the arc (arc length >= Euclidean distance)
+    step_min = prm[P_GRID_STEP_MIN]
+    for g in range(gmeta.shape[0]):
+        gm = gmeta[g]
+        req = gm[G_REQ]
+        exempt = gm[G_EXEMPT]
+        off = goff[g]
+        s = 0.0
+        while True:
+            # arc length from the entry at this point
+            s_entry = s_from_entry_at_end + length - s
+            a, b = _offsets(k, s)
+            qx = px + ux * a + nx * b
+            qy = py + uy * a + ny * b
+            qz = pz + uz * a + nz * b
+            if exempt >= 0.0 and s_entry < exempt:
+                # inside the exemption: skip ahead to its end (toward the entry there is none)
+                break
+            v = _grid_value(gvals, off, gm, qx, qy, qz) - req
+            if v < step_min:
+                return False
+            if s >= length:
+                break
+            s = min(length, s + v)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _sample(
+    rng: np.ndarray, prm: np.ndarray, entries: np.ndarray, root: np.ndarray, out: np.ndarray
+) -> int:
+    """Draw a tip position into ``out``; returns the entry index for exact goal samples, -1
+    for a near-entry goal sample or an ordinary one."""
+    gb = prm[P_GOAL_BIAS]
+    ne = entries.shape[0]
+    if gb > 0.0 and uniform(rng) < gb:
+        e = min(ne - 1, int(uniform(rng) * ne))
+        if uniform(rng) < 0.5:
+            out[0] = entries[e, 0]
+            out[1] = entries[e, 1]
+            out[2] = entries[e, 2]
+            return e
+        r = prm[P_GOAL_RADIUS]
+        out[0] = entries[e, 0] + r * normal(rng)
+        out[1] = entries[e, 1] + r * normal(rng)
+        out[2] = entries[e, 2] + r * normal(rng)
+        return -1
+    c = prm[P_CMAX]
+    if prm[P_INFORMED] != 0.0 and math.isfinite(c):
+        # prolate spheroid with foci root and a random entry, sum of focal distances c
+        e = min(ne - 1, int(uniform(rng) * ne))
+        fx = entries[e, 0] - root[0]
+        fy = entries[e, 1] - root[1]
+        fz = entries[e, 2] - root[2]
+        dfoc = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if c > dfoc and dfoc > 0.0:
+            a = 0.5 * c
+            b = 0.5 * math.sqrt(c * c - dfoc * dfoc)
+            # orthonormal frame with e1 along the focal axis
+            e1x = fx / dfoc
+            e1y = fy / dfoc
+            e1z = fz / dfoc
+            if abs(e1x) < 0.9:
+                tx, ty, tz = 1.0, 0.0, 0.0
+            else:
+                tx, ty, tz = 0.0, 1.0, 0.0
+            e2x = e1y * tz - e1z * ty
+            e2y = e1z * tx - e1x * tz
+            e2z = e1x * ty - e1y * tx
+            inv = 1.0 / math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
+            e2x *= inv
+            e2y *= inv
+            e2z *= inv
+            e3x = e1y * e2z - e1z * e2y
+            e3y = e1z * e2x - e1x * e2z
+            e3z = e1x * e2y - e1y * e2x
+            for _ in range(64):
+                bx = 2.0 * uniform(rng) - 1.0
+                by = 2.0 * uniform(rng) - 1.0
+                bz = 2.0 * uniform(rng) - 1.0
+                if bx * bx + by * by + bz * bz <= 1.0:
+                    break
+            cx = 0.5 * (root[0] + entries[e, 0])
+            cy = 0.5 * (root[1] + entries[e, 1])
+            cz = 0.5 * (root[2] + entries[e, 2])
+            out[0] = cx + a * bx * e1x + b * by * e2x + b * bz * e3x
+            out[1] = cy + a * bx * e1y + b * by * e2y + b * bz * e3y
+            out[2] = cz + a * bx * e1z + b * by * e2z + b * bz * e3z
+            return -1
+    for i in range(3):
+        lo = prm[P_WLO + i]
+        out[i] = lo + (prm[P_WHI + i] - lo) * uniform(rng)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _entry_bound(prm: np.ndarray, entries: np.ndarray, x: float, y: float, z: float) -> float:
+    """Admissible lower bound on the remaining length from x to an entry (0 if disabled)."""
+    if prm[P_LB_ENTRIES] == 0.0:
+        return 0.0
+    best = math.inf
+    for e in range(entries.shape[0]):
+        dx = entries[e, 0] - x
+        dy = entries[e, 1] - y
+        dz = entries[e, 2] - z
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best:
+            best = d2
+    return math.sqrt(best)
+
+
+@njit(cache=True, nogil=True)
+def nearest_reachable(
+    F: np.ndarray, n: int, x: float, y: float, z: float, kmax: float, root_free: bool
+) -> int:
+    """Index of the nearest node (Euclidean) that reaches x with one arc of curvature <= kmax
+    and phi < pi/2, or -1. Reachability: u.d > 0 and 2|d_perp| <= kmax |d|^2."""
+    best = -1
+    bestd = math.inf
+    k2 = kmax * kmax
+    start = 0
+    if root_free:
+        dx = x - F[PX, 0]
+        dy = y - F[PY, 0]
+        dz = z - F[PZ, 0]
+        bestd = dx * dx + dy * dy + dz * dz
+        best = 0
+        start = 1
+    px = F[PX]
+    py = F[PY]
+    pz = F[PZ]
+    ux = F[UX]
+    uy = F[UY]
+    uz = F[UZ]
+    for j in range(start, n):
+        dx = x - px[j]
+        dy = y - py[j]
+        dz = z - pz[j]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 >= bestd:
+            continue
+        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
+        if along <= 0.0:
+            continue
+        perp2 = d2 - along * along
+        if 4.0 * perp2 > k2 * d2 * d2:
+            continue
+        bestd = d2
+        best = j
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _edge(
+    F: np.ndarray, j: int, x: float, y: float, z: float, root_free: bool
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """Backward arc from node j toward x: (k, L, phi, ux, uy, uz, nx, ny, nz) as a tuple
+    (k, L, ux, uy, uz, nx, ny, nz) where u is node j's backward direction used."""
+    if root_free and j == 0:
+        dx = x - F[PX, 0]
+        dy = y - F[PY, 0]
+        dz = z - F[PZ, 0]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if d == 0.0:
+            return math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        return 0.0, d, dx / d, dy / d, dz / d, 0.0, 0.0, 0.0
+    ux = F[UX, j]
+    uy = F[UY, j]
+    uz = F[UZ, j]
+    k, length, phi, nx, ny, nz, _dist = arc_to_point(
+        F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, x, y, z
+    )
+    if not phi < 0.5 * math.pi:
+        return math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return k, length, ux, uy, uz, nx, ny, nz
+
+
+@njit(cache=True, nogil=True)
+def _chain_cost(
+    F: np.ndarray, j: int, k: float, length: float, fparams: np.ndarray, prm: np.ndarray
+) -> tuple[float, float, float, float, float, float]:
+    """(n_rot, n_norot, s_rot, s_norot, peak, cost) after adding the proximal segment
+    (k, L) to node j."""
+    if fparams.shape[0] > 0:
+        nr, nn, sr, sn, pk = extend_chain_state(
+            F[CH_NROT, j],
+            F[CH_NNOROT, j],
+            F[CH_SROT, j] != 0.0,
+            F[CH_SNOROT, j] != 0.0,
+            F[CH_PEAK, j],
+            length,
+            k,
+            fparams,
+        )
+        fsr = 1.0 if sr else 0.0
+        fsn = 1.0 if sn else 0.0
+    else:
+        nr, nn, fsr, fsn, pk = 0.0, 0.0, 0.0, 0.0, 0.0
+    cost = pk if prm[P_OBJECTIVE] == OBJ_FORCE else F[PLEN, j] + length
+    return nr, nn, fsr, fsn, pk, cost
+
+
+@njit(cache=True, nogil=True)
+def try_connect(
+    F: np.ndarray,
+    j: int,
+    entries: np.ndarray,
+    spheres: np.ndarray,
+    gmeta: np.ndarray,
+    goff: np.ndarray,
+    gvals: np.ndarray,
+    prm: np.ndarray,
+    fparams: np.ndarray,
+    only_entry: int,
+) -> tuple[int, float]:
+    """Connect node j to an entry point by one arc (curvature, direction tolerance, length,
+    cost <= c_max, clearance). Among admissible entries the cheapest collision-free one wins.
+    Returns (entry index or -1, cost)."""
+    root_free = prm[P_ROOT_FREE] != 0.0
+    kmax = prm[P_KMAX]
+    cmax = prm[P_CMAX]
+    max_len = prm[P_MAX_LEN]
+    ne = entries.shape[0]
+    tried = 0
+    best_e = -1
+    best_c = math.inf
+    # cheapest-first without allocation: repeatedly pick the cheapest untried admissible entry
+    # (ne is small in practice; for large candidate patches this is O(ne^2) only on success paths)
+    last_c = -math.inf
+    last_e = -1
+    while True:
+        cand_e = -1
+        cand_c = math.inf
+        for e in range(ne):
+            if only_entry >= 0 and e != only_entry:
+                continue
+            ex = entries[e, 0]
+            ey = entries[e, 1]
+            ez = entries[e, 2]
+            k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
+            if not k <= kmax or length <= 0.0:
+                continue
+            if F[PLEN, j] + length > max_len:
+                continue
+            if prm[P_HAS_DIR] != 0.0:
+                th = k * length
+                c = math.cos(th)
+                s = math.sin(th)
+                # forward tangent at the entry = -(backward tangent at arc end)
+                tx = -(ux * c + nx * s)
+                ty = -(uy * c + ny * s)
+                tz = -(uz * c + nz * s)
+                if tx * prm[P_DIR] + ty * prm[P_DIR + 1] + tz * prm[P_DIR + 2] < prm[P_COS_MAX]:
+                    continue
+            cost = _chain_cost(F, j, k, length, fparams, prm)[5]
+            if cost > cmax:
+                continue
+            # order: (cost, index) strictly after the last tried one
+            if cost < last_c or (cost == last_c and e <= last_e):
+                continue
+            if cost < cand_c:
+                cand_c = cost
+                cand_e = e
+        if cand_e < 0:
+            return best_e, best_c
+        tried += 1
+        last_c = cand_c
+        last_e = cand_e
+        ex = entries[cand_e, 0]
+        ey = entries[cand_e, 1]
+        ez = entries[cand_e, 2]
+        k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
+        if arc_free(
+            F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nx, ny, nz, k, length, ex, ey, ez, 0.0,
+            spheres, gmeta, goff, gvals, prm,
+        ):  # fmt: skip
+            return cand_e, cand_c
+        if tried >= 16:
+            return best_e, best_c
+
+
+@njit(cache=True, nogil=True)
+def grow(
+    F: np.ndarray,
+    parent: np.ndarray,
+    n_nodes: int,
+    entries: np.ndarray,
+    spheres: np.ndarray,
+    gmeta: np.ndarray,
+    goff: np.ndarray,
+    gvals: np.ndarray,
+    prm: np.ndarray,
+    fparams: np.ndarray,
+    rng: np.ndarray,
+    n_iterations: int,
+    out: np.ndarray,
+) -> None:
+    """Run up to n_iterations RG-RRT iterations (sampled tip positions).
+
+    Writes out = [status, n_nodes, solution node, solution entry, iterations done] and stops
+    early on a solution (a node connected to an entry with cost <= c_max) or a full tree.
+    """
+    cap = F.shape[1]
+    kmax = prm[P_KMAX]
+    cmax = prm[P_CMAX]
+    max_len = prm[P_MAX_LEN]
+    max_step = prm[P_MAX_STEP]
+    min_edge = prm[P_MIN_EDGE]
+    root_free = prm[P_ROOT_FREE] != 0.0
+    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH
+    root = np.empty(3)
+    root[0] = F[PX, 0]
+    root[1] = F[PY, 0]
+    root[2] = F[PZ, 0]
+    x = np.empty(3)
+    n = n_nodes
+    it = 0
+    out[0] = ST_BUDGET
+    while it < n_iterations:
+        if n >= cap:
+            out[0] = ST_FULL
+            break
+        it += 1
+        goal_e = _sample(rng, prm, entries, root, x)
+        j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free)
+        if j < 0:
+            continue
+        if goal_e >= 0:
+            e, _c = try_connect(F, j, entries, spheres, gmeta, goff, gvals, prm, fparams, goal_e)
+            if e >= 0:
+                out[0] = ST_SOLUTION
+                out[2] = j
+                out[3] = e
+                break
+            continue
+        k, length, ux, uy, uz, nbx, nby, nbz = _edge(F, j, x[0], x[1], x[2], root_free)
+        if not k <= kmax:
+            continue
+        if max_step > 0.0 and length > max_step:
+            length = max_step
+        if length < min_edge:
+            continue
+        plen = F[PLEN, j] + length
+        if plen > max_len:
+            continue
+        nr, nn, fsr, fsn, pk, cost = _chain_cost(F, j, k, length, fparams, prm)
+        if cost > cmax:
+            continue
+        th = k * length
+        a, b = _offsets(k, length)
+        qx = F[PX, j] + ux * a + nbx * b
+        qy = F[PY, j] + uy * a + nby * b
+        qz = F[PZ, j] + uz * a + nbz * b
+        lb = _entry_bound(prm, entries, qx, qy, qz)
+        if plen + lb > max_len:
+            continue
+        if is_length and cost + lb > cmax:
+            continue
+        if not arc_free(
+            F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k, length, qx, qy, qz,
+            # arc length from the entry is unknown during growth: never inside an exemption
+            math.inf, spheres, gmeta, goff, gvals, prm,
+        ):  # fmt: skip
+            continue
+        c = math.cos(th)
+        s = math.sin(th)
+        vx = ux * c + nbx * s
+        vy = uy * c + nby * s
+        vz = uz * c + nbz * s
+        inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+        F[PX, n] = qx
+        F[PY, n] = qy
+        F[PZ, n] = qz
+        F[UX, n] = vx * inv
+        F[UY, n] = vy * inv
+        F[UZ, n] = vz * inv
+        F[PLEN, n] = plen
+        F[COST, n] = cost
+        F[CH_NROT, n] = nr
+        F[CH_NNOROT, n] = nn
+        F[CH_SROT, n] = fsr
+        F[CH_SNOROT, n] = fsn
+        F[CH_PEAK, n] = pk
+        F[EK, n] = k
+        F[EL, n] = length
+        if k > 0.0:
+            F[ENX, n] = nbx * c - ux * s
+            F[ENY, n] = nby * c - uy * s
+            F[ENZ, n] = nbz * c - uz * s
+        else:
+            F[ENX, n] = 0.0
+            F[ENY, n] = 0.0
+            F[ENZ, n] = 0.0
+        parent[n] = j
+        n += 1
+        e, _c = try_connect(F, n - 1, entries, spheres, gmeta, goff, gvals, prm, fparams, -1)
+        if e >= 0:
+            out[0] = ST_SOLUTION
+            out[2] = n - 1
+            out[3] = e
+            break
+    out[1] = n
+    out[4] = it
+
+
+@njit(cache=True, nogil=True)
+def prune(
+    F: np.ndarray,
+    parent: np.ndarray,
+    n_nodes: int,
+    cmax: float,
+    max_len: float,
+    lb: np.ndarray,
+    lb_in_cost: bool,
+) -> int:
+    """Keep the root and every node with cost <= cmax and length + lb <= max_len (with
+    ``lb_in_cost``, the length objective, also cost + lb <= cmax), compacting in place.
+    Parents precede children and both tests are monotone along tree paths, so the kept
+    nodes form a subtree; indices are remapped. Returns the new node count."""
+    remap = np.full(n_nodes, -1, dtype=np.int64)
+    remap[0] = 0
+    m = 1
+    for j in range(1, n_nodes):
+        pj = parent[j]
+        if remap[pj] < 0:
+            continue
+        extra = lb[j] if lb_in_cost else 0.0
+        if F[COST, j] + extra > cmax or F[PLEN, j] + lb[j] > max_len:
+            continue
+        remap[j] = m
+        if m != j:
+            for r in range(N_ROWS):
+                F[r, m] = F[r, j]
+        parent[m] = remap[pj]
+        m += 1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def drop_subtree(F: np.ndarray, parent: np.ndarray, n_nodes: int, victim: int) -> int:
+    """Remove node ``victim`` and its descendants (used if a found plan fails certification)."""
+    remap = np.full(n_nodes, -1, dtype=np.int64)
+    remap[0] = 0
+    m = 1
+    for j in range(1, n_nodes):
+        pj = parent[j]
+        if j == victim or remap[pj] < 0:
+            continue
+        remap[j] = m
+        if m != j:
+            for r in range(N_ROWS):
+                F[r, m] = F[r, j]
+        parent[m] = remap[pj]
+        m += 1
+    return m

@@ -1,0 +1,187 @@
+"""The native ALG of Algorithm 1: a backward RG-RRT tree that survives cost-bound changes.
+
+Owns the tree arrays and the random state; :mod:`services.planning.anytime` drives it in
+short batches. Between rounds the tree is either pruned to the nodes below the new bound
+(``reuse_tree``, default: the bottleneck cost and the length are monotone along tree paths, so
+the survivors form a valid subtree) or rebuilt from the root (the paper's cold restart).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.planning import rgrrt
+from services.planning.arcs import arc_to_point
+from services.planning.geometry import Segment
+from services.planning.problem import PreparedProblem
+from services.planning.rng import make_state
+
+__all__ = ["FoundPlan", "RgRrtSearch"]
+
+INITIAL_CAPACITY = 4096
+MAX_CAPACITY = 1 << 20
+
+
+@dataclass(frozen=True)
+class FoundPlan:
+    segments: list[Segment]
+    cost: float
+    node: int
+    entry: int
+
+
+class RgRrtSearch:
+    """Backward RG-RRT state for one planning job (deterministic for a given seed)."""
+
+    name = "rg-rrt"
+
+    def __init__(self, prep: PreparedProblem, seed: int) -> None:
+        self.prep = prep
+        self.rng = make_state(seed)
+        self.F = np.zeros((rgrrt.N_ROWS, INITIAL_CAPACITY))
+        self.parent = np.zeros(INITIAL_CAPACITY, dtype=np.int64)
+        self.n = 0
+        self.out = np.zeros(5, dtype=np.int64)
+        self.iterations = 0
+        self.restarts = 0
+        self.reset_tree()
+
+    # ------------------------------------------------------------------ tree
+    def reset_tree(self) -> None:
+        """Tree = the root (target pose) only."""
+        F = self.F
+        F[:, 0] = 0.0
+        F[rgrrt.PX : rgrrt.PZ + 1, 0] = self.prep.root
+        if self.prep.approach is not None:
+            F[rgrrt.UX : rgrrt.UZ + 1, 0] = -self.prep.approach
+        self.parent[0] = -1
+        self.n = 1
+
+    def restart(self) -> None:
+        self.restarts += 1
+        self.reset_tree()
+
+    def _grow_capacity(self) -> bool:
+        cap = self.F.shape[1]
+        if cap >= MAX_CAPACITY:
+            return False
+        new_cap = min(MAX_CAPACITY, cap * 2)
+        F = np.zeros((rgrrt.N_ROWS, new_cap))
+        F[:, : self.n] = self.F[:, : self.n]
+        parent = np.zeros(new_cap, dtype=np.int64)
+        parent[: self.n] = self.parent[: self.n]
+        self.F = F
+        self.parent = parent
+        return True
+
+    def set_bound(self, c_max: float, reuse: bool) -> None:
+        """Apply a new cost bound: prune (reuse) or restart cold from the root."""
+        self.prep.prm[rgrrt.P_CMAX] = c_max
+        if not reuse:
+            self.reset_tree()
+            return
+        lb = np.zeros(self.n)
+        if self.prep.prm[rgrrt.P_LB_ENTRIES] != 0.0:
+            pos = self.F[rgrrt.PX : rgrrt.PZ + 1, : self.n].T
+            lb = np.min(
+                np.linalg.norm(pos[:, None, :] - self.prep.entries[None, :, :], axis=2), axis=1
+            )
+        max_len = float(self.prep.prm[rgrrt.P_MAX_LEN])
+        is_length = self.prep.objective == "length"
+        self.n = int(rgrrt.prune(self.F, self.parent, self.n, c_max, max_len, lb, is_length))
+
+    def drop(self, node: int) -> None:
+        """Remove a node whose plan failed certification, so it is not found again."""
+        if node == 0:
+            self.restart()
+            return
+        self.n = int(rgrrt.drop_subtree(self.F, self.parent, self.n, node))
+
+    # ------------------------------------------------------------------ search
+    def try_root(self) -> FoundPlan | None:
+        """The trivial plan: one arc from the target pose to an insertion point."""
+        p = self.prep
+        e, cost = rgrrt.try_connect(
+            self.F, 0, p.entries, p.spheres_eff, p.gmeta, p.goff, p.gvals, p.prm, p.fparams, -1
+        )
+        if e < 0:
+            return None
+        return self._extract(0, int(e), float(cost))
+
+    def step(self, n_iterations: int) -> FoundPlan | None:
+        """Run up to n_iterations sampled tip positions; return a plan if one was found."""
+        p = self.prep
+        while True:
+            rgrrt.grow(
+                self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.goff, p.gvals,
+                p.prm, p.fparams, self.rng, n_iterations, self.out,
+            )  # fmt: skip
+            status, n, node, entry, done = (int(v) for v in self.out)
+            self.n = n
+            self.iterations += done
+            n_iterations -= done
+            if status == rgrrt.ST_SOLUTION:
+                cost = self._connection_cost(node, entry)
+                return self._extract(node, entry, cost)
+            if status == rgrrt.ST_FULL:
+                if not self._grow_capacity():
+                    self.restart()
+                if n_iterations > 0:
+                    continue
+            return None
+
+    def _connection_cost(self, node: int, entry: int) -> float:
+        p = self.prep
+        _e, cost = rgrrt.try_connect(
+            self.F,
+            node,
+            p.entries,
+            p.spheres_eff,
+            p.gmeta,
+            p.goff,
+            p.gvals,
+            p.prm,
+            p.fparams,
+            entry,
+        )
+        return float(cost)
+
+    # ------------------------------------------------------------------ paths
+    def _extract(self, node: int, entry: int, cost: float) -> FoundPlan:
+        """Reverse the tree path node -> root, prefixed by the connection arc, into segments
+        base -> tip."""
+        F = self.F
+        e = self.prep.entries[entry]
+        p = F[rgrrt.PX : rgrrt.PZ + 1, node].copy()
+        if node == 0 and self.prep.approach is None:
+            d = p - e
+            L = float(np.linalg.norm(d))
+            segs = [Segment(e.copy(), d / L, np.zeros(3), 0.0, L)]
+        else:
+            u = F[rgrrt.UX : rgrrt.UZ + 1, node].copy()
+            k, L, _phi, nx, ny, nz, _dist = arc_to_point(
+                float(p[0]), float(p[1]), float(p[2]), float(u[0]), float(u[1]), float(u[2]),
+                float(e[0]), float(e[1]), float(e[2]),
+            )  # fmt: skip
+            nb = np.array([nx, ny, nz])
+            th = k * L
+            t_back = u * math.cos(th) + nb * math.sin(th)
+            tangent = -t_back / np.linalg.norm(t_back)
+            bend = nb * math.cos(th) - u * math.sin(th) if k > 0.0 else np.zeros(3)
+            segs = [Segment(e.copy(), tangent, bend, float(k), float(L))]
+        j = node
+        while j != 0:
+            segs.append(
+                Segment(
+                    F[rgrrt.PX : rgrrt.PZ + 1, j].copy(),
+                    -F[rgrrt.UX : rgrrt.UZ + 1, j].copy(),
+                    F[rgrrt.ENX : rgrrt.ENZ + 1, j].copy(),
+                    float(F[rgrrt.EK, j]),
+                    float(F[rgrrt.EL, j]),
+                )
+            )
+            j = int(self.parent[j])
+        return FoundPlan(segs, cost, node, entry)
