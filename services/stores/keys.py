@@ -17,8 +17,16 @@ from services.settings import get_settings
 _TENANT_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,62}$")
 _ID_RE = re.compile(r"^[a-z]{2,4}_[0-9a-f]{16,40}$")
 _TOKEN_RE = re.compile(r"^[A-Za-z0-9_.:/@=+-]{1,200}$")
+_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 
-ID_PREFIXES = {"plan": "pln", "anatomy": "ana", "apikey": "key", "fit": "fit", "pset": "pst"}
+ID_PREFIXES = {
+    "plan": "pln",
+    "anatomy": "ana",
+    "apikey": "key",
+    "fit": "fit",
+    "pset": "pst",
+    "dataset": "dst",
+}
 
 
 class InvalidKeyComponentError(ValueError):
@@ -50,6 +58,17 @@ def _rid(value: str) -> str:
     if not _ID_RE.match(value):
         raise InvalidKeyComponentError("invalid resource id")
     return value
+
+
+def _name(value: str) -> str:
+    if not _NAME_RE.match(value):
+        raise InvalidKeyComponentError("invalid name")
+    return value
+
+
+def is_valid_name(value: str) -> bool:
+    """Parameter-set names and aliases: lowercase, digits, '.', '_', '-'; <= 64 chars."""
+    return bool(_NAME_RE.match(value))
 
 
 def _token(value: str) -> str:
@@ -129,6 +148,59 @@ class RedisKeys:
 
     def fit_index(self, tenant: str) -> str:
         return f"{self._t(tenant)}:fits"
+
+    def fit_cancel(self, tenant: str, job_id: str) -> str:
+        """String flag set by POST cancel, polled by the fitting worker."""
+        return f"{self.fit_job(tenant, job_id)}:cancel"
+
+    def dataset(self, tenant: str, dataset_id: str) -> str:
+        """Hash: metadata JSON and the canonical runs JSON (immutable once written)."""
+        return f"{self._t(tenant)}:dataset:{_rid(dataset_id)}"
+
+    def dataset_index(self, tenant: str) -> str:
+        """Sorted set of dataset IDs by creation sequence (cursor listing)."""
+        return f"{self._t(tenant)}:datasets"
+
+    def sequence(self, tenant: str | None, kind: str) -> str:
+        """Counter giving creation sequence numbers (stable cursor order) per scope and kind."""
+        return f"{self._pscope(tenant)}:seq:{_token(kind)}"
+
+    # Parameter sets live in a scope: a tenant's, or the shared one (``tenant=None``) that
+    # holds the literature presets readable by every tenant.
+    def _pscope(self, tenant: str | None) -> str:
+        return self.presets_scope() if tenant is None else self._t(tenant)
+
+    def pset(self, tenant: str | None, pset_id: str) -> str:
+        """Hash: immutable record JSON + its sha256 + version (written once, by Lua)."""
+        return f"{self._pscope(tenant)}:pset:{_rid(pset_id)}"
+
+    def pset_deprecation(self, tenant: str | None, pset_id: str) -> str:
+        """Hash: deprecated_at/by/reason (the only mutable state of a version)."""
+        return f"{self.pset(tenant, pset_id)}:deprecated"
+
+    def pset_versions(self, tenant: str | None, name: str) -> str:
+        """List of a name's version IDs; list index + 1 == version (RPUSH: gap-free)."""
+        return f"{self._pscope(tenant)}:psetname:{_name(name)}"
+
+    def pset_names(self, tenant: str | None) -> str:
+        """Set of parameter-set names in the scope."""
+        return f"{self._pscope(tenant)}:psetnames"
+
+    def pset_index(self, tenant: str | None) -> str:
+        """Sorted set of version IDs by creation sequence (cursor listing)."""
+        return f"{self._pscope(tenant)}:psets"
+
+    def pset_alias(self, tenant: str | None, alias: str) -> str:
+        """String: the version ID an alias points to."""
+        return f"{self._pscope(tenant)}:psetalias:{_name(alias)}"
+
+    def pset_aliases(self, tenant: str | None) -> str:
+        """Set of alias names in the scope."""
+        return f"{self._pscope(tenant)}:psetaliases"
+
+    def pset_idempotency(self, tenant: str | None, token: str) -> str:
+        """String: the version ID created for an idempotency token (e.g. a fit job ID)."""
+        return f"{self._pscope(tenant)}:psetidem:{_token(token)}"
 
     # --- security -------------------------------------------------------------------------------
     def api_key(self, key_id: str) -> str:
