@@ -29,7 +29,7 @@ class OneLineErrorGroup(TyperGroup):
         except click_exceptions.NoArgsIsHelpError:
             raise
         except click_exceptions.UsageError as exc:
-            raise click_exceptions.ClickException(exc.format_message()) from None
+            raise _one_line(exc) from None
 
     def invoke(self, ctx: click_core.Context) -> Any:
         try:
@@ -37,7 +37,13 @@ class OneLineErrorGroup(TyperGroup):
         except click_exceptions.NoArgsIsHelpError:
             raise
         except click_exceptions.UsageError as exc:
-            raise click_exceptions.ClickException(exc.format_message()) from None
+            raise _one_line(exc) from None
+
+
+def _one_line(exc: click_exceptions.UsageError) -> click_exceptions.ClickException:
+    plain = click_exceptions.ClickException(exc.format_message())
+    plain.exit_code = exc.exit_code  # keep click's usage-error status (2)
+    return plain
 
 
 app = typer.Typer(
@@ -59,3 +65,6 @@ def _root() -> None:
 from services.cli import evaluate as _evaluate  # noqa: E402
 
 app.command(name="evaluate")(_evaluate.evaluate_command)
+
+if __name__ == "__main__":
+    app()

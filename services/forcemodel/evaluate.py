@@ -11,7 +11,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from services.forcemodel import kernels
 from services.forcemodel.model import FrictionModel
@@ -268,6 +267,8 @@ def general_profile(
     functions strictly inside itself, so piecewise-constant inputs are integrated exactly
     up to the tolerance. ``s_eval_mm`` defaults to 1001 evenly spaced points.
     """
+    from scipy.integrate import solve_ivp  # deferred: keeps CLI and worker start-up fast
+
     if not (math.isfinite(length_mm) and length_mm > 0.0):
         raise ValueError(f"length_mm must be finite and > 0, got {length_mm!r}")
     if s_eval_mm is None:
