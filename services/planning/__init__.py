@@ -1,0 +1,54 @@
+"""Force-aware steerable-needle planning (SPEC section 4): no HTTP, no Redis.
+
+Entry point: :func:`services.planning.anytime.run_anytime`. Call :func:`warmup` once at
+worker start so no job pays numba compilation (kernels are also cached on disk).
+"""
+
+from __future__ import annotations
+
+__all__ = ["warmup"]
+
+
+def warmup() -> float:
+    """Compile (or load from numba's cache) every planner kernel; returns seconds spent.
+
+    Runs a tiny sphere problem for both objectives through the whole pipeline (search,
+    pruning, certification), so the first real job starts warm.
+    """
+    import time
+
+    from schemas.forcemodel import FrictionParameters
+    from schemas.planning import (
+        InsertionSite,
+        PlannerOptions,
+        PlanningProblem,
+        SphereObstacle,
+        Target,
+        Workspace,
+    )
+    from services.forcemodel.presets import get_preset
+    from services.planning import rgrrt
+    from services.planning.anytime import run_anytime
+    from services.planning.problem import prepare
+    from services.planning.search import RgRrtSearch
+
+    t0 = time.monotonic()
+    friction = FrictionParameters.from_model(get_preset("shear-double"))
+    for objective in ("force", "length"):
+        problem = PlanningProblem(
+            workspace=Workspace(min_mm=(0.0, 0.0, 0.0), max_mm=(40.0, 40.0, 60.0)),
+            spheres=[SphereObstacle(center_mm=(20.0, 20.0, 30.0), radius_mm=3.0)],
+            target=Target(position_mm=(20.0, 20.0, 55.0), approach_direction=(0.0, 0.0, 1.0)),
+            insertion=InsertionSite(position_mm=(20.0, 20.0, 2.0)),
+            objective=objective,  # type: ignore[arg-type]
+            friction=friction,
+            time_limit_s=0.05,
+            seed=0,
+            options=PlannerOptions(restart_iterations=200),
+        )
+        run_anytime(problem)
+        search = RgRrtSearch(prepare(problem), 0)
+        search.step(200)
+        search.drop(max(1, search.n - 1)) if search.n > 1 else None
+        rgrrt.prune(search.F, search.parent, search.n, 1e9, 1e9, search.F[0, : search.n], False)
+    return time.monotonic() - t0
