@@ -8,6 +8,7 @@ physical limits SPEC section 2 names.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from decimal import Decimal, getcontext
 
 import numpy as np
@@ -30,7 +31,11 @@ def _decimal_step(n_end: float, length: float, k: float, mu: float, f_c: float) 
     return float(-fc / kk + (n + fc / kk) * (m * kk * ln).exp())
 
 
-def _piecewise(values: np.ndarray, ends: np.ndarray):  # type: ignore[no-untyped-def]
+def constant(value: float) -> Callable[[float], float]:
+    return lambda s: value
+
+
+def _piecewise(values: np.ndarray, ends: np.ndarray) -> Callable[[float], float]:
     def f(s: float) -> float:
         i = min(int(np.searchsorted(ends, s, side="left")), len(values) - 1)
         return float(values[i])
@@ -88,8 +93,8 @@ def test_closed_form_matches_solve_ivp_on_random_single_paths() -> None:
         ref = general_profile(
             float(ends[-1]),
             _piecewise(curv, ends),
-            lambda s, mu=model.mu_rot: mu,
-            lambda s, fc=model.f_c_rot_mN_per_mm: fc,
+            constant(model.mu_rot),
+            constant(model.f_c_rot_mN_per_mm),
             model.pierce_force_rot_mN,
             s_eval_mm=s_eval,
             breakpoints_mm=list(ends[:-1]),

@@ -6,6 +6,7 @@ Expected values are hand-composed from the SPEC closed form (math.exp), chain by
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -56,6 +57,10 @@ def peak_of(segments: list[tuple[float, float]], chains: dict[str, int | None]) 
         for i, n in values.items():
             best = max(best, segments[i][1] * n)
     return best
+
+
+def constant(value: float) -> Callable[[float], float]:
+    return lambda s: value
 
 
 HI = 0.9 * KMAX
@@ -166,8 +171,8 @@ def test_each_chain_matches_solve_ivp() -> None:
             ref = general_profile(
                 length,
                 kappa,
-                lambda s, mu=mu: mu,
-                lambda s, fc=fc: fc,
+                constant(mu),
+                constant(fc),
                 fp,
                 s_eval_mm=s_eval,
                 breakpoints_mm=list(ends[:first_seg]),

@@ -72,9 +72,9 @@ def test_insertion_force_steps_down_when_spinning_resumes_and_is_monotone_within
     )
     depths = np.linspace(0.0, 50.0, 501)
     f = insertion_force_curve(run, SHEAR_DOUBLE, depths)
-    spin_at = np.array(
-        [run.spinning[min(int(np.searchsorted(np.cumsum(run.length_mm), d)), 3)] for d in depths]
-    )
+    assert run.spinning is not None
+    seg_at = np.minimum(np.searchsorted(np.cumsum(run.length_mm), depths), 3)
+    spin_at = run.spinning[seg_at]
     same_state = spin_at[1:] == spin_at[:-1]
     assert np.all(np.diff(f)[same_state] > 0.0)
     down = np.flatnonzero(~same_state & spin_at[1:])

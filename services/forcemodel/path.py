@@ -6,9 +6,10 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 
-def _as_float_array(name: str, values: object, n: int | None) -> np.ndarray:
+def _as_float_array(name: str, values: npt.ArrayLike, n: int | None) -> np.ndarray:
     try:
         arr = np.array(values, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
@@ -24,7 +25,7 @@ def _as_float_array(name: str, values: object, n: int | None) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class SegmentPath:
     """A needle path as constant-curvature segments ordered from the base to the tip.
 
@@ -36,42 +37,49 @@ class SegmentPath:
 
     length_mm: np.ndarray
     curvature_per_mm: np.ndarray
-    mu: np.ndarray | None = None
-    f_c_mN_per_mm: np.ndarray | None = None
-    spinning: np.ndarray | None = None
+    mu: np.ndarray | None
+    f_c_mN_per_mm: np.ndarray | None
+    spinning: np.ndarray | None
 
-    def __post_init__(self) -> None:
-        length = _as_float_array("length_mm", self.length_mm, None)
+    def __init__(
+        self,
+        length_mm: npt.ArrayLike,
+        curvature_per_mm: npt.ArrayLike,
+        mu: npt.ArrayLike | None = None,
+        f_c_mN_per_mm: npt.ArrayLike | None = None,
+        spinning: npt.ArrayLike | None = None,
+    ) -> None:
+        length = _as_float_array("length_mm", length_mm, None)
         n = length.shape[0]
         if n == 0:
             raise ValueError("a path needs at least one segment")
         if not np.all(length > 0.0):
             bad = int(np.flatnonzero(~(length > 0.0))[0])
             raise ValueError(f"length_mm[{bad}] must be > 0, got {length[bad]!r}")
-        curvature = _as_float_array("curvature_per_mm", self.curvature_per_mm, n)
+        curvature = _as_float_array("curvature_per_mm", curvature_per_mm, n)
         if not np.all(curvature >= 0.0):
             bad = int(np.flatnonzero(~(curvature >= 0.0))[0])
             raise ValueError(f"curvature_per_mm[{bad}] must be >= 0, got {curvature[bad]!r}")
         object.__setattr__(self, "length_mm", length)
         object.__setattr__(self, "curvature_per_mm", curvature)
-        for name in ("mu", "f_c_mN_per_mm"):
-            values = getattr(self, name)
-            if values is None:
-                continue
-            arr = _as_float_array(name, values, n)
-            if not np.all(arr >= 0.0):
-                bad = int(np.flatnonzero(~(arr >= 0.0))[0])
-                raise ValueError(f"{name}[{bad}] must be >= 0, got {arr[bad]!r}")
+        for name, values in (("mu", mu), ("f_c_mN_per_mm", f_c_mN_per_mm)):
+            arr: np.ndarray | None = None
+            if values is not None:
+                arr = _as_float_array(name, values, n)
+                if not np.all(arr >= 0.0):
+                    bad = int(np.flatnonzero(~(arr >= 0.0))[0])
+                    raise ValueError(f"{name}[{bad}] must be >= 0, got {arr[bad]!r}")
             object.__setattr__(self, name, arr)
-        if self.spinning is not None:
-            spin = np.asarray(self.spinning)
+        spin_arr: np.ndarray | None = None
+        if spinning is not None:
+            spin = np.asarray(spinning)
             if spin.ndim != 1 or spin.shape[0] != n:
                 raise ValueError(f"spinning must have one entry per segment ({n})")
             if spin.dtype != np.bool_ and not np.all(np.isin(spin, (0, 1))):
                 raise ValueError("spinning entries must be booleans")
-            spin = np.array(spin, dtype=np.bool_, copy=True)
-            spin.setflags(write=False)
-            object.__setattr__(self, "spinning", spin)
+            spin_arr = np.array(spin, dtype=np.bool_, copy=True)
+            spin_arr.setflags(write=False)
+        object.__setattr__(self, "spinning", spin_arr)
 
     @classmethod
     def from_segments(cls, segments: list[tuple[float, float]] | list[list[float]]) -> SegmentPath:
