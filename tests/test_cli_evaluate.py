@@ -114,6 +114,11 @@ BAD_DOCUMENTS = [
     ('{"segments": "x"}', "valid list"),
     ('{"segments": [{"length_mm": "ten", "curvature_per_mm": 0}]}', "valid number"),
     ('{"segs": []}', "segments"),
+    (
+        '{"segments": [{"length_mm": 2.0, "curvature_per_mm": 0.0, "mu": 0.1}]}',
+        "single-parameter",
+    ),
+    ('{"segments": [{"length_mm": 2.0, "curvature_per_mm": 0.0, "mu": -0.1}]}', "mu"),
 ]
 
 

@@ -88,6 +88,20 @@ def test_full_depth_single_model_equals_final_shape_evaluation() -> None:
     assert f_full == evaluate(path, model).insertion_force_mN
 
 
+def test_heterogeneous_tissue_insertion_force_uses_segment_friction() -> None:
+    model = FrictionModel.single(100.0, 0.1, 10.0)  # overridden per segment below
+    run = SegmentPath(
+        length_mm=[30.0, 20.0],
+        curvature_per_mm=[0.0, 0.02],
+        mu=[0.3, 0.05],
+        f_c_mN_per_mm=[20.0, 40.0],
+    )
+    got = insertion_force_curve(run, model, [10.0, 40.0])
+    assert got[0] == pytest.approx(100.0 + 0.3 * 20.0 * 10.0, rel=1e-14)
+    n_arc = spec_step(100.0, 10.0, 0.02, 0.05, 40.0)
+    assert got[1] == pytest.approx(n_arc + 0.3 * 20.0 * 30.0, rel=1e-12)
+
+
 def test_insertion_force_input_checks() -> None:
     run = run_straight_then_curved()
     with pytest.raises(ValueError, match="spinning"):
