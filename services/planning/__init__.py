@@ -40,7 +40,7 @@ def warmup() -> float:
             spheres=[SphereObstacle(center_mm=(20.0, 20.0, 30.0), radius_mm=3.0)],
             target=Target(position_mm=(20.0, 20.0, 55.0), approach_direction=(0.0, 0.0, 1.0)),
             insertion=InsertionSite(position_mm=(20.0, 20.0, 2.0)),
-            objective=objective,  # type: ignore[arg-type]
+            objective=objective,
             friction=friction,
             time_limit_s=0.05,
             seed=0,

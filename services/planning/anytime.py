@@ -248,4 +248,4 @@ class _Runner:
             message = "no plan found: " + summary
         return PlanOutcome(
             status=status, message=message, solutions=self.solutions, progress=progress
-        )  # type: ignore[arg-type]
+        )

@@ -46,7 +46,7 @@ class PreparedProblem:
     spheres_eff: np.ndarray
     sphere_names: list[str]
     gmeta: np.ndarray
-    goff: np.ndarray
+    gorigin: np.ndarray
     gvals: np.ndarray
     prm: np.ndarray
     fparams: np.ndarray
@@ -133,15 +133,19 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
 
     if mesh_fields is None:
         gmeta = np.zeros((0, rgrrt.N_GMETA))
-        goff = np.zeros(0, dtype=np.int64)
-        gvals = np.zeros(0, dtype=np.float32)
+        gorigin = np.zeros(3)
+        gvals = np.zeros((0, 2, 2, 2), dtype=np.float32)
+        gspacing = 1.0
         checker = None
     else:
         from services.planning.meshes import MeshFields
 
         assert isinstance(mesh_fields, MeshFields)
-        gmeta, goff, gvals = mesh_fields.arrays(problem)
-        mesh_fields.check_endpoints(root, entries, problem)
+        gmeta, gorigin, gspacing, gvals = mesh_fields.arrays(problem)
+        mask, bad = mesh_fields.check_endpoints(root, entries, problem)
+        if not all(mask):
+            notes.append(f"{len(bad)} insertion candidate(s) unusable: " + "; ".join(bad))
+            entries = entries[np.array(mask)]
         checker = mesh_fields
 
     ins = problem.insertion
@@ -164,6 +168,7 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
     prm[rgrrt.P_MIN_EDGE] = MIN_EDGE_MM
     prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0
     prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM
+    prm[rgrrt.P_GSPACING] = gspacing
     return PreparedProblem(
         problem=problem,
         friction=friction,
@@ -174,7 +179,7 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
         spheres_eff=spheres,
         sphere_names=names,
         gmeta=gmeta,
-        goff=goff,
+        gorigin=gorigin,
         gvals=gvals,
         prm=prm,
         fparams=fparams,

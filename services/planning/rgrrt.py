@@ -24,6 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
+from services.anatomy.sdf import grid_lower_bound_mm
 from services.forcemodel.kernels import extend_chain_state
 from services.planning.arcs import _offsets, arc_point_distance, arc_to_point
 from services.planning.rng import normal, uniform
@@ -57,6 +58,7 @@ P_INFORMED = 19  # 1: sample the ellipsoid |x-root| + |x-e| <= c_max (length obj
 P_MIN_EDGE = 20  # shortest edge added (mm)
 P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
 P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declaring contact
+P_GSPACING = 23
 N_PRM = 24
 
 OBJ_FORCE = 0.0
@@ -67,42 +69,12 @@ ST_BUDGET = 0
 ST_SOLUTION = 1
 ST_FULL = 2
 
-# ---- obstacle grids (conservative clearance lookups, see services.anatomy.sdf)
-# ``gmeta[g]``: origin x,y,z, spacing, nx, ny, nz, required distance, exempt-until-s (mm of
-# arc length from the entry during which grid g is ignored; -1 = never exempt), kind (0
-# obstacle: value = distance lower bound outside; 1 boundary: value = distance to the
-# boundary surface, positive inside). Values live in ``gvals`` at offset ``goff[g]``.
-G_OX, G_OY, G_OZ, G_H, G_NX, G_NY, G_NZ, G_REQ, G_EXEMPT, G_KIND = range(10)
-N_GMETA = 10
-
-
-@njit(cache=True, nogil=True)
-def _grid_value(gvals: np.ndarray, off: int, gm: np.ndarray, x: float, y: float, z: float) -> float:
-    """Conservative clearance lower bound at (x, y, z): min of the 8 surrounding grid values
-    minus half the cell diagonal (values are distances, Lipschitz 1). -inf outside the grid
-    for boundaries (outside = not inside), +inf outside the grid for obstacles only if the
-    grid covers a margin; we return the nearest-face bound, i.e. treat outside conservatively.
-    """
-    h = gm[G_H]
-    nx = int(gm[G_NX])
-    ny = int(gm[G_NY])
-    nz = int(gm[G_NZ])
-    fx = (x - gm[G_OX]) / h
-    fy = (y - gm[G_OY]) / h
-    fz = (z - gm[G_OZ]) / h
-    ix = math.floor(fx)
-    iy = math.floor(fy)
-    iz = math.floor(fz)
-    if ix < 0 or iy < 0 or iz < 0 or ix >= nx - 1 or iy >= ny - 1 or iz >= nz - 1:
-        return -math.inf  # outside the grid: unknown, refuse
-    best = math.inf
-    for dx in range(2):
-        for dy in range(2):
-            for dz in range(2):
-                v = gvals[off + ((ix + dx) * ny + (iy + dy)) * nz + (iz + dz)]
-                if v < best:
-                    best = v
-    return best - 0.8660254037844387 * h
+# ---- obstacle fields (services.anatomy.sdf): all share one grid geometry, stacked in
+# ``gvals[field, i, j, k]`` (float32; certified lower bounds of a signed distance, positive =
+# free), origin ``gorigin`` and spacing prm[P_GSPACING]. ``gmeta[field]`` = (required value,
+# exempt-until-s: arc length from the entry during which the field is ignored, -1 = never).
+G_REQ, G_EXEMPT = 0, 1
+N_GMETA = 2
 
 
 @njit(cache=True, nogil=True)
@@ -124,7 +96,7 @@ def arc_free(
     s_from_entry_at_end: float,
     spheres: np.ndarray,
     gmeta: np.ndarray,
-    goff: np.ndarray,
+    gorigin: np.ndarray,
     gvals: np.ndarray,
     prm: np.ndarray,
 ) -> bool:
@@ -183,24 +155,26 @@ def arc_free(
         if d < r:
             return False
     # meshes: sphere tracing along the arc (arc length >= Euclidean distance)
+    if gmeta.shape[0] == 0:
+        return True
     step_min = prm[P_GRID_STEP_MIN]
+    spacing = prm[P_GSPACING]
+    q = np.empty(3)
     for g in range(gmeta.shape[0]):
-        gm = gmeta[g]
-        req = gm[G_REQ]
-        exempt = gm[G_EXEMPT]
-        off = goff[g]
+        req = gmeta[g, G_REQ]
+        exempt = gmeta[g, G_EXEMPT]
+        values = gvals[g]
         s = 0.0
         while True:
             # arc length from the entry at this point
             s_entry = s_from_entry_at_end + length - s
-            a, b = _offsets(k, s)
-            qx = px + ux * a + nx * b
-            qy = py + uy * a + ny * b
-            qz = pz + uz * a + nz * b
             if exempt >= 0.0 and s_entry < exempt:
-                # inside the exemption: skip ahead to its end (toward the entry there is none)
-                break
-            v = _grid_value(gvals, off, gm, qx, qy, qz) - req
+                break  # the rest of the arc, toward the entry, lies inside the exemption
+            a, b = _offsets(k, s)
+            q[0] = px + ux * a + nx * b
+            q[1] = py + uy * a + ny * b
+            q[2] = pz + uz * a + nz * b
+            v = grid_lower_bound_mm(values, gorigin, spacing, q) - req
             if v < step_min:
                 return False
             if s >= length:
@@ -391,7 +365,7 @@ def try_connect(
     entries: np.ndarray,
     spheres: np.ndarray,
     gmeta: np.ndarray,
-    goff: np.ndarray,
+    gorigin: np.ndarray,
     gvals: np.ndarray,
     prm: np.ndarray,
     fparams: np.ndarray,
@@ -456,7 +430,7 @@ def try_connect(
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
         if arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nx, ny, nz, k, length, ex, ey, ez, 0.0,
-            spheres, gmeta, goff, gvals, prm,
+            spheres, gmeta, gorigin, gvals, prm,
         ):  # fmt: skip
             return cand_e, cand_c
         if tried >= 16:
@@ -471,7 +445,7 @@ def grow(
     entries: np.ndarray,
     spheres: np.ndarray,
     gmeta: np.ndarray,
-    goff: np.ndarray,
+    gorigin: np.ndarray,
     gvals: np.ndarray,
     prm: np.ndarray,
     fparams: np.ndarray,
@@ -510,7 +484,7 @@ def grow(
         if j < 0:
             continue
         if goal_e >= 0:
-            e, _c = try_connect(F, j, entries, spheres, gmeta, goff, gvals, prm, fparams, goal_e)
+            e, _c = try_connect(F, j, entries, spheres, gmeta, gorigin, gvals, prm, fparams, goal_e)
             if e >= 0:
                 out[0] = ST_SOLUTION
                 out[2] = j
@@ -543,7 +517,7 @@ def grow(
         if not arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k, length, qx, qy, qz,
             # arc length from the entry is unknown during growth: never inside an exemption
-            math.inf, spheres, gmeta, goff, gvals, prm,
+            math.inf, spheres, gmeta, gorigin, gvals, prm,
         ):  # fmt: skip
             continue
         c = math.cos(th)
@@ -577,7 +551,7 @@ def grow(
             F[ENZ, n] = 0.0
         parent[n] = j
         n += 1
-        e, _c = try_connect(F, n - 1, entries, spheres, gmeta, goff, gvals, prm, fparams, -1)
+        e, _c = try_connect(F, n - 1, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)
         if e >= 0:
             out[0] = ST_SOLUTION
             out[2] = n - 1

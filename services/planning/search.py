@@ -105,7 +105,7 @@ class RgRrtSearch:
         """The trivial plan: one arc from the target pose to an insertion point."""
         p = self.prep
         e, cost = rgrrt.try_connect(
-            self.F, 0, p.entries, p.spheres_eff, p.gmeta, p.goff, p.gvals, p.prm, p.fparams, -1
+            self.F, 0, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals, p.prm, p.fparams, -1
         )
         if e < 0:
             return None
@@ -116,7 +116,7 @@ class RgRrtSearch:
         p = self.prep
         while True:
             rgrrt.grow(
-                self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.goff, p.gvals,
+                self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
                 p.prm, p.fparams, self.rng, n_iterations, self.out,
             )  # fmt: skip
             status, n, node, entry, done = (int(v) for v in self.out)
@@ -141,7 +141,7 @@ class RgRrtSearch:
             p.entries,
             p.spheres_eff,
             p.gmeta,
-            p.goff,
+            p.gorigin,
             p.gvals,
             p.prm,
             p.fparams,
