@@ -101,8 +101,53 @@ def warmup_numerics() -> None:
     _warm = True
 
 
+_WORKER_ID_ENV = "CAPSTAN_WORKER_ID"
+
+
+def worker_id(hostname: str | None = None) -> str:
+    """``<celery hostname>:<main pid>``: the identity used for heartbeats and drain flags.
+
+    Set in the main process before the pool forks, so prefork children report their parent.
+    """
+    wid = os.environ.get(_WORKER_ID_ENV)
+    if wid:
+        return wid
+    return f"{hostname or 'celery@' + socket.gethostname()}:{os.getpid()}"
+
+
+_redis_clients: dict[tuple[int, bool], Any] = {}
+
+
+def worker_redis(binary: bool = False) -> Any:
+    """Redis client for task code: retries with backoff through a short Redis outage
+    (restart with AOF) instead of failing the job. One per process and kind, created lazily
+    so a forked child never shares its parent's sockets."""
+    key = (os.getpid(), binary)
+    client = _redis_clients.get(key)
+    if client is None:
+        import redis
+        from redis.backoff import ExponentialBackoff
+        from redis.retry import Retry
+
+        s = get_settings()
+        client = redis.Redis.from_url(
+            s.redis_url or _UNSET_BROKER,
+            decode_responses=not binary,
+            socket_timeout=s.redis_socket_timeout_s,
+            socket_connect_timeout=s.redis_socket_timeout_s,
+            retry=Retry(ExponentialBackoff(cap=1.0, base=0.05), retries=30),
+            retry_on_error=[redis.ConnectionError, redis.TimeoutError, redis.BusyLoadingError],
+            health_check_interval=30,
+        )
+        _redis_clients[key] = client
+    return client
+
+
 @signals.worker_init.connect
-def _on_worker_init(**_: Any) -> None:
+def _on_worker_init(sender: Any = None, **_: Any) -> None:
+    os.environ[_WORKER_ID_ENV] = (
+        f"{getattr(sender, 'hostname', None) or 'celery@' + socket.gethostname()}:{os.getpid()}"
+    )
     # Before the pool forks: prefork children inherit the compiled kernels.
     warmup_numerics()
 
@@ -110,11 +155,6 @@ def _on_worker_init(**_: Any) -> None:
 @signals.worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
     warmup_numerics()
-
-
-def _hostname(sender: Any) -> str:
-    name = getattr(sender, "hostname", None) or f"celery@{socket.gethostname()}"
-    return f"{name}:{os.getpid()}"
 
 
 @signals.worker_ready.connect
@@ -126,10 +166,8 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
         queues = sorted(consumer.app.amqp.queues.consume_from.keys())
     except AttributeError:
         queues = [PLANNING_QUEUE, FITTING_QUEUE]
-    hostname = _hostname(consumer)
-    from services.stores.redis_conn import get_redis
-
-    client = get_redis(s)
+    hostname = worker_id(getattr(consumer, "hostname", None))
+    client = worker_redis()
     keys = get_keys()
 
     def loop() -> None:
@@ -146,6 +184,16 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     _heartbeat_thread = threading.Thread(target=loop, name="capstan-heartbeat", daemon=True)
     _heartbeat_thread.start()
     log.info("worker ready: %s queues=%s", hostname, ",".join(queues))
+
+
+@signals.worker_shutting_down.connect
+def _on_worker_shutting_down(**_: Any) -> None:
+    """Warm shutdown: tell our running jobs to hand themselves back (they requeue at once
+    instead of being waited for, and resume elsewhere from the stored best cost)."""
+    try:
+        worker_redis().set(get_keys().worker_draining(worker_id()), "1", ex=3600)
+    except Exception as exc:
+        log.warning("could not flag drain: %s", type(exc).__name__)
 
 
 @signals.worker_shutdown.connect

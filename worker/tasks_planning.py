@@ -1,1 +1,295 @@
-"""Planning tasks (filled in by issue 5 work)."""
+"""Planning tasks: thin adapters between Celery, the Redis stores and the planner.
+
+``run_plan`` claims the job (fencing attempt), runs :func:`services.planning.anytime.run_anytime`
+and streams each improved solution to Redis from inside the planner's callback (one Lua call,
+well under 10 ms). Redelivery is safe: the planner is given the best stored cost as its initial
+bound and the store refuses a solution whose sequence number or cost is not the next one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+from celery import Task
+from celery.exceptions import Reject, SoftTimeLimitExceeded
+
+from schemas.planning import PlanningProblem, Progress, Solution
+from services.settings import get_settings
+from services.stores.anatomies import AnatomyStore
+from services.stores.keys import get_keys
+from services.stores.plans import PlanStore
+from worker.celery_app import celery_app, worker_id, worker_redis
+
+log = logging.getLogger("capstan.worker.planning")
+
+RUN_PLAN = "capstan.planning.run_plan"
+PREPARE_ANATOMY = "capstan.planning.prepare_anatomy"
+
+
+@lru_cache(maxsize=8)
+def _parsed_anatomy(tenant: str, anatomy_id: str, content_hash: str) -> Any:
+    """Parse the stored meshes once per process (keyed by content hash: immutable)."""
+    from services.anatomy.ingest import Anatomy, load_mesh
+
+    s = get_settings()
+    store = AnatomyStore(worker_redis(), worker_redis(binary=True))
+    structures = [
+        load_mesh(
+            u.data,
+            u.filename,
+            role=u.role,  # type: ignore[arg-type]
+            structure=u.structure,
+            max_triangles=s.max_triangles_per_anatomy,
+        )
+        for u in store.mesh_uploads(tenant, anatomy_id)
+    ]
+    anatomy = Anatomy.from_structures(structures)
+    if content_hash and anatomy.content_hash != content_hash:
+        raise RuntimeError("stored mesh bytes do not match the anatomy's content hash")
+    return anatomy
+
+
+def load_anatomy(tenant: str, anatomy_id: str) -> Any:
+    store = AnatomyStore(worker_redis(), worker_redis(binary=True))
+    rec = store.get(tenant, anatomy_id)
+    if rec is None:
+        raise LookupError(f"anatomy {anatomy_id} no longer exists")
+    return _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
+
+
+@celery_app.task(name=PREPARE_ANATOMY, acks_late=True, reject_on_worker_lost=True)
+def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
+    """Off the request path: re-parse the stored meshes and pre-build what planning needs."""
+    from services.anatomy.ingest import MeshValidationError
+
+    store = AnatomyStore(worker_redis(), worker_redis(binary=True))
+    rec = store.get(tenant, anatomy_id)
+    if rec is None or rec.status != "processing":
+        return "skipped"
+    try:
+        anatomy = _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
+        grid = _prebuild_grid(anatomy)
+    except MeshValidationError as exc:
+        store.set_status(tenant, anatomy_id, "failed", error=exc.message)
+        return "failed"
+    except Exception as exc:
+        log.exception("anatomy preparation failed")
+        store.set_status(
+            tenant, anatomy_id, "failed", error=f"internal error ({type(exc).__name__})"
+        )
+        return "failed"
+    store.set_status(tenant, anatomy_id, "ready", grid=grid)
+    return "ready"
+
+
+def _prebuild_grid(anatomy: Any) -> dict[str, Any]:
+    """Warm the local distance-grid cache when the planner offers a default grid builder."""
+    try:
+        from services.planning import meshes
+    except ImportError:
+        return {"prebuilt": False}
+    fn = getattr(meshes, "prebuild_grid", None)
+    if fn is None:
+        return {"prebuilt": False}
+    grid = fn(anatomy, cache_dir=str(get_settings().grid_cache_dir))
+    return {
+        "prebuilt": True,
+        "spacing_mm": float(grid.spacing_mm),
+        "shape": list(grid.shape),
+        "build_seconds": round(float(grid.build_seconds), 3),
+    }
+
+
+@dataclass
+class _Flags:
+    cancel: bool = False
+    superseded: bool = False
+    draining: bool = False
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def should_stop(self) -> bool:
+        return self.cancel or self.superseded or self.draining
+
+
+class PlanJob:
+    """One delivery of one planning job."""
+
+    def __init__(self, tenant: str, plan_id: str, worker: str) -> None:
+        self.tenant = tenant
+        self.plan_id = plan_id
+        self.worker = worker
+        self.settings = get_settings()
+        self.store = PlanStore(worker_redis())
+        self.flags = _Flags()
+        self.attempt = 0
+        self.next_seq = 0
+        self.prior_s = 0.0
+        self.objective = "force"
+        self.last_elapsed_s = 0.0
+
+    def _watch(self) -> None:
+        """Poll cancel flag, fencing token and the worker's drain flag (one round trip)."""
+        drain_key = get_keys().worker_draining(self.worker)
+        while not self.flags.stop.wait(self.settings.cancel_poll_s):
+            try:
+                cancel, attempt, drain = self.store.watch_state(
+                    self.tenant, self.plan_id, drain_key
+                )
+            except Exception as exc:  # Redis restarting: keep planning, retry
+                log.warning("cancel poll failed: %s", type(exc).__name__)
+                continue
+            self.flags.cancel = self.flags.cancel or cancel
+            self.flags.draining = self.flags.draining or drain
+            if attempt is not None and attempt != str(self.attempt):
+                self.flags.superseded = True
+
+    def on_solution(self, sol: Solution) -> None:
+        seq = self.next_seq
+        sol = sol.model_copy(update={"index": seq, "found_at_s": self.prior_s + sol.found_at_s})
+        force = sol.cost.max_normal_force_mN_per_mm
+        length = sol.cost.length_mm
+        cost = force if self.objective == "force" else length
+        assert cost is not None
+        code, _ = self.store.add_solution(
+            self.tenant, self.plan_id, self.attempt, seq, cost, sol.model_dump_json(), force, length
+        )
+        if code == 1:
+            self.next_seq = seq + 1
+        elif code == -1:
+            self.flags.superseded = True
+        elif code == -3:  # cannot happen with fencing; resynchronise rather than overwrite
+            key = get_keys().plan_solutions(self.tenant, self.plan_id)
+            self.next_seq = int(self.store.r.llen(key))
+
+    def _progress_json(self, p: Progress) -> str:
+        p = p.model_copy(
+            update={"elapsed_s": self.prior_s + p.elapsed_s, "solution_count": self.next_seq}
+        )
+        return p.model_dump_json()
+
+    def on_progress(self, p: Progress) -> None:
+        self.last_elapsed_s = p.elapsed_s
+        if (
+            self.store.progress(
+                self.tenant, self.plan_id, self.attempt, self._progress_json(p), p.elapsed_s
+            )
+            == -1
+        ):
+            self.flags.superseded = True
+
+    def run(self) -> str:
+        from services.planning.anytime import InvalidProblemError, run_anytime
+
+        plan = self.store.get(self.tenant, self.plan_id)
+        if plan is None:
+            log.warning("plan %s unknown (deleted?)", self.plan_id)
+            return "missing"
+        started = self.store.start(
+            self.tenant, self.plan_id, plan.anatomy_id, self.worker, self.settings.max_job_attempts
+        )
+        if started.outcome != "run":
+            return started.outcome
+        self.attempt = started.attempt
+        self.next_seq = started.solution_count
+        self.prior_s = started.run_s_prior
+        self.objective = plan.objective
+
+        def finish(status: str, message: str, progress_json: str = "") -> None:
+            self.store.finish(
+                self.tenant,
+                self.plan_id,
+                plan.anatomy_id,
+                self.attempt,
+                status,
+                message,
+                progress_json,
+            )
+
+        remaining_s = plan.time_limit_s - self.prior_s
+        if remaining_s <= 0.05:
+            status = "succeeded" if self.next_seq else "no_solution"
+            finish(status, "time limit reached (the job was redelivered after a worker stopped)")
+            return status
+        watcher = threading.Thread(target=self._watch, name=f"watch-{self.plan_id}", daemon=True)
+        watcher.start()
+        try:
+            problem = PlanningProblem.model_validate_json(plan.problem_json)
+            problem = problem.model_copy(update={"time_limit_s": remaining_s})
+            anatomy = load_anatomy(self.tenant, plan.anatomy_id) if plan.anatomy_id else None
+            outcome = run_anytime(
+                problem,
+                anatomy,
+                on_solution=self.on_solution,
+                on_progress=self.on_progress,
+                should_cancel=self.flags.should_stop,
+                initial_cost_bound=started.best_cost if started.best_cost is not None else math.inf,
+                grid_cache_dir=str(self.settings.grid_cache_dir),
+            )
+        except InvalidProblemError as exc:
+            finish("failed", f"the problem cannot be planned: {exc.message}")
+            return "failed"
+        except SoftTimeLimitExceeded:
+            finish("failed", "stopped by the worker's time-limit backstop (solutions are kept)")
+            return "failed"
+        except LookupError as exc:
+            finish("failed", str(exc))
+            return "failed"
+        except Exception as exc:
+            log.exception("planning job failed")
+            finish(
+                "failed", f"internal error ({type(exc).__name__}); solutions found so far are kept"
+            )
+            return "failed"
+        finally:
+            self.flags.stop.set()
+            watcher.join(timeout=2)
+
+        if self.flags.superseded:
+            return "superseded"
+        progress_json = self._progress_json(outcome.progress)
+        if self.flags.draining and not self.flags.cancel:
+            self.store.hand_back(
+                self.tenant,
+                self.plan_id,
+                self.attempt,
+                "handed back: worker shutting down",
+                outcome.progress.elapsed_s,
+            )
+            raise Reject("worker shutting down; job handed back", requeue=True)
+        status = outcome.status
+        message = outcome.message
+        if status == "cancelled":
+            message = f"cancelled on request; {self.next_seq} solution(s) kept"
+        elif status == "no_solution" and self.next_seq:
+            status, message = "succeeded", "no further improvement after redelivery; " + message
+        finish(status, message, progress_json)
+        return status
+
+
+@celery_app.task(name=RUN_PLAN, bind=True, acks_late=True, reject_on_worker_lost=True)
+def run_plan(self: Task, tenant: str, plan_id: str) -> str:
+    return PlanJob(tenant, plan_id, worker_id(self.request.hostname)).run()
+
+
+def enqueue_plan(tenant: str, plan_id: str, time_limit_s: float) -> None:
+    """Send the job to the planning queue with backstop limits derived from its time limit."""
+    s = get_settings()
+    run_plan.apply_async(
+        args=(tenant, plan_id),
+        task_id=plan_id,
+        queue="planning",
+        soft_time_limit=s.soft_time_limit_s(time_limit_s),
+        time_limit=s.hard_time_limit_s(time_limit_s),
+    )
+
+
+def enqueue_prepare_anatomy(tenant: str, anatomy_id: str) -> None:
+    prepare_anatomy.apply_async(args=(tenant, anatomy_id), queue="planning")
+
+
+__all__ = ["PlanJob", "enqueue_plan", "enqueue_prepare_anatomy", "prepare_anatomy", "run_plan"]

@@ -1,5 +1,262 @@
-"""Placeholder router (filled in by issue 5 work)."""
+"""``/v1/anatomies``: upload meshes (validated on the request, grid built by a worker), read,
+list, delete (refused while an active plan uses the anatomy)."""
 
-from fastapi import APIRouter
+from __future__ import annotations
 
-router = APIRouter(prefix="/v1")
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
+from pydantic import BaseModel, Field
+
+from api.auth import Principal, audit_write, require
+from api.deps import anatomy_store, in_thread, settings_of
+from api.problems import ProblemError, problem_responses
+from services.stores.anatomies import AnatomyInUseError, AnatomyRecord, MeshUpload
+from services.stores.pagination import InvalidCursorError
+
+router = APIRouter(prefix="/v1/anatomies", tags=["anatomies"])
+
+
+class StructureOut(BaseModel):
+    name: str
+    role: Literal["obstacle", "boundary"]
+    triangle_count: int
+    bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
+    watertight: bool
+    content_sha256: str
+    format: str
+    notes: list[str] = Field(default_factory=list)
+
+
+class AnatomyOut(BaseModel):
+    id: str
+    name: str
+    status: Literal["processing", "ready", "failed"]
+    """``ready`` once a worker has prepared it for planning; plans may reference it then."""
+    created_at: float
+    updated_at: float
+    content_hash: str
+    structures: list[StructureOut]
+    triangle_count: int
+    error: str | None = None
+    active_plans: list[str] = Field(default_factory=list)
+    grid: dict[str, Any] | None = None
+    links: dict[str, str]
+
+
+class AnatomyPage(BaseModel):
+    items: list[AnatomyOut]
+    next_cursor: str | None
+
+
+def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
+    structures = [StructureOut(**s) for s in rec.structures]
+    return AnatomyOut(
+        id=rec.id,
+        name=rec.name,
+        status=rec.status,  # type: ignore[arg-type]
+        created_at=rec.created_at,
+        updated_at=rec.updated_at,
+        content_hash=rec.content_hash,
+        structures=structures,
+        triangle_count=sum(s.triangle_count for s in structures),
+        error=rec.error,
+        active_plans=rec.active_plans,
+        grid=rec.grid,
+        links={"self": f"/v1/anatomies/{rec.id}"},
+    )
+
+
+def _mesh_problem(index: int, field: str, message: str) -> ProblemError:
+    part = {"file": "files", "filename": "files", "role": "roles", "structure": "structures"}.get(
+        field, field
+    )
+    loc = f"body.{part}[{index}]" if part in ("files", "roles", "structures") else f"body.{part}"
+    return ProblemError(
+        "invalid-mesh",
+        f"{loc}: {message}",
+        errors=[{"field": loc, "message": message, "code": "invalid_mesh"}],
+    )
+
+
+def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[str, Any]], str]:
+    """Parse + validate every file (CPU: runs in the thread pool); raises ProblemError."""
+    from services.anatomy.ingest import Anatomy, MeshValidationError, load_mesh
+
+    structures = []
+    budget = max_triangles
+    for i, u in enumerate(uploads):
+        try:
+            s = load_mesh(
+                u.data,
+                u.filename,
+                role=u.role,  # type: ignore[arg-type]
+                structure=u.structure,
+                max_triangles=max(1, budget),
+            )
+        except MeshValidationError as exc:
+            if exc.field == "max_triangles" or "triangles, more than" in exc.message:
+                raise ProblemError(
+                    "limit-exceeded",
+                    f"the anatomy would exceed {max_triangles} triangles in total "
+                    f"(CAPSTAN_MAX_TRIANGLES_PER_ANATOMY); simplify the meshes (file {i})",
+                    errors=[
+                        {
+                            "field": f"body.files[{i}]",
+                            "message": exc.message,
+                            "code": "too_many_triangles",
+                        }
+                    ],
+                ) from None
+            raise _mesh_problem(i, exc.field, exc.message) from None
+        budget -= s.triangle_count
+        structures.append(s)
+    try:
+        anatomy = Anatomy.from_structures(structures)
+    except MeshValidationError as exc:
+        raise _mesh_problem(0, exc.field, exc.message) from None
+    meta = [
+        {
+            "name": s.name,
+            "role": s.role,
+            "triangle_count": s.triangle_count,
+            "bounds_mm": [list(s.bounds_mm[0]), list(s.bounds_mm[1])],
+            "watertight": s.watertight,
+            "content_sha256": s.content_sha256,
+            "format": s.source_format,
+            "notes": list(s.notes),
+        }
+        for s in structures
+    ]
+    return meta, anatomy.content_hash
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=AnatomyOut,
+    summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name)",
+    responses=problem_responses(401, 403, 413, 422, 503),
+)
+async def create_anatomy(
+    request: Request,
+    response: Response,
+    files: Annotated[list[UploadFile], File(description="Mesh files (.stl, .obj, .ply), in mm")],
+    roles: Annotated[
+        list[Literal["obstacle", "boundary"]],
+        Form(description="One per file, in the same order: obstacle or boundary"),
+    ],
+    structures: Annotated[
+        list[str], Form(description="One structure name per file, in the same order (unique)")
+    ],
+    name: Annotated[str, Form(max_length=200, description="Optional label")] = "",
+    principal: Principal = Depends(require("anatomies:write")),
+) -> AnatomyOut:
+    s = settings_of(request)
+    if not (len(files) == len(roles) == len(structures)):
+        raise ProblemError(
+            "validation-error",
+            f"send one role and one structure name per file (got {len(files)} files, "
+            f"{len(roles)} roles, {len(structures)} structures)",
+            errors=[
+                {
+                    "field": "body.roles",
+                    "message": "count must equal the number of files",
+                    "code": "count",
+                }
+            ],
+        )
+    if len(files) > s.max_files_per_anatomy:
+        raise ProblemError(
+            "limit-exceeded",
+            f"at most {s.max_files_per_anatomy} files per anatomy (CAPSTAN_MAX_FILES_PER_ANATOMY)",
+        )
+    uploads = []
+    for f, role, structure in zip(files, roles, structures, strict=True):
+        data = await f.read()
+        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip()))
+    meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
+    store = anatomy_store(request)
+    rec = await in_thread(store.create, principal.tenant, uploads, meta, content_hash, name)
+    from worker.tasks_planning import enqueue_prepare_anatomy
+
+    try:
+        await in_thread(enqueue_prepare_anatomy, principal.tenant, rec.id)
+    except Exception:
+        await in_thread(store.delete, principal.tenant, rec.id)
+        raise
+    await audit_write(request, principal, "anatomy.create", rec.id)
+    response.headers["Location"] = f"/v1/anatomies/{rec.id}"
+    return anatomy_out(rec)
+
+
+def _not_found(anatomy_id: str) -> ProblemError:
+    return ProblemError("not-found", f"no anatomy {anatomy_id!r} for this tenant")
+
+
+@router.get(
+    "/{anatomy_id}",
+    response_model=AnatomyOut,
+    summary="One anatomy (status processing/ready/failed)",
+    responses=problem_responses(401, 403, 404, 503),
+)
+async def get_anatomy(
+    request: Request, anatomy_id: str, principal: Principal = Depends(require("plans:read"))
+) -> AnatomyOut:
+    rec = await in_thread(anatomy_store(request).get, principal.tenant, anatomy_id)
+    if rec is None:
+        raise _not_found(anatomy_id)
+    return anatomy_out(rec)
+
+
+@router.get(
+    "",
+    response_model=AnatomyPage,
+    summary="The tenant's anatomies, newest first (cursor pagination)",
+    responses=problem_responses(401, 403, 422, 503),
+)
+async def list_anatomies(
+    request: Request,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
+    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    principal: Principal = Depends(require("plans:read")),
+) -> AnatomyPage:
+    s = settings_of(request)
+    n = min(limit or s.page_limit_default, s.page_limit_max)
+    try:
+        items, nxt = await in_thread(
+            anatomy_store(request).page, principal.tenant, after=after, limit=n
+        )
+    except InvalidCursorError as exc:
+        raise ProblemError(
+            "validation-error",
+            f"query.after: {exc}",
+            errors=[{"field": "query.after", "message": str(exc), "code": "cursor"}],
+        ) from None
+    return AnatomyPage(items=[anatomy_out(r) for r in items], next_cursor=nxt)
+
+
+@router.delete(
+    "/{anatomy_id}",
+    status_code=204,
+    summary="Delete an anatomy (refused with 409 while a queued or running plan uses it)",
+    responses=problem_responses(401, 403, 404, 409, 503),
+)
+async def delete_anatomy(
+    request: Request, anatomy_id: str, principal: Principal = Depends(require("anatomies:write"))
+) -> Response:
+    try:
+        deleted = await in_thread(anatomy_store(request).delete, principal.tenant, anatomy_id)
+    except AnatomyInUseError as exc:
+        raise ProblemError(
+            "conflict",
+            f"anatomy {anatomy_id} is used by {len(exc.plan_ids)} active plan(s); cancel them or "
+            "wait until they finish",
+            active_plans=exc.plan_ids,
+        ) from None
+    if not deleted:
+        raise _not_found(anatomy_id)
+    await audit_write(request, principal, "anatomy.delete", anatomy_id)
+    return Response(status_code=204)

@@ -1,5 +1,73 @@
-"""Placeholder router (filled in by issue 5 work)."""
+"""``POST /v1/force-profiles``: the force model's evaluation of a client's own path."""
 
-from fastapi import APIRouter
+from __future__ import annotations
 
-router = APIRouter(prefix="/v1")
+from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from api.auth import Principal, require
+from api.deps import in_thread, resolve_parameter_set
+from api.problems import ProblemError, problem_responses
+from schemas.forcemodel import ForceEvaluationOut, FrictionParameters, PathIn
+
+router = APIRouter(prefix="/v1/force-profiles", tags=["force model"])
+
+
+class ForceProfileRequest(BaseModel):
+    """A path (segments base -> tip) and the parameters to evaluate it with: a registry
+    ``parameter_set`` reference (ID, name/version, alias, name) or inline ``friction``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: PathIn
+    parameter_set: str | None = Field(default=None, min_length=1, max_length=200)
+    friction: FrictionParameters | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ForceProfileRequest:
+        if (self.parameter_set is None) == (self.friction is None):
+            raise ValueError('give exactly one of parameter_set (e.g. "default") or friction')
+        return self
+
+
+class ForceProfileOut(ForceEvaluationOut):
+    parameter_set: dict[str, object] | None = None
+    """The exact registry version used (None for inline friction)."""
+
+
+def _evaluate(req: ForceProfileRequest, friction: FrictionParameters) -> ForceEvaluationOut:
+    from services.forcemodel.evaluate import evaluate
+
+    model = friction.to_model()
+    try:
+        ev = evaluate(req.path.to_domain(), model)
+    except ValueError as exc:
+        raise ProblemError("validation-error", f"body.path: {exc}") from None
+    return ForceEvaluationOut.from_evaluation(ev, model)
+
+
+@router.post(
+    "",
+    response_model=ForceProfileOut,
+    summary="Evaluate the force model on a path (peak normal force, insertion force, profile)",
+    responses=problem_responses(401, 403, 413, 422, 503),
+)
+async def force_profile(
+    request: Request,
+    body: ForceProfileRequest,
+    principal: Principal = Depends(require("models:read")),
+) -> ForceProfileOut:
+    record = None
+    friction = body.friction
+    if body.parameter_set is not None:
+        resolved = await in_thread(
+            resolve_parameter_set,
+            request,
+            body.parameter_set,
+            principal.tenant,
+            "body.parameter_set",
+        )
+        friction, record = resolved.parameters, resolved.record
+    assert friction is not None
+    out = await in_thread(_evaluate, body, friction)
+    return ForceProfileOut(**out.model_dump(), parameter_set=record)

@@ -1,5 +1,509 @@
-"""Placeholder router (filled in by issue 5 work)."""
+"""``/v1/plans``: submit (idempotent), status, solutions, SSE events, cancel.
 
-from fastapi import APIRouter
+Writes go through the Lua scripts of :mod:`services.stores.plans`; the hot reads (status
+polling, solutions, the event stream) use the asyncio Redis client directly.
+"""
 
-router = APIRouter(prefix="/v1")
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+import time
+from collections.abc import AsyncIterator
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, Field, ValidationError, model_validator
+
+from api.auth import Principal, audit_write, require
+from api.deps import in_thread, keys_of, plan_store, resolve_parameter_set, settings_of
+from api.problems import ProblemError, field_errors, is_outage, problem_responses
+from schemas.planning import PlanningProblem, Progress, Solution
+from services.stores.keys import is_valid_id, new_id
+from services.stores.pagination import InvalidCursorError, page_ids
+from services.stores.plans import TERMINAL, PlanRecord
+
+router = APIRouter(prefix="/v1/plans", tags=["plans"])
+
+_STREAM_ID_RE = re.compile(r"^\d{1,20}-\d{1,20}$")
+_BLOCK_MS = 1000
+log = logging.getLogger("capstan.api.plans")
+
+
+class PlanRequest(PlanningProblem):
+    """A planning problem (see the planner's schema) plus where its obstacles and force
+    parameters come from. Either ``anatomy_id`` (meshes uploaded to /v1/anatomies) or inline
+    ``spheres`` (or both). For ``objective: force`` give ``parameter_set`` (an ID, a
+    ``name/version``, an alias such as ``default``, or a name); it is resolved at submission
+    to one immutable version, recorded in the job. Inline ``friction`` is accepted instead
+    for parameters that are not in the registry."""
+
+    anatomy_id: str | None = Field(default=None, max_length=64)
+    parameter_set: str | None = Field(default=None, min_length=1, max_length=200)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PlanRequest:  # replaces PlanningProblem's (friction comes later)
+        if self.parameter_set is not None and self.friction is not None:
+            raise ValueError("give either parameter_set or friction, not both")
+        if self.objective == "force" and self.parameter_set is None and self.friction is None:
+            raise ValueError(
+                'objective \'force\' needs parameter_set (e.g. "default" or "shear-double/1")'
+            )
+        if self.anatomy_id is not None and not is_valid_id(self.anatomy_id, "anatomy"):
+            raise ValueError("anatomy_id is not an anatomy ID (ana_...)")
+        return self
+
+
+class BestCost(BaseModel):
+    max_normal_force_mN_per_mm: float | None
+    length_mm: float | None
+
+
+class PlanOut(BaseModel):
+    id: str
+    status: Literal["queued", "running", "succeeded", "no_solution", "failed", "cancelled"]
+    message: str
+    objective: Literal["force", "length"]
+    created_at: float
+    updated_at: float
+    started_at: float | None
+    finished_at: float | None
+    cancel_requested: bool
+    time_limit_s: float
+    anatomy_id: str | None
+    parameter_set: dict[str, Any] | None
+    """The exact version used: id, name, version, ref, content_sha256, and what was requested."""
+    progress: Progress | None
+    solution_count: int
+    best: BestCost | None
+    attempts: int
+    links: dict[str, str]
+
+
+class SolutionPage(BaseModel):
+    items: list[Solution]
+    next_cursor: str | None
+
+
+class PlanPage(BaseModel):
+    items: list[PlanOut]
+    next_cursor: str | None
+
+
+def plan_out(rec: PlanRecord) -> PlanOut:
+    base = f"/v1/plans/{rec.id}"
+    progress = Progress.model_validate(rec.progress) if rec.progress else None
+    best = (
+        BestCost(max_normal_force_mN_per_mm=rec.best_force, length_mm=rec.best_length)
+        if rec.solution_count
+        else None
+    )
+    return PlanOut(
+        id=rec.id,
+        status=rec.status,  # type: ignore[arg-type]
+        message=rec.message,
+        objective=rec.objective,  # type: ignore[arg-type]
+        created_at=rec.created_at,
+        updated_at=rec.updated_at,
+        started_at=rec.started_at,
+        finished_at=rec.finished_at,
+        cancel_requested=rec.cancel_requested_at is not None,
+        time_limit_s=rec.time_limit_s,
+        anatomy_id=rec.anatomy_id,
+        parameter_set=rec.parameter_set,
+        progress=progress,
+        solution_count=rec.solution_count,
+        best=best,
+        attempts=rec.attempt,
+        links={
+            "self": base,
+            "solutions": base + "/solutions",
+            "best": base + "/solutions/best",
+            "events": base + "/events",
+            "cancel": base + "/cancel",
+        },
+    )
+
+
+def _not_found(plan_id: str) -> ProblemError:
+    return ProblemError("not-found", f"no plan {plan_id!r} for this tenant")
+
+
+async def _load(request: Request, tenant: str, plan_id: str) -> PlanRecord:
+    if not is_valid_id(plan_id, "plan"):
+        raise _not_found(plan_id)
+    h = await request.app.state.aredis.hgetall(keys_of(request).plan(tenant, plan_id))
+    if not h:
+        raise _not_found(plan_id)
+    return PlanRecord.from_hash(h)
+
+
+def _canonical_sha256(body: PlanRequest) -> str:
+    text = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _precheck(problem: PlanningProblem) -> None:
+    """Semantic checks the schema cannot do (target inside a sphere...), before queueing."""
+    from services.planning.problem import InvalidProblemError, prepare
+
+    try:
+        prepare(problem)
+    except InvalidProblemError as exc:
+        raise ProblemError("invalid-problem", exc.message) from None
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=PlanOut,
+    summary="Submit a planning job (honours Idempotency-Key)",
+    responses=problem_responses(401, 403, 409, 413, 422, 429, 503),
+)
+async def submit_plan(
+    request: Request,
+    response: Response,
+    body: PlanRequest,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            max_length=200,
+            description="Same key + same body = the same job; same key + another body = 422",
+        ),
+    ] = None,
+    principal: Principal = Depends(require("plans:write")),
+) -> PlanOut:
+    s = settings_of(request)
+    tenant = principal.tenant
+    if body.time_limit_s > s.max_time_limit_s:
+        msg = f"must be at most {s.max_time_limit_s:g} s on this server (CAPSTAN_MAX_TIME_LIMIT_S)"
+        raise ProblemError(
+            "limit-exceeded",
+            f"body.time_limit_s: {msg}",
+            errors=[{"field": "body.time_limit_s", "message": msg, "code": "limit"}],
+        )
+    body_sha = _canonical_sha256(body)
+    idem_sha = hashlib.sha256(idempotency_key.encode()).hexdigest() if idempotency_key else None
+    store = plan_store(request)
+    if idem_sha:  # fast path for a retried request (no parameter resolution needed)
+        existing = await request.app.state.aredis.get(
+            keys_of(request).idempotency(tenant, idem_sha)
+        )
+        if existing:
+            return await _replay(request, response, tenant, existing, body_sha)
+
+    param_record = None
+    friction = body.friction
+    if body.parameter_set is not None:
+        resolved = await in_thread(
+            resolve_parameter_set, request, body.parameter_set, tenant, "body.parameter_set"
+        )
+        friction, param_record = resolved.parameters, resolved.record
+    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction"})
+    try:
+        problem = PlanningProblem.model_validate({**fields, "friction": friction})
+    except ValidationError as exc:
+        errs = field_errors(exc.errors(), prefix=("body",))
+        raise ProblemError(
+            "validation-error", f"{errs[0]['field']}: {errs[0]['message']}", errors=errs
+        ) from None
+    await in_thread(_precheck, problem)
+
+    plan_id = new_id("plan")
+    result = await in_thread(
+        store.submit,
+        tenant,
+        plan_id,
+        problem_json=problem.model_dump_json(),
+        objective=problem.objective,
+        time_limit_s=problem.time_limit_s,
+        body_sha256=body_sha,
+        anatomy_id=body.anatomy_id,
+        parameter_set=param_record,
+        max_active=s.max_queued_jobs_per_tenant,
+        idempotency_key_sha256=idem_sha,
+        idempotency_ttl_s=s.idempotency_ttl_s,
+    )
+    if result.outcome == "idem":
+        assert result.plan_id and result.idem_body_sha256
+        return await _replay(
+            request, response, tenant, f"{result.idem_body_sha256} {result.plan_id}", body_sha
+        )
+    if result.outcome == "no_anatomy":
+        raise ProblemError(
+            "anatomy-not-usable",
+            f"body.anatomy_id: no anatomy {body.anatomy_id!r} for this tenant",
+            errors=[{"field": "body.anatomy_id", "message": "unknown anatomy", "code": "unknown"}],
+        )
+    if result.outcome == "anatomy_status":
+        if result.anatomy_status == "processing":
+            raise ProblemError(
+                "conflict",
+                f"anatomy {body.anatomy_id} is still being prepared; retry when it is ready",
+                headers={"Retry-After": "2"},
+            )
+        raise ProblemError(
+            "anatomy-not-usable",
+            f"body.anatomy_id: anatomy {body.anatomy_id} failed preparation; upload it again",
+        )
+    if result.outcome == "too_many":
+        raise ProblemError(
+            "too-many-jobs",
+            f"this tenant already has {s.max_queued_jobs_per_tenant} queued or running plans "
+            "(CAPSTAN_MAX_QUEUED_JOBS_PER_TENANT); wait for some to finish",
+            headers={"Retry-After": "5"},
+        )
+    from worker.tasks_planning import enqueue_plan
+
+    try:
+        await in_thread(enqueue_plan, tenant, plan_id, problem.time_limit_s)
+    except Exception:
+        rec = await in_thread(store.get, tenant, plan_id)
+        if rec is not None:
+            await in_thread(
+                store.fail_unqueued, tenant, rec, "could not be queued (broker unavailable)"
+            )
+        raise
+    await audit_write(request, principal, "plan.create", plan_id)
+    response.headers["Location"] = f"/v1/plans/{plan_id}"
+    return plan_out(await _load(request, tenant, plan_id))
+
+
+async def _replay(
+    request: Request, response: Response, tenant: str, stored: str, body_sha: str
+) -> PlanOut:
+    stored_body, plan_id = stored.split(" ", 1)
+    if stored_body != body_sha:
+        raise ProblemError(
+            "idempotency-key-reused",
+            "this Idempotency-Key was used for a different request body; use a new key",
+            existing_plan=f"/v1/plans/{plan_id}",
+        )
+    response.headers["Location"] = f"/v1/plans/{plan_id}"
+    response.headers["Idempotent-Replayed"] = "true"
+    return plan_out(await _load(request, tenant, plan_id))
+
+
+@router.get(
+    "",
+    response_model=PlanPage,
+    summary="The tenant's plans, newest first (cursor pagination)",
+    responses=problem_responses(401, 403, 422, 503),
+)
+async def list_plans(
+    request: Request,
+    after: Annotated[str | None, Query(max_length=200)] = None,
+    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    principal: Principal = Depends(require("plans:read")),
+) -> PlanPage:
+    s = settings_of(request)
+    n = min(limit or s.page_limit_default, s.page_limit_max)
+    try:
+        ids, nxt = await in_thread(
+            page_ids,
+            request.app.state.redis,
+            keys_of(request).plan_index(principal.tenant),
+            after=after,
+            limit=n,
+        )
+    except InvalidCursorError as exc:
+        raise ProblemError("validation-error", f"query.after: {exc}") from None
+    out = []
+    for pid in ids:
+        h = await request.app.state.aredis.hgetall(keys_of(request).plan(principal.tenant, pid))
+        if h:
+            out.append(plan_out(PlanRecord.from_hash(h)))
+    return PlanPage(items=out, next_cursor=nxt)
+
+
+@router.get(
+    "/{plan_id}",
+    response_model=PlanOut,
+    summary="Status, timestamps, parameter-set version and progress of a plan",
+    responses=problem_responses(401, 403, 404, 503),
+)
+async def get_plan(
+    request: Request, plan_id: str, principal: Principal = Depends(require("plans:read"))
+) -> PlanOut:
+    return plan_out(await _load(request, principal.tenant, plan_id))
+
+
+def _json_page(items: list[str], next_cursor: str | None) -> Response:
+    """Stored solution JSON embedded verbatim (no re-serialisation of large polylines)."""
+    nxt = json.dumps(next_cursor)
+    return Response(
+        content='{"items":[' + ",".join(items) + '],"next_cursor":' + nxt + "}",
+        media_type="application/json",
+    )
+
+
+@router.get(
+    "/{plan_id}/solutions",
+    response_model=SolutionPage,
+    summary="Improved solutions in the order found (cursor pagination)",
+    responses=problem_responses(401, 403, 404, 422, 503),
+)
+async def list_solutions(
+    request: Request,
+    plan_id: str,
+    after: Annotated[
+        str | None, Query(max_length=24, description="next_cursor of the previous page")
+    ] = None,
+    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    principal: Principal = Depends(require("plans:read")),
+) -> Response:
+    s = settings_of(request)
+    await _load(request, principal.tenant, plan_id)
+    n = min(limit or 20, s.page_limit_max)
+    start = 0
+    if after is not None:
+        if not after.isdigit():
+            raise ProblemError(
+                "validation-error",
+                "query.after: cursor is not one this API returned",
+                errors=[{"field": "query.after", "message": "invalid cursor", "code": "cursor"}],
+            )
+        start = int(after) + 1
+    raw: list[str] = await request.app.state.aredis.lrange(
+        keys_of(request).plan_solutions(principal.tenant, plan_id), start, start + n
+    )
+    more = len(raw) > n
+    items = raw[:n]
+    return _json_page(items, str(start + n - 1) if more else None)
+
+
+@router.get(
+    "/{plan_id}/solutions/best",
+    response_model=Solution,
+    summary="The best solution so far (the last one found)",
+    responses=problem_responses(401, 403, 404, 503),
+)
+async def best_solution(
+    request: Request, plan_id: str, principal: Principal = Depends(require("plans:read"))
+) -> Response:
+    rec = await _load(request, principal.tenant, plan_id)
+    raw = await request.app.state.aredis.lindex(
+        keys_of(request).plan_solutions(principal.tenant, plan_id), -1
+    )
+    if raw is None:
+        raise ProblemError("not-found", f"plan {plan_id} has no solution yet (status {rec.status})")
+    return Response(content=raw, media_type="application/json")
+
+
+@router.post(
+    "/{plan_id}/cancel",
+    status_code=202,
+    response_model=PlanOut,
+    summary="Cancel a plan (stops within 1 s; solutions found so far are kept)",
+    responses=problem_responses(401, 403, 404, 409, 503),
+)
+async def cancel_plan(
+    request: Request, plan_id: str, principal: Principal = Depends(require("plans:write"))
+) -> PlanOut:
+    rec = await _load(request, principal.tenant, plan_id)
+    outcome, status = await in_thread(plan_store(request).cancel, principal.tenant, rec)
+    if outcome == "missing":
+        raise _not_found(plan_id)
+    if outcome == "terminal" and status != "cancelled":
+        raise ProblemError("conflict", f"plan {plan_id} already finished with status {status}")
+    if outcome != "terminal":
+        await audit_write(request, principal, "plan.cancel", plan_id)
+    return plan_out(await _load(request, principal.tenant, plan_id))
+
+
+# ------------------------------------------------------------------------------------ SSE
+
+
+def _sse(entry_id: str, event: str, data: str) -> bytes:
+    return f"id: {entry_id}\nevent: {event}\ndata: {data}\n\n".encode()
+
+
+async def _event_stream(
+    request: Request, tenant: str, plan_id: str, last_id: str
+) -> AsyncIterator[bytes]:
+    """XREAD from ``last_id`` (exclusive) until the final status event.
+
+    Blocks at most ``_BLOCK_MS`` per read (below the client's socket timeout) and sends a
+    comment heartbeat after ``sse_heartbeat_s`` of silence. A Redis outage ends the stream;
+    the client reconnects with Last-Event-ID and loses nothing.
+    """
+    r = request.app.state.aredis
+    k = keys_of(request)
+    stream = k.plan_events(tenant, plan_id)
+    heartbeat_s = settings_of(request).sse_heartbeat_s
+    yield b"retry: 1000\n\n"
+    cursor = last_id
+    quiet_since = time.monotonic()
+    try:
+        while True:
+            resp = await r.xread({stream: cursor}, count=200, block=_BLOCK_MS)
+            if resp:
+                for entry_id, fields in resp[0][1]:
+                    cursor = entry_id
+                    kind = fields.get("type", "message")
+                    data = fields.get("data", "{}")
+                    yield _sse(entry_id, kind, data)
+                    if kind == "status" and json.loads(data).get("final"):
+                        return
+                quiet_since = time.monotonic()
+                continue
+            status = await r.hget(k.plan(tenant, plan_id), "status")
+            if status is None or status in TERMINAL:
+                # The final event was delivered before this connection (resumed past it).
+                if not await r.xread({stream: cursor}, count=1):
+                    return
+                continue
+            if time.monotonic() - quiet_since >= heartbeat_s:
+                yield b": heartbeat\n\n"
+                quiet_since = time.monotonic()
+    except Exception as exc:
+        if not is_outage(exc):
+            raise
+        log.warning("event stream ended: redis unavailable (%s)", type(exc).__name__)
+
+
+@router.get(
+    "/{plan_id}/events",
+    summary="Server-Sent Events: status, progress and solution events; resumable",
+    description=(
+        "Each event's `id` is its Redis stream entry ID. Reconnect with `Last-Event-ID` (or "
+        "`?last_event_id=`) to resume without gaps or duplicates. Comment heartbeats keep idle "
+        "connections open; the stream ends after the final `status` event (`final: true`)."
+    ),
+    responses={
+        200: {"content": {"text/event-stream": {}}},
+        **problem_responses(401, 403, 404, 422, 503),
+    },
+)
+async def plan_events(
+    request: Request,
+    plan_id: str,
+    last_event_id_header: Annotated[
+        str | None, Header(alias="Last-Event-ID", max_length=45)
+    ] = None,
+    last_event_id: Annotated[str | None, Query(max_length=45)] = None,
+    principal: Principal = Depends(require("plans:read")),
+) -> StreamingResponse:
+    await _load(request, principal.tenant, plan_id)
+    last = last_event_id_header or last_event_id or "0-0"
+    if not _STREAM_ID_RE.match(last):
+        raise ProblemError(
+            "validation-error",
+            "Last-Event-ID must be an event id this stream sent (e.g. 1718000000000-0)",
+            errors=[
+                {
+                    "field": "header.Last-Event-ID",
+                    "message": "malformed event id",
+                    "code": "event_id",
+                }
+            ],
+        )
+    return StreamingResponse(
+        _event_stream(request, principal.tenant, plan_id, last),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )

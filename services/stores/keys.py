@@ -222,6 +222,10 @@ class RedisKeys:
         """Sorted set member=``hostname`` score=unix time of the last heartbeat."""
         return f"{self.p}:workers"
 
+    def worker_draining(self, hostname: str) -> str:
+        """Flag set while a worker shuts down warm: its running jobs hand themselves back."""
+        return f"{self.p}:worker:{_token(hostname)}:draining"
+
     def worker_queues(self, hostname: str) -> str:
         """String: comma-separated queues the worker consumes (readiness per queue)."""
         return f"{self.p}:worker:{_token(hostname)}:queues"

@@ -49,12 +49,13 @@ def get_redis(settings: Settings | None = None, *, binary: bool = False) -> redi
 def make_async_redis(settings: Settings | None = None, *, binary: bool = False) -> aredis.Redis:
     """New asyncio client with its own pool; owned (and closed) by the app lifespan.
 
-    No socket timeout: SSE uses blocking XREAD, bounded by its own ``block`` argument.
+    Blocking reads (SSE XREAD) must use ``block`` below ``redis_socket_timeout_s``.
     """
     s = settings or get_settings()
     return aredis.Redis.from_url(
         redis_url(s),
         decode_responses=not binary,
+        socket_timeout=s.redis_socket_timeout_s,
         socket_connect_timeout=s.redis_socket_timeout_s,
         health_check_interval=30,
         max_connections=s.redis_max_connections,

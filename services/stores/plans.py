@@ -1,0 +1,501 @@
+"""Planning jobs in Redis: one hash per job, one list of solutions, one event stream.
+
+Every state change is one Lua script, so the API and any number of workers (and redeliveries
+of the same job) cannot interleave into an inconsistent state:
+
+* ``submit``: idempotency key, queued-jobs cap, anatomy readiness and usage are checked and the
+  job is created in one step.
+* ``start``: a worker claims the job; ``attempt`` is a fencing token (a superseded worker's
+  writes are refused), ``crashes`` counts deliveries whose worker died mid-job.
+* ``add_solution``: appended only if the caller holds the current attempt, the sequence number is
+  the next one and the cost strictly improves: a redelivered job can never duplicate a solution.
+* ``progress`` / ``finish`` / ``hand_back`` / ``cancel``.
+
+The event stream's entry IDs are the SSE event IDs; the final ``status`` event ends it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import redis
+
+from services.stores.keys import RedisKeys, get_keys, is_valid_id
+from services.stores.pagination import index_member
+
+TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
+STATUSES = ("queued", "running", *TERMINAL)
+
+_LUA_COMMON = """
+local TERMINAL = {succeeded=true, no_solution=true, failed=true, cancelled=true}
+local function status_event(stream, status, message, final)
+  local data = cjson.encode({status=status, message=message, final=final})
+  return redis.call('XADD', stream, '*', 'type', 'status', 'data', data)
+end
+-- KEYS: job, events, active, anatomy_jobs(or ''), cancel
+local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status, message, now)
+  redis.call('HSET', job, 'status', status, 'message', message, 'finished_at', now,
+             'updated_at', now)
+  local xid = status_event(events, status, message, true)
+  redis.call('SREM', active, plan_id)
+  if anatomy_jobs ~= '' then redis.call('SREM', anatomy_jobs, plan_id) end
+  redis.call('DEL', cancel)
+  return xid
+end
+"""
+
+# KEYS: job, events, index, active, idem, anatomy, anatomy_jobs
+# ARGV: plan_id, member, max_active, has_idem, idem_value, idem_ttl, has_anatomy, now, n_fields,
+#       field, value, ...
+_SUBMIT = (
+    _LUA_COMMON
+    + """
+if ARGV[4] == '1' then
+  local existing = redis.call('GET', KEYS[5])
+  if existing then return {'idem', existing} end
+end
+if ARGV[7] == '1' then
+  local st = redis.call('HGET', KEYS[6], 'status')
+  if not st then return {'no_anatomy', ''} end
+  if st ~= 'ready' then return {'anatomy_status', st} end
+end
+if redis.call('SCARD', KEYS[4]) >= tonumber(ARGV[3]) then return {'too_many', ''} end
+local n = tonumber(ARGV[9])
+local fields = {}
+for i = 1, n * 2 do fields[i] = ARGV[9 + i] end
+redis.call('HSET', KEYS[1], unpack(fields))
+local xid = status_event(KEYS[2], 'queued', 'accepted', false)
+redis.call('ZADD', KEYS[3], 0, ARGV[2])
+redis.call('SADD', KEYS[4], ARGV[1])
+if ARGV[7] == '1' then redis.call('SADD', KEYS[7], ARGV[1]) end
+if ARGV[4] == '1' then redis.call('SET', KEYS[5], ARGV[5], 'EX', tonumber(ARGV[6])) end
+return {'ok', xid}
+"""
+)
+
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel
+# ARGV: plan_id, max_crashes, worker, now
+_START = (
+    _LUA_COMMON
+    + """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'missing'} end
+if TERMINAL[st] then return {'terminal', st} end
+local crashes = tonumber(redis.call('HGET', KEYS[1], 'crashes') or '0')
+if st == 'running' then
+  crashes = crashes + 1
+  redis.call('HSET', KEYS[1], 'crashes', crashes)
+end
+local prior = tonumber(redis.call('HGET', KEYS[1], 'run_s_prior') or '0')
+prior = prior + tonumber(redis.call('HGET', KEYS[1], 'run_s_current') or '0')
+redis.call('HSET', KEYS[1], 'run_s_prior', tostring(prior), 'run_s_current', '0')
+if crashes >= tonumber(ARGV[2]) then
+  finish(KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], ARGV[1], 'failed',
+         'the worker running this job stopped unexpectedly ' .. crashes ..
+         ' time(s); giving up (solutions found so far are kept)', ARGV[4])
+  return {'exhausted'}
+end
+if redis.call('EXISTS', KEYS[5]) == 1 then
+  finish(KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], ARGV[1], 'cancelled',
+         'cancelled before the job started', ARGV[4])
+  return {'cancelled'}
+end
+local attempt = redis.call('HINCRBY', KEYS[1], 'attempt', 1)
+redis.call('HSET', KEYS[1], 'status', 'running', 'worker', ARGV[3], 'updated_at', ARGV[4])
+if not redis.call('HGET', KEYS[1], 'started_at') then
+  redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
+end
+status_event(KEYS[2], 'running', 'attempt ' .. attempt, false)
+return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') or '0',
+        redis.call('HGET', KEYS[1], 'best_cost') or '', tostring(prior)}
+"""
+)
+
+# KEYS: job, solutions, events   ARGV: attempt, seq, cost, solution_json, force, length, now
+_ADD_SOLUTION = """
+if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return {-1, ''} end
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return {-2, ''} end
+if redis.call('LLEN', KEYS[2]) ~= tonumber(ARGV[2]) then return {-3, ''} end
+local best = redis.call('HGET', KEYS[1], 'best_cost')
+if best and tonumber(ARGV[3]) >= tonumber(best) then return {-4, ''} end
+redis.call('RPUSH', KEYS[2], ARGV[4])
+local xid = redis.call('XADD', KEYS[3], '*', 'type', 'solution', 'data', ARGV[4])
+redis.call('HSET', KEYS[1], 'solution_count', tonumber(ARGV[2]) + 1, 'best_cost', ARGV[3],
+           'best_force', ARGV[5], 'best_length', ARGV[6], 'updated_at', ARGV[7])
+return {1, xid}
+"""
+
+# KEYS: job, events   ARGV: attempt, progress_json, elapsed_s, now
+_PROGRESS = """
+if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return -1 end
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return -2 end
+redis.call('HSET', KEYS[1], 'progress', ARGV[2], 'run_s_current', ARGV[3], 'updated_at', ARGV[4])
+redis.call('XADD', KEYS[2], '*', 'type', 'progress', 'data', ARGV[2])
+return 1
+"""
+
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel
+# ARGV: plan_id, attempt ('' = any), status, message, now, progress_json ('' = keep)
+_FINISH = (
+    _LUA_COMMON
+    + """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return -3 end
+if ARGV[2] ~= '' and redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[2] then return -1 end
+if TERMINAL[st] then return 0 end
+if ARGV[6] ~= '' then redis.call('HSET', KEYS[1], 'progress', ARGV[6]) end
+finish(KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], ARGV[1], ARGV[3], ARGV[4], ARGV[5])
+return 1
+"""
+)
+
+# KEYS: job, events   ARGV: attempt, message, now, elapsed_s
+_HAND_BACK = (
+    _LUA_COMMON
+    + """
+if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return -1 end
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
+redis.call('HSET', KEYS[1], 'status', 'queued', 'updated_at', ARGV[3], 'run_s_current', ARGV[4])
+status_event(KEYS[2], 'queued', ARGV[2], false)
+return 1
+"""
+)
+
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel   ARGV: plan_id, now
+_CANCEL = (
+    _LUA_COMMON
+    + """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'missing', ''} end
+if TERMINAL[st] then return {'terminal', st} end
+if st == 'queued' then
+  finish(KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], ARGV[1], 'cancelled',
+         'cancelled before the job started', ARGV[2])
+  return {'cancelled', 'cancelled'}
+end
+redis.call('SET', KEYS[5], ARGV[2])
+if not redis.call('HGET', KEYS[1], 'cancel_requested_at') then
+  redis.call('HSET', KEYS[1], 'cancel_requested_at', ARGV[2])
+end
+return {'requested', st}
+"""
+)
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """A job as stored; JSON fields are kept as text for the API to embed verbatim."""
+
+    id: str
+    tenant: str
+    status: str
+    objective: str
+    created_at: float
+    updated_at: float
+    started_at: float | None
+    finished_at: float | None
+    cancel_requested_at: float | None
+    message: str
+    anatomy_id: str | None
+    parameter_set: dict[str, Any] | None
+    problem_json: str
+    time_limit_s: float
+    attempt: int
+    crashes: int
+    solution_count: int
+    best_cost: float | None
+    best_force: float | None
+    best_length: float | None
+    progress: dict[str, Any] | None
+    body_sha256: str
+    run_s_prior: float
+
+    @property
+    def terminal(self) -> bool:
+        return self.status in TERMINAL
+
+    @staticmethod
+    def from_hash(h: dict[str, str]) -> PlanRecord:
+        def f(name: str) -> float | None:
+            v = h.get(name)
+            return float(v) if v not in (None, "") else None
+
+        return PlanRecord(
+            id=h["id"],
+            tenant=h["tenant"],
+            status=h["status"],
+            objective=h["objective"],
+            created_at=float(h["created_at"]),
+            updated_at=float(h.get("updated_at") or h["created_at"]),
+            started_at=f("started_at"),
+            finished_at=f("finished_at"),
+            cancel_requested_at=f("cancel_requested_at"),
+            message=h.get("message", ""),
+            anatomy_id=h.get("anatomy_id") or None,
+            parameter_set=json.loads(h["parameter_set"]) if h.get("parameter_set") else None,
+            problem_json=h["problem"],
+            time_limit_s=float(h["time_limit_s"]),
+            attempt=int(h.get("attempt") or 0),
+            crashes=int(h.get("crashes") or 0),
+            solution_count=int(h.get("solution_count") or 0),
+            best_cost=f("best_cost"),
+            best_force=f("best_force"),
+            best_length=f("best_length"),
+            progress=json.loads(h["progress"]) if h.get("progress") else None,
+            body_sha256=h.get("body_sha256", ""),
+            run_s_prior=float(h.get("run_s_prior") or 0.0),
+        )
+
+
+@dataclass(frozen=True)
+class SubmitResult:
+    outcome: str
+    """ok | idem | no_anatomy | anatomy_status | too_many"""
+    plan_id: str | None = None
+    idem_body_sha256: str | None = None
+    anatomy_status: str | None = None
+
+
+@dataclass(frozen=True)
+class StartResult:
+    outcome: str
+    """run | terminal | missing | exhausted | cancelled"""
+    attempt: int = 0
+    solution_count: int = 0
+    best_cost: float | None = None
+    run_s_prior: float = 0.0
+
+
+class PlanStore:
+    """Sync store (workers, and the API through its thread pool for writes)."""
+
+    def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
+        self.r = client
+        self.k = keys or get_keys()
+        self._submit = client.register_script(_SUBMIT)
+        self._start = client.register_script(_START)
+        self._add = client.register_script(_ADD_SOLUTION)
+        self._progress = client.register_script(_PROGRESS)
+        self._finish = client.register_script(_FINISH)
+        self._hand_back = client.register_script(_HAND_BACK)
+        self._cancel = client.register_script(_CANCEL)
+
+    def _lifecycle_keys(self, tenant: str, plan_id: str, anatomy_id: str | None) -> list[str]:
+        k = self.k
+        return [
+            k.plan(tenant, plan_id),
+            k.plan_events(tenant, plan_id),
+            k.active_plans(tenant),
+            k.anatomy_jobs(tenant, anatomy_id) if anatomy_id else "",
+            k.plan_cancel(tenant, plan_id),
+        ]
+
+    # ---------------------------------------------------------------- API side
+    def submit(
+        self,
+        tenant: str,
+        plan_id: str,
+        *,
+        problem_json: str,
+        objective: str,
+        time_limit_s: float,
+        body_sha256: str,
+        anatomy_id: str | None,
+        parameter_set: dict[str, Any] | None,
+        max_active: int,
+        idempotency_key_sha256: str | None,
+        idempotency_ttl_s: int,
+    ) -> SubmitResult:
+        now = time.time()
+        k = self.k
+        fields = {
+            "id": plan_id,
+            "tenant": tenant,
+            "status": "queued",
+            "objective": objective,
+            "created_at": repr(now),
+            "updated_at": repr(now),
+            "message": "queued",
+            "anatomy_id": anatomy_id or "",
+            "parameter_set": json.dumps(parameter_set) if parameter_set else "",
+            "problem": problem_json,
+            "time_limit_s": repr(time_limit_s),
+            "attempt": "0",
+            "crashes": "0",
+            "solution_count": "0",
+            "body_sha256": body_sha256,
+            "index_member": index_member(now, plan_id),
+        }
+        flat: list[str] = []
+        for name, value in fields.items():
+            flat += [name, value]
+        idem_key = k.idempotency(tenant, idempotency_key_sha256) if idempotency_key_sha256 else ""
+        res = self._submit(
+            keys=[
+                k.plan(tenant, plan_id),
+                k.plan_events(tenant, plan_id),
+                k.plan_index(tenant),
+                k.active_plans(tenant),
+                idem_key or k.plan(tenant, plan_id) + ":noidem",
+                k.anatomy(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
+                k.anatomy_jobs(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
+            ],
+            args=[
+                plan_id,
+                fields["index_member"],
+                str(max_active),
+                "1" if idem_key else "0",
+                f"{body_sha256} {plan_id}",
+                str(idempotency_ttl_s),
+                "1" if anatomy_id else "0",
+                repr(now),
+                str(len(fields)),
+                *flat,
+            ],
+        )
+        outcome, detail = res[0], res[1]
+        if outcome == "idem":
+            body, existing = detail.split(" ", 1)
+            return SubmitResult("idem", plan_id=existing, idem_body_sha256=body)
+        if outcome == "anatomy_status":
+            return SubmitResult(outcome, anatomy_status=detail)
+        if outcome == "ok":
+            return SubmitResult("ok", plan_id=plan_id)
+        return SubmitResult(outcome)
+
+    def get(self, tenant: str, plan_id: str) -> PlanRecord | None:
+        if not is_valid_id(plan_id, "plan"):
+            return None
+        h: dict[str, str] = self.r.hgetall(self.k.plan(tenant, plan_id))  # type: ignore[assignment]
+        return PlanRecord.from_hash(h) if h else None
+
+    def cancel(self, tenant: str, plan: PlanRecord) -> tuple[str, str]:
+        """-> (outcome, status): missing | terminal | cancelled | requested."""
+        res = self._cancel(
+            keys=self._lifecycle_keys(tenant, plan.id, plan.anatomy_id),
+            args=[plan.id, repr(time.time())],
+        )
+        return str(res[0]), str(res[1])
+
+    def fail_unqueued(self, tenant: str, plan: PlanRecord, message: str) -> None:
+        """The broker refused the message: the job must not stay ``queued`` forever."""
+        self.finish(tenant, plan.id, plan.anatomy_id, None, "failed", message)
+
+    def solutions(self, tenant: str, plan_id: str, start: int, count: int) -> list[str]:
+        raw: list[str] = self.r.lrange(
+            self.k.plan_solutions(tenant, plan_id), start, start + count - 1
+        )  # type: ignore[assignment]
+        return raw
+
+    # ---------------------------------------------------------------- worker side
+    def start(
+        self, tenant: str, plan_id: str, anatomy_id: str | None, worker: str, max_crashes: int
+    ) -> StartResult:
+        res = self._start(
+            keys=self._lifecycle_keys(tenant, plan_id, anatomy_id),
+            args=[plan_id, str(max_crashes), worker, repr(time.time())],
+        )
+        if res[0] != "run":
+            return StartResult(str(res[0]))
+        return StartResult(
+            "run",
+            attempt=int(res[1]),
+            solution_count=int(res[2]),
+            best_cost=float(res[3]) if res[3] else None,
+            run_s_prior=float(res[4]),
+        )
+
+    def add_solution(
+        self,
+        tenant: str,
+        plan_id: str,
+        attempt: int,
+        seq: int,
+        cost: float,
+        solution_json: str,
+        force: float | None,
+        length: float,
+    ) -> tuple[int, str]:
+        """-> (1, stream id) stored; -1 superseded attempt; -2 not running; -3 sequence taken;
+        -4 not an improvement."""
+        k = self.k
+        res = self._add(
+            keys=[
+                k.plan(tenant, plan_id),
+                k.plan_solutions(tenant, plan_id),
+                k.plan_events(tenant, plan_id),
+            ],
+            args=[
+                str(attempt),
+                str(seq),
+                repr(cost),
+                solution_json,
+                "" if force is None else repr(force),
+                repr(length),
+                repr(time.time()),
+            ],
+        )
+        return int(res[0]), str(res[1])
+
+    def progress(
+        self, tenant: str, plan_id: str, attempt: int, progress_json: str, elapsed_s: float
+    ) -> int:
+        k = self.k
+        return int(
+            self._progress(
+                keys=[k.plan(tenant, plan_id), k.plan_events(tenant, plan_id)],
+                args=[str(attempt), progress_json, repr(elapsed_s), repr(time.time())],
+            )
+        )
+
+    def finish(
+        self,
+        tenant: str,
+        plan_id: str,
+        anatomy_id: str | None,
+        attempt: int | None,
+        status: str,
+        message: str,
+        progress_json: str = "",
+    ) -> int:
+        """1 finished; 0 already terminal; -1 superseded attempt; -3 unknown job."""
+        assert status in TERMINAL
+        return int(
+            self._finish(
+                keys=self._lifecycle_keys(tenant, plan_id, anatomy_id),
+                args=[
+                    plan_id,
+                    "" if attempt is None else str(attempt),
+                    status,
+                    message,
+                    repr(time.time()),
+                    progress_json,
+                ],
+            )
+        )
+
+    def hand_back(
+        self, tenant: str, plan_id: str, attempt: int, message: str, elapsed_s: float
+    ) -> int:
+        k = self.k
+        return int(
+            self._hand_back(
+                keys=[k.plan(tenant, plan_id), k.plan_events(tenant, plan_id)],
+                args=[str(attempt), message, repr(time.time()), repr(elapsed_s)],
+            )
+        )
+
+    def watch_state(
+        self, tenant: str, plan_id: str, worker_drain_key: str
+    ) -> tuple[bool, str | None, bool]:
+        """(cancel requested, current attempt, worker draining) in one round trip."""
+        k = self.k
+        pipe = self.r.pipeline(transaction=False)
+        pipe.exists(k.plan_cancel(tenant, plan_id))
+        pipe.hget(k.plan(tenant, plan_id), "attempt")
+        pipe.exists(worker_drain_key)
+        cancel, attempt, drain = pipe.execute()
+        return bool(cancel), attempt, bool(drain)
