@@ -165,7 +165,7 @@ class FitResult:
     x: tuple[float, ...]  # theta at the optimum (see parametrisation)
     parametrisation: str
     cost: float  # 0.5 * sum(residual^2), as scipy
-    residual_units: str
+    residual_units: Literal["mN", "mm"]
     n_residuals: int
     residual_mean: float
     residual_rms: float

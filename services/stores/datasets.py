@@ -1,0 +1,291 @@
+"""Redis stores of the fitting service: uploaded datasets and fit jobs.
+
+Datasets are immutable once written: a hash holding metadata JSON and the canonical runs
+JSON, whose sha256 is the dataset's content hash and is re-checked on every read. Fit jobs
+are a small state machine (queued -> running -> succeeded | failed | cancelled) whose
+transitions run in Lua scripts fenced by the attempt number, so a redelivered task and a
+late zombie attempt can never both finish a job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import redis
+
+from schemas.fitting import (
+    DatasetIn,
+    DatasetOut,
+    FitErrorOut,
+    FitJobOut,
+    FitProgressOut,
+    FitRequest,
+    FitResultOut,
+    RunIn,
+    dataset_to_runs,
+)
+from services.fitting.runs import RunData
+from services.stores.keys import RedisKeys, get_keys, is_valid_id, new_id
+from services.stores.pagination import index_member, page_ids
+
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+class StoreNotFoundError(LookupError):
+    pass
+
+
+class StoreIntegrityError(RuntimeError):
+    pass
+
+
+class StoreConflictError(RuntimeError):
+    pass
+
+
+def _page(
+    client: redis.Redis, index_key: str, cursor: str | None, limit: int
+) -> tuple[list[str], str | None]:
+    """Newest first, exact cursors (see services/stores/pagination.py)."""
+    return page_ids(client, index_key, after=cursor, limit=limit, newest_first=True)
+
+
+# ------------------------------------------------------------------------------ datasets
+
+
+class DatasetStore:
+    def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
+        self.r = client
+        self.k = keys or get_keys()
+
+    def create(
+        self,
+        tenant: str,
+        *,
+        name: str,
+        description: str | None,
+        runs: Sequence[RunData],
+        canonical_runs: str,
+        upload_format: str,
+        provenance: dict[str, Any] | None,
+        created_by: str,
+    ) -> DatasetOut:
+        sha = hashlib.sha256(canonical_runs.encode()).hexdigest()
+        dataset_id = new_id("dataset")
+        meta = DatasetOut(
+            id=dataset_id,
+            name=name,
+            description=description,
+            n_runs=len(runs),
+            n_force_samples=sum(
+                0 if r.force_depth_mm is None else int(r.force_depth_mm.size) for r in runs
+            ),
+            n_sheared=sum(1 for r in runs if r.shear_status.value == "sheared"),
+            n_not_sheared=sum(1 for r in runs if r.shear_status.value == "not_sheared"),
+            run_ids=[r.run_id for r in runs],
+            content_sha256=sha,
+            upload_format=upload_format,  # type: ignore[arg-type]
+            created_at=time.time(),
+            created_by=created_by,
+            provenance=provenance,
+        )
+        key = self.k.dataset(tenant, dataset_id)
+        with self.r.pipeline(transaction=True) as pipe:
+            pipe.hsetnx(key, "meta", meta.model_dump_json())
+            pipe.hsetnx(key, "runs", canonical_runs)
+            pipe.zadd(self.k.dataset_index(tenant), {index_member(meta.created_at, dataset_id): 0})
+            ok_meta, ok_runs, _ = pipe.execute()
+        if not (ok_meta and ok_runs):
+            raise StoreConflictError("dataset ID collision; retry")
+        return meta
+
+    def get(self, tenant: str, dataset_id: str) -> DatasetOut:
+        if not is_valid_id(dataset_id, "dataset"):
+            raise StoreNotFoundError(f"dataset {dataset_id!r} not found")
+        raw = self.r.hget(self.k.dataset(tenant, dataset_id), "meta")
+        if raw is None:
+            raise StoreNotFoundError(f"dataset {dataset_id} not found")
+        return DatasetOut.model_validate_json(str(raw))
+
+    def get_runs_json(self, tenant: str, dataset_id: str) -> tuple[DatasetOut, str]:
+        meta = self.get(tenant, dataset_id)
+        raw = self.r.hget(self.k.dataset(tenant, dataset_id), "runs")
+        if raw is None:
+            raise StoreIntegrityError(f"dataset {dataset_id} has no runs")
+        text = str(raw)
+        if hashlib.sha256(text.encode()).hexdigest() != meta.content_sha256:
+            raise StoreIntegrityError(f"dataset {dataset_id} fails its integrity check")
+        return meta, text
+
+    def get_runs(self, tenant: str, dataset_id: str) -> tuple[DatasetOut, list[RunData]]:
+        meta, text = self.get_runs_json(tenant, dataset_id)
+        runs_in = [RunIn.model_validate(r) for r in json.loads(text)]
+        ds = DatasetIn(name=meta.name, runs=runs_in)
+        return meta, dataset_to_runs(ds, prefix="stored.runs")
+
+    def list(
+        self, tenant: str, *, cursor: str | None, limit: int
+    ) -> tuple[list[DatasetOut], str | None]:
+        ids, nxt = _page(self.r, self.k.dataset_index(tenant), cursor, limit)
+        with self.r.pipeline(transaction=False) as pipe:
+            for i in ids:
+                pipe.hget(self.k.dataset(tenant, i), "meta")
+            metas = pipe.execute()
+        return [DatasetOut.model_validate_json(str(m)) for m in metas if m is not None], nxt
+
+
+# ------------------------------------------------------------------------------ fit jobs
+
+# KEYS: 1 job hash. ARGV: 1 max attempts, 2 now
+# -> {'TERMINAL', status} | {'EXHAUSTED', attempts} | {'OK', attempt}
+_START_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'MISSING', ''} end
+if st == 'succeeded' or st == 'failed' or st == 'cancelled' then return {'TERMINAL', st} end
+local a = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
+if a > tonumber(ARGV[1]) then return {'EXHAUSTED', tostring(a)} end
+redis.call('HSET', KEYS[1], 'status', 'running', 'started_at', ARGV[2])
+return {'OK', tostring(a)}
+"""
+
+# KEYS: 1 job hash. ARGV: 1 attempt ('queued': only a job nobody started), 2 status, 3 now,
+# then field/value pairs
+_FINISH_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return 'MISSING' end
+if st == 'succeeded' or st == 'failed' or st == 'cancelled' then return 'TERMINAL' end
+if ARGV[1] == 'queued' then
+  if st ~= 'queued' then return 'FENCED' end
+elseif redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then
+  return 'FENCED'
+end
+redis.call('HSET', KEYS[1], 'status', ARGV[2], 'finished_at', ARGV[3])
+for i = 4, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+return 'OK'
+"""
+
+# KEYS: 1 job hash. ARGV: 1 attempt, 2 progress json
+_PROGRESS_LUA = """
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 0 end
+redis.call('HSET', KEYS[1], 'progress', ARGV[2])
+return 1
+"""
+
+
+class FitJobStore:
+    def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
+        self.r = client
+        self.k = keys or get_keys()
+        self._start = client.register_script(_START_LUA)
+        self._finish = client.register_script(_FINISH_LUA)
+        self._progress = client.register_script(_PROGRESS_LUA)
+
+    def create(self, tenant: str, request: FitRequest, *, created_by: str) -> FitJobOut:
+        job_id = new_id("fit")
+        now = time.time()
+        key = self.k.fit_job(tenant, job_id)
+        with self.r.pipeline(transaction=True) as pipe:
+            pipe.hset(
+                key,
+                mapping={
+                    "status": "queued",
+                    "request": request.model_dump_json(),
+                    "created_at": f"{now:.6f}",
+                    "created_by": created_by,
+                    "attempts": 0,
+                },
+            )
+            pipe.zadd(self.k.fit_index(tenant), {index_member(now, job_id): 0})
+            pipe.execute()
+        return self.get(tenant, job_id)
+
+    def _decode(self, job_id: str, raw: dict[str, str]) -> FitJobOut:
+        def opt_float(name: str) -> float | None:
+            v = raw.get(name)
+            return float(v) if v else None
+
+        return FitJobOut(
+            id=job_id,
+            status=raw["status"],  # type: ignore[arg-type]
+            request=FitRequest.model_validate_json(raw["request"]),
+            created_at=float(raw["created_at"]),
+            created_by=raw.get("created_by", ""),
+            started_at=opt_float("started_at"),
+            finished_at=opt_float("finished_at"),
+            attempts=int(raw.get("attempts", 0)),
+            progress=FitProgressOut.model_validate_json(raw["progress"])
+            if raw.get("progress")
+            else None,
+            result=FitResultOut.model_validate_json(raw["result"]) if raw.get("result") else None,
+            parameter_set_id=raw.get("parameter_set_id") or None,
+            error=FitErrorOut.model_validate_json(raw["error"]) if raw.get("error") else None,
+        )
+
+    def get(self, tenant: str, job_id: str) -> FitJobOut:
+        if not is_valid_id(job_id, "fit"):
+            raise StoreNotFoundError(f"fit {job_id!r} not found")
+        raw = self.r.hgetall(self.k.fit_job(tenant, job_id))
+        if not raw:
+            raise StoreNotFoundError(f"fit {job_id} not found")
+        return self._decode(job_id, {str(a): str(b) for a, b in raw.items()})
+
+    def list(
+        self, tenant: str, *, cursor: str | None, limit: int
+    ) -> tuple[list[FitJobOut], str | None]:
+        ids, nxt = _page(self.r, self.k.fit_index(tenant), cursor, limit)
+        out = []
+        for i in ids:
+            try:
+                out.append(self.get(tenant, i))
+            except StoreNotFoundError:
+                continue
+        return out, nxt
+
+    def start_attempt(self, tenant: str, job_id: str, max_attempts: int) -> tuple[str, str]:
+        """('OK', attempt) | ('TERMINAL', status) | ('EXHAUSTED', attempts) | ('MISSING', '')."""
+        status, value = self._start(
+            keys=[self.k.fit_job(tenant, job_id)], args=[max_attempts, f"{time.time():.6f}"]
+        )
+        return str(status), str(value)
+
+    def finish(self, tenant: str, job_id: str, attempt: str, status: str, **fields: str) -> str:
+        args: list[str] = [attempt, status, f"{time.time():.6f}"]
+        for name, value in fields.items():
+            args += [name, value]
+        return str(self._finish(keys=[self.k.fit_job(tenant, job_id)], args=args))
+
+    def fail(self, tenant: str, job_id: str, attempt: str, kind: str, message: str) -> str:
+        err = FitErrorOut(kind=kind, message=message).model_dump_json()
+        return self.finish(tenant, job_id, attempt, "failed", error=err)
+
+    def set_progress(
+        self, tenant: str, job_id: str, attempt: str, progress: FitProgressOut
+    ) -> None:
+        self._progress(
+            keys=[self.k.fit_job(tenant, job_id)], args=[attempt, progress.model_dump_json()]
+        )
+
+    def save_pending_result(self, tenant: str, job_id: str, result: FitResultOut) -> None:
+        """Result kept before the parameter set is written (a redelivery reuses it)."""
+        self.r.hset(self.k.fit_job(tenant, job_id), "pending_result", result.model_dump_json())
+
+    def pending_result(self, tenant: str, job_id: str) -> FitResultOut | None:
+        raw = self.r.hget(self.k.fit_job(tenant, job_id), "pending_result")
+        return None if raw is None else FitResultOut.model_validate_json(str(raw))
+
+    def request_cancel(self, tenant: str, job_id: str) -> FitJobOut:
+        job = self.get(tenant, job_id)
+        if job.status in TERMINAL:
+            return job
+        self.r.set(self.k.fit_cancel(tenant, job_id), "1", ex=7 * 24 * 3600)
+        if job.status == "queued":
+            self.finish(tenant, job_id, "queued", "cancelled")
+        return self.get(tenant, job_id)
+
+    def cancel_requested(self, tenant: str, job_id: str) -> bool:
+        return bool(self.r.exists(self.k.fit_cancel(tenant, job_id)))

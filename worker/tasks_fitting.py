@@ -1,0 +1,74 @@
+"""Fitting task (queue ``fitting``): a thin adapter from Celery to
+:func:`services.fitting.jobs.execute_fit_job`.
+
+Delivery is at-least-once (acks_late, reject on worker loss); the use case fences each
+attempt and creates the parameter set idempotently, so redelivery is safe. The fit's own
+deadline is the job's ``time_limit_s``; Celery's soft/hard limits are backstops.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from celery import signals
+from celery.exceptions import SoftTimeLimitExceeded
+
+from services.settings import get_settings
+from services.stores.datasets import DatasetStore, FitJobStore
+from services.stores.keys import get_keys
+from services.stores.parameter_sets import ParameterSetRegistry
+from worker.celery_app import FITTING_QUEUE, celery_app, worker_redis
+
+log = logging.getLogger("capstan.worker.fitting")
+
+RUN_FIT = "capstan.fitting.run_fit"
+
+
+@signals.worker_init.connect
+def _warm_fitting(**_: Any) -> None:
+    """Load/compile the fitting kernels before the pool forks (never inside a job)."""
+    from services.fitting.engine import warmup
+
+    warmup()
+
+
+@celery_app.task(name=RUN_FIT, acks_late=True, reject_on_worker_lost=True)
+def run_fit(tenant: str, job_id: str) -> str:
+    s = get_settings()
+    client = worker_redis()
+    keys = get_keys()
+    jobs = FitJobStore(client, keys)
+    from services.fitting.jobs import execute_fit_job
+
+    try:
+        return execute_fit_job(
+            tenant,
+            job_id,
+            jobs=jobs,
+            datasets=DatasetStore(client, keys),
+            registry=ParameterSetRegistry(client, keys),
+            max_attempts=s.max_job_attempts,
+            max_time_limit_s=s.fitting_max_time_s,
+        )
+    except SoftTimeLimitExceeded:
+        job = jobs.get(tenant, job_id)
+        jobs.fail(tenant, job_id, str(job.attempts), "time-limit", "stopped by the worker backstop")
+        return "failed"
+    except Exception as exc:
+        log.exception("fit job failed")
+        job = jobs.get(tenant, job_id)
+        jobs.fail(tenant, job_id, str(job.attempts), "internal-error", type(exc).__name__)
+        return "failed"
+
+
+def enqueue_fit(tenant: str, job_id: str, time_limit_s: float) -> None:
+    """Send the job to the ``fitting`` queue with backstop limits above its own deadline."""
+    s = get_settings()
+    limit = min(time_limit_s, s.fitting_max_time_s)
+    run_fit.apply_async(
+        args=(tenant, job_id),
+        queue=FITTING_QUEUE,
+        soft_time_limit=s.soft_time_limit_s(limit),
+        time_limit=s.hard_time_limit_s(limit),
+    )
