@@ -65,6 +65,7 @@ def _root() -> None:
 from services.cli import evaluate as _evaluate  # noqa: E402
 
 app.command(name="evaluate")(_evaluate.evaluate_command)
+app.command(name="plan")(__import__("services.cli.plan", fromlist=["plan_command"]).plan_command)
 
 if __name__ == "__main__":
     app()

@@ -1,0 +1,336 @@
+"""``capstan plan``: run the anytime planner on a scene file and write every improved solution.
+
+    capstan plan SCENE.json --time-limit S --objective force|length --parameter-set NAME \
+        --seed N --out RESULT.json
+
+SCENE.json is a ``schemas.planning.PlanningScene``: the problem statement with spheres inline
+and meshes as file paths (relative to the scene file) with their role and structure name.
+Command-line options override the scene's values. RESULT.json is a ``PlanOutcome``
+(``{"status", "message", "solutions": [...], "progress"}``), rewritten atomically after
+every solution so an interrupted run keeps what it found.
+
+Exit status: 0 succeeded, 3 no solution within the time limit, 130 interrupted (Ctrl-C;
+the file holds the solutions found, status ``cancelled``), 2 invalid input (one line on
+stderr, no traceback), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import tempfile
+from pathlib import Path
+from types import FrameType
+from typing import Annotated, Any, NoReturn
+
+import typer
+from pydantic import ValidationError
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 1
+EXIT_NO_SOLUTION = 3
+EXIT_INTERRUPTED = 130
+MAX_SCENE_BYTES = 64 * 1024 * 1024
+MAX_MESH_BYTES = 512 * 1024 * 1024
+MAX_TRIANGLES = 2_000_000
+DEFAULT_PARAMETER_SET = "shear-double"
+
+
+class InputError(Exception):
+    """A problem with the user's input, reported as one line."""
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
+    typer.echo(f"Error: {' '.join(message.split())}", err=True)
+    raise typer.Exit(code)
+
+
+def _reject_constant(name: str) -> Any:
+    raise InputError(f"invalid JSON: {name} is not a valid number (finite values only)")
+
+
+def _validation_message(exc: ValidationError) -> str:
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "scene"
+    more = len(errors) - 1
+    suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+    return f"{loc}: {first['msg']}{suffix}"
+
+
+def _read_json(path: Path, what: str, limit: int) -> Any:
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(limit + 1)
+    except OSError as exc:
+        raise InputError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if len(raw) > limit:
+        raise InputError(f"{what} {path} is larger than {limit} bytes")
+    try:
+        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+    except UnicodeDecodeError:
+        raise InputError(f"{what} {path} is not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(
+            f"{what} {path} is not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
+        ) from None
+
+
+def load_scene(
+    scene_path: Path,
+    *,
+    time_limit_s: float | None,
+    objective: str | None,
+    parameter_set: str | None,
+    seed: int | None,
+) -> tuple[Any, Any, list[str]]:
+    """Validate the scene (with overrides) and load its meshes: (problem, anatomy, notes)."""
+    from schemas.forcemodel import FrictionParameters
+    from schemas.planning import PlanningProblem, PlanningScene
+    from services.forcemodel.presets import PRESET_NAMES, get_preset
+
+    data = _read_json(scene_path, "scene", MAX_SCENE_BYTES)
+    if not isinstance(data, dict):
+        raise InputError(f"scene {scene_path} must be a JSON object")
+    notes: list[str] = []
+    if time_limit_s is not None:
+        data["time_limit_s"] = time_limit_s
+    if objective is not None:
+        data["objective"] = objective
+    if seed is not None:
+        data["seed"] = seed
+    if parameter_set is not None:
+        p = Path(parameter_set)
+        if parameter_set.lower() in PRESET_NAMES:
+            data["friction"] = FrictionParameters.from_model(get_preset(parameter_set)).model_dump(
+                mode="json"
+            )
+        elif p.suffix == ".json" and p.exists():
+            data["friction"] = _read_json(p, "parameter set", 1 << 20)
+        else:
+            raise InputError(
+                f"unknown parameter set {parameter_set!r}: use one of {', '.join(PRESET_NAMES)} "
+                "or a FrictionParameters JSON file"
+            )
+    elif data.get("friction") is None and data.get("objective", "force") == "force":
+        data["friction"] = FrictionParameters.from_model(
+            get_preset(DEFAULT_PARAMETER_SET)
+        ).model_dump(mode="json")
+        notes.append(f"no friction parameters given: using preset {DEFAULT_PARAMETER_SET}")
+    try:
+        scene = PlanningScene.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(f"invalid scene {scene_path}: {_validation_message(exc)}") from None
+    anatomy = None
+    if scene.meshes:
+        from services.anatomy.ingest import Anatomy, MeshValidationError, load_mesh
+
+        structures = []
+        for i, ref in enumerate(scene.meshes):
+            mesh_path = Path(ref.path)
+            if not mesh_path.is_absolute():
+                mesh_path = scene_path.parent / mesh_path
+            try:
+                with open(mesh_path, "rb") as fh:
+                    raw = fh.read(MAX_MESH_BYTES + 1)
+            except OSError as exc:
+                raise InputError(
+                    f"meshes.{i}: cannot read {mesh_path}: {exc.strerror or exc}"
+                ) from None
+            if len(raw) > MAX_MESH_BYTES:
+                raise InputError(f"meshes.{i}: {mesh_path} is larger than {MAX_MESH_BYTES} bytes")
+            try:
+                structures.append(
+                    load_mesh(
+                        raw,
+                        mesh_path.name,
+                        role=ref.role,
+                        structure=ref.structure,
+                        max_triangles=MAX_TRIANGLES,
+                    )
+                )
+            except MeshValidationError as exc:
+                raise InputError(f"meshes.{i} ({mesh_path.name}): {exc.message}") from None
+        try:
+            anatomy = Anatomy.from_structures(structures)
+        except MeshValidationError as exc:
+            raise InputError(f"meshes: {exc.message}") from None
+    problem = PlanningProblem.model_validate(scene.model_dump(exclude={"meshes"}))
+    return problem, anatomy, notes
+
+
+def _write_atomic(path: Path, payload: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(payload)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _fmt(v: float | None, unit: str, digits: int = 4) -> str:
+    return "-" if v is None else f"{v:.{digits}g} {unit}"
+
+
+def plan_command(
+    scene: Annotated[Path, typer.Argument(help="scene JSON (PlanningScene)")],
+    time_limit: Annotated[
+        float | None, typer.Option("--time-limit", help="seconds (overrides the scene)")
+    ] = None,
+    objective: Annotated[
+        str | None, typer.Option("--objective", help="force or length (overrides the scene)")
+    ] = None,
+    parameter_set: Annotated[
+        str | None,
+        typer.Option(
+            "--parameter-set",
+            help="friction preset name (force-single, force-double, shear-single, shear-double) "
+            "or a FrictionParameters JSON file",
+        ),
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="random seed")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="RESULT.json")] = None,
+    grid_cache: Annotated[
+        Path | None, typer.Option("--grid-cache", help="directory for cached distance grids")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress output")] = False,
+) -> None:
+    """Plan a needle path for SCENE.json and write every improved solution to --out."""
+    if objective is not None and objective not in ("force", "length"):
+        _fail(f"--objective must be 'force' or 'length', got {objective!r}")
+    try:
+        problem, anatomy, notes = load_scene(
+            scene,
+            time_limit_s=time_limit,
+            objective=objective,
+            parameter_set=parameter_set,
+            seed=seed,
+        )
+    except InputError as exc:
+        _fail(str(exc))
+
+    from schemas.planning import PlanOutcome, Progress, Solution
+    from services.planning import warmup
+    from services.planning.anytime import run_anytime
+    from services.planning.problem import InvalidProblemError
+
+    tty = sys.stderr.isatty() and not quiet
+    log = (lambda msg: None) if quiet else (lambda msg: typer.echo(msg, err=True))
+    for note in notes:
+        log(f"note: {note}")
+    t_warm = warmup()
+    if t_warm > 2.0:
+        log(f"compiled planner kernels in {t_warm:.1f} s (cached for next runs)")
+
+    solutions: list[Solution] = []
+    interrupted = {"flag": False}
+
+    def on_sigint(signum: int, frame: FrameType | None) -> None:
+        interrupted["flag"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+
+    def write_partial(status: str) -> None:
+        if out is None:
+            return
+        doc = {"status": status, "message": "in progress", "solutions": [
+            s.model_dump(mode="json") for s in solutions
+        ]}  # fmt: skip
+        _write_atomic(out, json.dumps(doc) + "\n")
+
+    live: Any = None
+    state: dict[str, Any] = {"progress": None}
+
+    def render() -> Any:
+        from rich.table import Table
+
+        p: Progress | None = state["progress"]
+        table = Table(title=f"capstan plan {scene.name} ({problem.objective})", expand=False)
+        for col in ("elapsed", "iterations", "it/s", "restarts", "tree", "solutions",
+                    "best force", "best length"):  # fmt: skip
+            table.add_column(col, justify="right")
+        if p is not None:
+            rate = p.iterations / p.elapsed_s if p.elapsed_s > 0 else 0.0
+            table.add_row(
+                f"{p.elapsed_s:.1f}/{problem.time_limit_s:g} s",
+                f"{p.iterations:,}",
+                f"{rate:,.0f}",
+                str(p.restarts),
+                str(p.tree_size),
+                str(p.solution_count),
+                _fmt(p.best_max_normal_force_mN_per_mm, "mN/mm"),
+                _fmt(p.best_length_mm, "mm", 6),
+            )
+        return table
+
+    def on_solution(sol: Solution) -> None:
+        solutions.append(sol)
+        write_partial("running")
+        msg = (
+            f"solution {sol.index} at {sol.found_at_s:.3f} s: force "
+            f"{_fmt(sol.cost.max_normal_force_mN_per_mm, 'mN/mm')}, length "
+            f"{sol.cost.length_mm:.3f} mm, clearance {_fmt(sol.cost.min_clearance_mm, 'mm')}"
+        )
+        if live is not None:
+            live.console.print(msg)
+        else:
+            log(msg)
+
+    last_line = {"t": 0.0}
+
+    def on_progress(p: Progress) -> None:
+        state["progress"] = p
+        if live is not None:
+            live.update(render())
+        elif not quiet and p.elapsed_s - last_line["t"] >= 1.0:
+            last_line["t"] = p.elapsed_s
+            log(
+                f"progress {p.elapsed_s:.1f} s: {p.iterations} iterations, {p.restarts} restarts, "
+                f"{p.solution_count} solutions, best force "
+                f"{_fmt(p.best_max_normal_force_mN_per_mm, 'mN/mm')}, best length "
+                f"{_fmt(p.best_length_mm, 'mm', 6)}"
+            )
+
+    try:
+        if tty:
+            from rich.console import Console
+            from rich.live import Live
+
+            live = Live(render(), console=Console(stderr=True), refresh_per_second=8)
+            live.start()
+        try:
+            outcome: PlanOutcome = run_anytime(
+                problem,
+                anatomy,
+                on_solution=on_solution,
+                on_progress=on_progress,
+                should_cancel=lambda: interrupted["flag"],
+                grid_cache_dir=str(grid_cache) if grid_cache is not None else None,
+            )
+        finally:
+            if live is not None:
+                live.stop()
+    except InvalidProblemError as exc:
+        _fail(f"invalid scene {scene}: {exc.message}")
+    except KeyboardInterrupt:
+        write_partial("cancelled")
+        _fail("interrupted", EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if out is not None:
+        _write_atomic(out, outcome.model_dump_json() + "\n")
+    log(f"{outcome.status}: {outcome.message}")
+    if outcome.status == "cancelled":
+        raise typer.Exit(EXIT_INTERRUPTED)
+    if outcome.status == "no_solution":
+        raise typer.Exit(EXIT_NO_SOLUTION)
+
+
+__all__ = ["load_scene", "plan_command"]
