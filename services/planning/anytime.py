@@ -205,13 +205,16 @@ class _Runner:
             it0 = alg.iterations
             t_batch = time.monotonic()
             remaining = self.problem.time_limit_s - now
-            found = alg.step(batch)
+            # restarts fall on exact iteration counts, so a seed fixes the whole sequence of
+            # solutions (only where the time limit cuts it depends on the machine)
+            until_restart = max(1, math.ceil(self.restart_limit) - self.since)
+            found = alg.step(min(batch, until_restart))
             dt = time.monotonic() - t_batch
             done = alg.iterations - it0
             self.since += done
             if found is not None:
                 self.handle(found)
-            elif self.since >= self.restart_limit:
+            elif self.since >= math.ceil(self.restart_limit):
                 alg.restart()
                 self.since = 0
                 self.restart_limit *= 1.0 + self.problem.options.restart_growth
