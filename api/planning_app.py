@@ -15,9 +15,9 @@ DESCRIPTION = (
 
 
 def _routers() -> list[APIRouter]:
-    from api.routers import anatomies, force_profiles, plans
+    from api.routers import anatomies, force_profiles, plans, viewer
 
-    return [anatomies.router, plans.router, force_profiles.router]
+    return [anatomies.router, plans.router, force_profiles.router, viewer.router]
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
