@@ -120,6 +120,24 @@ def test_inverted_closed_mesh_is_oriented_outward() -> None:
     assert s.mesh.is_winding_consistent
 
 
+def test_each_closed_component_is_oriented_outward() -> None:
+    far = box_mesh((2.0, 2.0, 2.0))
+    far.apply_translation([40.0, 0.0, 0.0])
+    tris = np.concatenate([BOX_TRIS, far.vertices[far.faces][:, ::-1, :]])  # second inverted
+    s = load(binary_stl(tris), "two.stl", role="boundary")
+    comps = s.mesh.split(only_watertight=False)
+    assert sorted(round(float(c.volume)) for c in comps) == [8, 6000]
+    assert not s.notes
+
+
+def test_enclosed_inward_surface_is_kept_as_a_cavity() -> None:
+    inner = box_mesh((4.0, 4.0, 4.0))
+    tris = np.concatenate([BOX_TRIS, inner.vertices[inner.faces][:, ::-1, :]])
+    s = load(binary_stl(tris), "hollow.stl", role="obstacle")
+    assert s.mesh.volume == pytest.approx(6000 - 64)
+    assert any("cavit" in n for n in s.notes)
+
+
 def test_sphere_counts_and_bounds() -> None:
     m = trimesh.creation.icosphere(subdivisions=3, radius=7.5)
     m.apply_translation([1.0, 2.0, 3.0])

@@ -422,3 +422,22 @@ def test_sphere_arc_on_axis_and_full_circle() -> None:
     far = np.array([[0.0, 30.0, 0.0]])
     got = spheres_arc_min_clearance(far, np.array([1.0]), start, tangent, bend, k, 70.0)
     assert got == pytest.approx(10.0 - 1.0)
+
+
+def test_hollow_obstacle_cavity_is_outside() -> None:
+    outer = trimesh.creation.box(bounds=[[-8, -8, -8], [8, 8, 8]])
+    inner = trimesh.creation.box(bounds=[[-4, -4, -4], [4, 4, 4]])
+    tris = np.concatenate([outer.triangles, inner.triangles[:, ::-1, :]])
+    hollow = trimesh.Trimesh(tris.reshape(-1, 3), np.arange(len(tris) * 3).reshape(-1, 3))
+    g = sdf.build_distance_grid(
+        [structure(hollow, "shell")], bounds_mm=((-12,) * 3, (12,) * 3), spacing_mm=1.0
+    )
+    nodes = grid_nodes(g)
+    v = g.obstacle_mm.reshape(-1).astype(np.float64)
+    d_outer = box_sdf(nodes, np.full(3, -8.0), np.full(3, 8.0))
+    d_inner = box_sdf(nodes, np.full(3, -4.0), np.full(3, 4.0))
+    exact = np.maximum(d_outer, -d_inner)  # solid shell = outer minus inner
+    assert np.all(v <= exact + 1e-9)
+    band = np.abs(exact) <= g.band_mm
+    np.testing.assert_allclose(v[band], exact[band], atol=1e-5)
+    assert np.all(v[d_inner < -1e-9] > 0)  # the cavity is free space

@@ -501,7 +501,7 @@ def load_mesh(
     notes: list[str] = []
     watertight = bool(mesh.is_watertight)
     if watertight:
-        _orient_outward(mesh)
+        _orient_outward(mesh, notes)
     if role == "boundary" and not watertight:
         raise _fail(
             "a boundary surface must be closed (watertight: every edge shared by exactly two "
@@ -546,12 +546,48 @@ def _check_degenerate(verts: FloatArray, faces: IntArray) -> None:
         )
 
 
-def _orient_outward(mesh: trimesh.Trimesh) -> None:
-    """Make a closed mesh consistently wound with outward normals (inside tests need it)."""
+def _orient_outward(mesh: trimesh.Trimesh, notes: list[str]) -> None:
+    """Make a closed mesh consistently wound with outward normals (inside tests need it).
+
+    Each connected component is oriented on its own: files that concatenate several
+    closed surfaces (two lungs, a vessel tree) often have some of them inverted.  A
+    component enclosed by another keeps an inward orientation if it has one: it is a
+    cavity (a hollow organ), not an inverted solid.
+    """
     if not mesh.is_winding_consistent:
         trimesh.repair.fix_winding(mesh)
-    if mesh.volume < 0:
+    faces = np.asarray(mesh.faces)
+    tri = np.asarray(mesh.vertices, dtype=np.float64)[faces]
+    signed6 = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    components = trimesh.graph.connected_components(
+        mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1
+    )
+    volumes = [float(signed6[c].sum()) for c in components]
+    if all(v >= 0 for v in volumes):
+        return
+    if all(v <= 0 for v in volumes):
         mesh.invert()
+        return
+    from services.anatomy.kernels import winding_number  # numba: import only when needed
+
+    flip = np.zeros(len(faces), dtype=bool)
+    cavities = 0
+    for c, vol in zip(components, volumes, strict=True):
+        if vol >= 0:
+            continue
+        probe = np.ascontiguousarray(tri[c[0]].mean(axis=0))
+        others = np.setdiff1d(np.arange(len(faces)), c)
+        enclosed = abs(winding_number(np.ascontiguousarray(tri[others]), probe)) > 0.5
+        if enclosed:
+            cavities += 1
+        else:
+            flip[c] = True
+    if flip.any():
+        new_faces = faces.copy()
+        new_faces[flip] = new_faces[flip][:, ::-1]
+        mesh.faces = new_faces
+    if cavities:
+        notes.append(f"{cavities} inward-facing enclosed surface(s) kept as cavities")
 
 
 def _labels(
