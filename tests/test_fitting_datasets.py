@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 from pydantic import ValidationError
 
@@ -14,14 +16,15 @@ from schemas.fitting import (
     run_from_domain,
 )
 from services.fitting.csvio import CsvDatasetError, parse_csv_runs, runs_to_csv
+from services.fitting.runs import RunData
 from services.fitting.synthetic import SynthConfig, simulate_dataset
 
 
-def _runs(n: int = 3):  # type: ignore[no-untyped-def]
+def _runs(n: int = 3) -> list[RunData]:
     return simulate_dataset(SynthConfig(n_runs=n, seed=4))
 
 
-def _dataset_json(n: int = 3) -> dict:  # type: ignore[type-arg]
+def _dataset_json(n: int = 3) -> dict[str, Any]:
     return DatasetIn(name="d", runs=[run_from_domain(r) for r in _runs(n)]).model_dump(mode="json")
 
 

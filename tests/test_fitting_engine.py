@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.integrate import quad
@@ -36,17 +38,17 @@ def _closed_form_f_ins(run: RunData, d: float, F_p: float, mu: float, f_c: float
     k = run.segment_curvature_per_mm
     turn_start = np.concatenate([[0.0], np.cumsum(run.segment_length_mm * k)[:-1]])
 
-    def K(s: float) -> float:
+    def turning(s: float) -> float:
         j = min(int(np.searchsorted(ends, s, side="right")), ends.size - 1)
         return float(turn_start[j] + k[j] * (s - starts[j]))
 
     cuts = [0.0, *[float(e) for e in ends if e < d], d]
     integral = sum(
-        quad(lambda s: np.exp(mu * K(s)), a, b, epsabs=0.0, epsrel=1e-13)[0]
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True)
+        quad(lambda s: np.exp(mu * turning(s)), a, b, epsabs=0.0, epsrel=1e-13)[0]
+        for a, b in itertools.pairwise(cuts)
         if b > a
     )
-    return float(F_p * np.exp(mu * K(d)) + mu * f_c * integral)
+    return float(F_p * np.exp(mu * turning(d)) + mu * f_c * integral)
 
 
 def test_insertion_force_matches_independent_integral_and_state_rule() -> None:

@@ -117,6 +117,14 @@ class RunData:
                     "force_samples.depth_mm",
                     int(bad[0]),
                 )
+            bad = np.flatnonzero(depth > total + DEPTH_TOLERANCE_MM)
+            if bad.size:
+                raise RunValidationError(
+                    f"force_samples.depth_mm[{bad[0]}] = {depth[bad[0]]:.6g} mm exceeds the "
+                    f"commanded path length {total:.6g} mm",
+                    "force_samples.depth_mm",
+                    int(bad[0]),
+                )
             bad = np.flatnonzero(np.diff(depth) < 0.0)
             if bad.size:
                 raise RunValidationError(
@@ -124,13 +132,6 @@ class RunData:
                     "non-decreasing; retraction is not modelled)",
                     "force_samples.depth_mm",
                     int(bad[0] + 1),
-                )
-            if depth[-1] > total + DEPTH_TOLERANCE_MM:
-                raise RunValidationError(
-                    f"force_samples.depth_mm[{depth.size - 1}] = {depth[-1]:.6g} mm exceeds the "
-                    f"commanded path length {total:.6g} mm",
-                    "force_samples.depth_mm",
-                    depth.size - 1,
                 )
         status = ShearStatus(self.shear_status)
         shear = self.shear_depth_mm

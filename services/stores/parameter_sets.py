@@ -372,7 +372,10 @@ class ParameterSetRegistry:
             if status == "OK":
                 return self._decode(tenant, body, _sha256(body), None)
             if status == "EXISTING":
-                return self.get_by_id(str(value), tenant, include_shared=tenant is None)
+                existing = self._load(tenant, str(value))
+                if existing is None:
+                    raise RecordIntegrityError("idempotency token points to a missing version")
+                return existing
             if status == "RETRY":
                 version = int(value) + 1
                 continue
