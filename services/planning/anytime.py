@@ -81,15 +81,21 @@ def run_anytime(
 ) -> PlanOutcome:
     """Plan until the time limit; report each strictly improved certified solution.
 
-    Raises :class:`InvalidProblemError` for scenes that cannot be planned.
+    The time limit (and ``found_at_s``) counts from the end of preparation: building an
+    anatomy's distance grid (seconds, once per anatomy; cached in ``grid_cache_dir``) is not
+    search time. Raises :class:`InvalidProblemError` for scenes that cannot be planned.
     """
-    t0 = time.monotonic()
+    t_prep = time.monotonic()
     mesh_fields = None
     if anatomy is not None and len(anatomy.structures) > 0:
         from services.planning.meshes import MeshFields
 
         mesh_fields = MeshFields.build(anatomy, problem, cache_dir=grid_cache_dir)
     prep = prepare(problem, mesh_fields)
+    t0 = time.monotonic()
+    if mesh_fields is not None:
+        # distance grids are built once per anatomy (then cached): not part of the search time
+        prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
     return _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound).run()
 
 

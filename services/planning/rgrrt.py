@@ -312,8 +312,9 @@ def nearest_reachable(
 def _edge(
     F: np.ndarray, j: int, x: float, y: float, z: float, root_free: bool
 ) -> tuple[float, float, float, float, float, float, float, float]:
-    """Backward arc from node j toward x: (k, L, phi, ux, uy, uz, nx, ny, nz) as a tuple
-    (k, L, ux, uy, uz, nx, ny, nz) where u is node j's backward direction used."""
+    """Backward arc from node j toward x: (k, L, ux, uy, uz, nx, ny, nz), u being the
+    direction the arc leaves node j along. k = inf if x is not reachable (phi >= pi/2).
+    From a free-heading root the arc is straight (see :func:`_root_arc` for curved ones)."""
     if root_free and j == 0:
         dx = x - F[PX, 0]
         dy = y - F[PY, 0]
@@ -325,11 +326,55 @@ def _edge(
     ux = F[UX, j]
     uy = F[UY, j]
     uz = F[UZ, j]
-    k, length, phi, nx, ny, nz, _dist = arc_to_point(
-        F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, x, y, z
-    )
+    k, length, phi, nx, ny, nz, dist = arc_to_point(F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, x, y, z)
     if not phi < 0.5 * math.pi:
         return math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return k, length, ux, uy, uz, nx, ny, nz
+
+
+@njit(cache=True, nogil=True)
+def _root_arc(
+    F: np.ndarray, x: float, y: float, z: float, kmax: float, rng: np.ndarray
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """A random arc of curvature <= kmax from a free-heading root through x: the root's
+    backward tangent is drawn in the cone around x - root that keeps k <= kmax (uniform
+    over the cone's solid angle), so the tip heading is explored, not fixed to straight."""
+    dx = x - F[PX, 0]
+    dy = y - F[PY, 0]
+    dz = z - F[PZ, 0]
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if d == 0.0:
+        return math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    ax = dx / d
+    ay = dy / d
+    az = dz / d
+    phi_max = math.asin(min(0.999, 0.5 * kmax * d))
+    cos_phi = 1.0 - uniform(rng) * (1.0 - math.cos(phi_max))
+    sin_phi = math.sqrt(max(0.0, 1.0 - cos_phi * cos_phi))
+    psi = 2.0 * math.pi * uniform(rng)
+    # orthonormal e2, e3 perpendicular to a
+    if abs(ax) < 0.9:
+        tx, ty, tz = 1.0, 0.0, 0.0
+    else:
+        tx, ty, tz = 0.0, 1.0, 0.0
+    e2x = ay * tz - az * ty
+    e2y = az * tx - ax * tz
+    e2z = ax * ty - ay * tx
+    inv = 1.0 / math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
+    e2x *= inv
+    e2y *= inv
+    e2z *= inv
+    e3x = ay * e2z - az * e2y
+    e3y = az * e2x - ax * e2z
+    e3z = ax * e2y - ay * e2x
+    c = math.cos(psi) * sin_phi
+    s = math.sin(psi) * sin_phi
+    ux = ax * cos_phi + e2x * c + e3x * s
+    uy = ay * cos_phi + e2y * c + e3y * s
+    uz = az * cos_phi + e2z * c + e3z * s
+    k, length, phi, nx, ny, nz, dist = arc_to_point(F[PX, 0], F[PY, 0], F[PZ, 0], ux, uy, uz, x, y, z)
+    if not (phi < 0.5 * math.pi and k <= kmax):
+        return 0.0, d, ax, ay, az, 0.0, 0.0, 0.0
     return k, length, ux, uy, uz, nx, ny, nz
 
 
@@ -491,7 +536,10 @@ def grow(
                 out[3] = e
                 break
             continue
-        k, length, ux, uy, uz, nbx, nby, nbz = _edge(F, j, x[0], x[1], x[2], root_free)
+        if root_free and j == 0 and uniform(rng) < 0.5:
+            k, length, ux, uy, uz, nbx, nby, nbz = _root_arc(F, x[0], x[1], x[2], kmax, rng)
+        else:
+            k, length, ux, uy, uz, nbx, nby, nbz = _edge(F, j, x[0], x[1], x[2], root_free)
         if not k <= kmax:
             continue
         if max_step > 0.0 and length > max_step:
