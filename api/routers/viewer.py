@@ -93,6 +93,7 @@ def _page(
         "<!doctype html>\n"
         '<html lang="en"><head><meta charset="utf-8">'
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        '<link rel="icon" href="data:,">'
         f"<title>{html.escape(title)}</title>{links}"
         f'<script type="module" src="{up}viewer/{html.escape(js)}"></script>'
         f'</head><body data-page="{page}" {attrs}>'

@@ -191,7 +191,7 @@ export class SceneView {
     const t = this.tubes.get(id);
     if (!t) return;
     const m = t.mesh.material;
-    const opacity = style.emphasis === "best" ? 1 : style.emphasis === "selected" ? 0.9 : 0.28;
+    const opacity = style.emphasis === "best" ? 1 : style.emphasis === "selected" ? 0.9 : 0.45;
     m.transparent = opacity < 1;
     m.opacity = opacity;
     m.depthWrite = opacity === 1;

@@ -1,0 +1,181 @@
+"""The viewer in a real headless Chromium against the real API (uvicorn + private Redis).
+
+A plan is seeded the way a worker writes it (real solutions, real anatomy upload); the page
+must load without console errors, render the 3D canvas, and update when the next solution
+is appended to the plan's event stream. Screenshots are kept under artifacts/.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import redis
+from PIL import Image
+
+from schemas.forcemodel import FrictionParameters, PathIn
+from services.forcemodel.evaluate import evaluate
+from services.stores.anatomies import AnatomyStore
+from tests.viewer_data import SeededPlan, anatomy_files, sample_solutions
+from tests.viewer_webdriver import Browser, browser_missing_reason
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(browser_missing_reason() is not None, reason=str(browser_missing_reason())),
+]
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+BACKGROUND_RGB = (0x8C, 0x93, 0x9C)
+"""Clear colour of the 3D view (viewer/src/scene3d.ts)."""
+
+
+@pytest.fixture(scope="module")
+def api(start_api: Callable[..., Any]) -> Any:
+    return start_api("api.planning_app:create_app")
+
+
+@pytest.fixture
+def browser(tmp_path: Path) -> Iterator[Browser]:
+    with Browser(tmp_path) as b:
+        yield b
+
+
+def severe(entries: list[dict[str, Any]]) -> list[str]:
+    return [e["message"] for e in entries if e.get("level") == "SEVERE"]
+
+
+def canvas_pixels(browser: Browser) -> np.ndarray:
+    """RGB pixels of the 3D canvas, cut from a screenshot of the page."""
+    rect = browser.execute(
+        "const r = document.querySelector('canvas.view3d').getBoundingClientRect();"
+        "return [r.left, r.top, r.width, r.height];"
+    )
+    img = Image.open(io.BytesIO(browser.screenshot_png())).convert("RGB")
+    x, y, w, h = (round(v) for v in rect)
+    assert w > 200 and h > 200, rect
+    return np.asarray(img.crop((x, y, x + w, y + h)))
+
+
+def heat_pixels(px: np.ndarray) -> int:
+    """Pixels coloured like the heat map's warm half (inferno ~0.4-1: red/orange/yellow)."""
+    r, g, b = (px[..., i].astype(int) for i in range(3))
+    return int(np.count_nonzero((r > 140) & (r > b + 50) & (r > g)))
+
+
+def upload_anatomy(client: httpx.Client, auth: dict[str, str], redis_client: redis.Redis, tenant: str) -> str:
+    files = anatomy_files()
+    resp = client.post(
+        "/v1/anatomies",
+        headers=auth,
+        files=[("files", (name, data, "application/octet-stream")) for name, data, _, _ in files],
+        data={"roles": [f[2] for f in files], "structures": [f[3] for f in files]},
+    )
+    assert resp.status_code == 201, resp.text
+    anatomy_id = str(resp.json()["id"])
+    # What the prepare-anatomy worker does once the grid is built.
+    # (set_status touches only the text client.)
+    assert AnatomyStore(redis_client, redis_client).set_status(tenant, anatomy_id, "ready")
+    return anatomy_id
+
+
+def test_plan_viewer_live(
+    api: Any, browser: Browser, redis_client: redis.Redis, tenant: str, api_key: Callable[..., str]
+) -> None:
+    key = api_key(tenant)
+    auth = {"Authorization": f"Bearer {key}"}
+    with httpx.Client(base_url=api.url, timeout=30) as client:
+        anatomy_id = upload_anatomy(client, auth, redis_client, tenant)
+        plan = SeededPlan(redis_client, tenant, anatomy_id)
+        sols = sample_solutions()
+        plan.add(sols[0])
+        plan.add(sols[1])
+
+        browser.get(f"{api.url}/v1/plans/{plan.id}/viewer#key={key}")
+        browser.wait_for("document.body.dataset.ready === '1'", what="page ready")
+        browser.wait_for("document.body.dataset.solutionCount === '2'", what="two stored solutions")
+        browser.wait_for("document.body.dataset.meshes === '2'", what="both anatomy meshes")
+        browser.wait_for("document.body.dataset.stream === 'open'", what="event stream open")
+        # The key left the address bar (kept in session storage only).
+        assert "key=" not in browser.execute("return location.href;")
+        assert browser.execute("return document.body.dataset.bestIndex;") == "1"
+        browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame")
+
+        px = canvas_pixels(browser)
+        differs = np.any(np.abs(px.astype(int) - BACKGROUND_RGB) > 12, axis=-1)
+        assert differs.mean() > 0.01, f"canvas looks blank ({differs.mean():.4f} non-background)"
+        assert heat_pixels(px) > 30, "no force-coloured tube pixels"
+        best_before = browser.execute("return document.querySelector('[data-testid=best-cost]').textContent;")
+
+        # A better solution arrives from the "worker": over SSE, without reloading the page.
+        plan.add(sols[2])
+        browser.wait_for("document.body.dataset.solutionCount === '3'", what="third solution over SSE")
+        assert browser.execute("return document.body.dataset.bestIndex;") == "2"
+        assert browser.execute("return document.body.dataset.live;") == "1"
+        best_after = browser.execute("return document.querySelector('[data-testid=best-cost]').textContent;")
+        peak = sols[2].cost.max_normal_force_mN_per_mm
+        assert peak is not None
+        assert best_after != best_before
+        assert f"{float(f'{peak:.3g}'):g}" in best_after, (best_after, peak)
+        star = browser.execute("return document.querySelector('tr[data-index=\"2\"] td').textContent;")
+        assert "★" in star
+        # The f_perp chart of the (followed) best solution has its curve drawn.
+        assert browser.execute("return document.querySelectorAll('[data-testid=chart-f] path').length;") >= 1
+
+        plan.finish()
+        browser.wait_for("document.body.dataset.status === 'succeeded'", what="final status")
+        browser.wait_for("document.body.dataset.stream === 'closed'", what="stream closed")
+
+        ARTIFACTS.mkdir(exist_ok=True)
+        (ARTIFACTS / "viewer-plan.png").write_bytes(browser.screenshot_png())
+        errors = severe(browser.console())
+        assert not errors, errors
+
+
+def test_plan_viewer_asks_for_key(api: Any, browser: Browser, redis_client: redis.Redis, tenant: str, api_key: Callable[..., str]) -> None:
+    """Without #key the page asks (401 from the API), then works with the key typed in."""
+    key = api_key(tenant, "plans:read")
+    plan = SeededPlan(redis_client, tenant, None)
+    plan.add(sample_solutions()[0])
+    browser.get(f"{api.url}/v1/plans/{plan.id}/viewer")
+    browser.wait_for("document.querySelector('.keyform input') !== null", what="key form")
+    browser.execute(
+        "const i = document.querySelector('.keyform input'); i.value = arguments[0];"
+        "i.form.requestSubmit();",
+        key,
+    )
+    browser.wait_for("document.body.dataset.solutionCount === '1'", what="solution after key")
+    # The 401s of the first attempts are the only console errors allowed.
+    errors = [m for m in severe(browser.console()) if "401" not in m]
+    assert not errors, errors
+
+
+def test_force_profile_viewer(api: Any, browser: Browser, tenant: str, api_key: Callable[..., str]) -> None:
+    key = api_key(tenant, "models:read")
+    browser.get(f"{api.url}/v1/force-profiles/viewer#key={key}")
+    browser.wait_for("document.body.dataset.ready === '1'", what="page ready")
+    doc = json.loads(browser.execute("return document.querySelector('[data-testid=path-input]').value;"))
+    browser.click("[data-testid=evaluate]")
+    browser.wait_for("document.body.dataset.evaluations === '1'", what="evaluation drawn")
+    page_peak = float(browser.execute("return document.body.dataset.peak;"))
+
+    # Independent check: the same path under the parameters the server resolved.
+    with httpx.Client(base_url=api.url, timeout=30) as client:
+        resp = client.post("/v1/force-profiles", headers={"Authorization": f"Bearer {key}"}, json=doc)
+        assert resp.status_code == 200, resp.text
+    model = FrictionParameters.model_validate(resp.json()["parameters"]).to_model()
+    expected = evaluate(PathIn.model_validate(doc["path"]).to_domain(), model).max_normal_force_mN_per_mm
+    assert page_peak == pytest.approx(expected, rel=1e-9)
+
+    browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame")
+    px = canvas_pixels(browser)
+    assert heat_pixels(px) > 30, "no force-coloured tube pixels"
+    ARTIFACTS.mkdir(exist_ok=True)
+    (ARTIFACTS / "viewer-force-profile.png").write_bytes(browser.screenshot_png())
+    errors = severe(browser.console())
+    assert not errors, errors
