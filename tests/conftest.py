@@ -162,6 +162,9 @@ class ServiceProc:
 def _bind_free_socket() -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # Accepted sockets inherit TCP_NODELAY; uvicorn --fd does not set it itself (a 40 ms
+    # Nagle/delayed-ACK stall per response otherwise).
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.bind(("127.0.0.1", 0))
     sock.listen(512)
     sock.set_inheritable(True)

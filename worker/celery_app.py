@@ -154,6 +154,11 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
 
 @signals.worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
+    # Planning is throughput work; API latency (polls, SSE) wins when both share cores.
+    nice = get_settings().worker_nice
+    if nice:
+        with contextlib.suppress(OSError):
+            os.nice(nice)
     warmup_numerics()
 
 

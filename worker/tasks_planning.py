@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -149,6 +150,7 @@ class PlanJob:
                 self.flags.superseded = True
 
     def on_solution(self, sol: Solution) -> None:
+        found_at = time.time()
         seq = self.next_seq
         sol = sol.model_copy(update={"index": seq, "found_at_s": self.prior_s + sol.found_at_s})
         force = sol.cost.max_normal_force_mN_per_mm
@@ -156,7 +158,15 @@ class PlanJob:
         cost = force if self.objective == "force" else length
         assert cost is not None
         code, _ = self.store.add_solution(
-            self.tenant, self.plan_id, self.attempt, seq, cost, sol.model_dump_json(), force, length
+            self.tenant,
+            self.plan_id,
+            self.attempt,
+            seq,
+            cost,
+            sol.model_dump_json(),
+            force,
+            length,
+            found_at,
         )
         if code == 1:
             self.next_seq = seq + 1

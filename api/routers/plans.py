@@ -24,7 +24,7 @@ from api.problems import ProblemError, field_errors, is_outage, problem_response
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.stores.keys import is_valid_id, new_id
 from services.stores.pagination import InvalidCursorError, page_ids
-from services.stores.plans import TERMINAL, PlanRecord
+from services.stores.plans import STATUS_FIELDS, TERMINAL, PlanRecord, record_from_fields
 
 router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
@@ -133,12 +133,16 @@ def _not_found(plan_id: str) -> ProblemError:
 
 
 async def _load(request: Request, tenant: str, plan_id: str) -> PlanRecord:
+    """The job's status fields (tenant-scoped key: another tenant's job is not found)."""
     if not is_valid_id(plan_id, "plan"):
         raise _not_found(plan_id)
-    h = await request.app.state.aredis.hgetall(keys_of(request).plan(tenant, plan_id))
-    if not h:
+    values = await request.app.state.aredis.hmget(
+        keys_of(request).plan(tenant, plan_id), STATUS_FIELDS
+    )
+    rec = record_from_fields(values)
+    if rec is None:
         raise _not_found(plan_id)
-    return PlanRecord.from_hash(h)
+    return rec
 
 
 def _canonical_sha256(body: PlanRequest) -> str:
@@ -314,9 +318,11 @@ async def list_plans(
         raise ProblemError("validation-error", f"query.after: {exc}") from None
     out = []
     for pid in ids:
-        h = await request.app.state.aredis.hgetall(keys_of(request).plan(principal.tenant, pid))
-        if h:
-            out.append(plan_out(PlanRecord.from_hash(h)))
+        values = await request.app.state.aredis.hmget(
+            keys_of(request).plan(principal.tenant, pid), STATUS_FIELDS
+        )
+        if (rec := record_from_fields(values)) is not None:
+            out.append(plan_out(rec))
     return PlanPage(items=out, next_cursor=nxt)
 
 
@@ -328,8 +334,10 @@ async def list_plans(
 )
 async def get_plan(
     request: Request, plan_id: str, principal: Principal = Depends(require("plans:read"))
-) -> PlanOut:
-    return plan_out(await _load(request, principal.tenant, plan_id))
+) -> Response:
+    # The polling hot path: serialise once (FastAPI would re-validate a returned model).
+    rec = await _load(request, principal.tenant, plan_id)
+    return Response(plan_out(rec).model_dump_json(), media_type="application/json")
 
 
 def _json_page(items: list[str], next_cursor: str | None) -> Response:

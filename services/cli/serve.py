@@ -48,6 +48,9 @@ def _bind(host: str, port: int) -> socket.socket:
     """Bind in the supervisor and hand the fd to uvicorn: port 0 has no race."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # Accepted sockets inherit TCP_NODELAY; uvicorn --fd does not set it itself (a 40 ms
+    # Nagle/delayed-ACK stall per response otherwise).
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:

@@ -114,7 +114,9 @@ return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') 
 """
 )
 
-# KEYS: job, solutions, events   ARGV: attempt, seq, cost, solution_json, force, length, now
+# KEYS: job, solutions, events
+# ARGV: attempt, seq, cost, solution_json, force, length, now, found_at (unix s, when the
+#       planner reported it: kept in the stream entry for latency measurements)
 _ADD_SOLUTION = """
 if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return {-1, ''} end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return {-2, ''} end
@@ -122,7 +124,8 @@ if redis.call('LLEN', KEYS[2]) ~= tonumber(ARGV[2]) then return {-3, ''} end
 local best = redis.call('HGET', KEYS[1], 'best_cost')
 if best and tonumber(ARGV[3]) >= tonumber(best) then return {-4, ''} end
 redis.call('RPUSH', KEYS[2], ARGV[4])
-local xid = redis.call('XADD', KEYS[3], '*', 'type', 'solution', 'data', ARGV[4])
+local xid = redis.call('XADD', KEYS[3], '*', 'type', 'solution', 'data', ARGV[4],
+                      'found_at', ARGV[8])
 redis.call('HSET', KEYS[1], 'solution_count', tonumber(ARGV[2]) + 1, 'best_cost', ARGV[3],
            'best_force', ARGV[5], 'best_length', ARGV[6], 'updated_at', ARGV[7])
 return {1, xid}
@@ -236,7 +239,7 @@ class PlanRecord:
             message=h.get("message", ""),
             anatomy_id=h.get("anatomy_id") or None,
             parameter_set=json.loads(h["parameter_set"]) if h.get("parameter_set") else None,
-            problem_json=h["problem"],
+            problem_json=h.get("problem", ""),
             time_limit_s=float(h["time_limit_s"]),
             attempt=int(h.get("attempt") or 0),
             crashes=int(h.get("crashes") or 0),
@@ -248,6 +251,40 @@ class PlanRecord:
             body_sha256=h.get("body_sha256", ""),
             run_s_prior=float(h.get("run_s_prior") or 0.0),
         )
+
+
+STATUS_FIELDS = (
+    "id",
+    "tenant",
+    "status",
+    "objective",
+    "created_at",
+    "updated_at",
+    "started_at",
+    "finished_at",
+    "cancel_requested_at",
+    "message",
+    "anatomy_id",
+    "parameter_set",
+    "time_limit_s",
+    "attempt",
+    "crashes",
+    "solution_count",
+    "best_cost",
+    "best_force",
+    "best_length",
+    "progress",
+    "run_s_prior",
+)
+"""Hash fields a status read needs (not the problem JSON, which may be large)."""
+
+
+def record_from_fields(values: list[str | None]) -> PlanRecord | None:
+    """PlanRecord from ``HMGET plan *STATUS_FIELDS`` (None if the job does not exist)."""
+    if values[0] is None:
+        return None
+    h = {k: v for k, v in zip(STATUS_FIELDS, values, strict=True) if v is not None}
+    return PlanRecord.from_hash(h)
 
 
 @dataclass(frozen=True)
@@ -418,6 +455,7 @@ class PlanStore:
         solution_json: str,
         force: float | None,
         length: float,
+        found_at: float | None = None,
     ) -> tuple[int, str]:
         """-> (1, stream id) stored; -1 superseded attempt; -2 not running; -3 sequence taken;
         -4 not an improvement."""
@@ -436,6 +474,7 @@ class PlanStore:
                 "" if force is None else repr(force),
                 repr(length),
                 repr(time.time()),
+                repr(found_at if found_at is not None else time.time()),
             ],
         )
         return int(res[0]), str(res[1])

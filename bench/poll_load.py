@@ -1,0 +1,181 @@
+"""``GET /v1/plans/{id}`` latency under 100 concurrent pollers while 2 workers plan.
+
+Starts the real stack (embedded Redis, planning API under uvicorn, a Celery worker with 2
+planning processes), submits long planning jobs so both planning processes stay busy, then a
+*second process* runs ``--pollers`` concurrent pollers (asyncio, keep-alive connections), each
+GETting a running job's status every ``--interval`` seconds for ``--duration`` seconds.
+Reports p50/p99/max latency and the error count. Target: p99 <= 25 ms, no errors.
+
+    .venv/bin/python bench/poll_load.py --pollers 100 --interval 0.25 --duration 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bench.sse_latency import SCENE, percentile  # noqa: E402
+
+
+async def client_main(
+    api: str,
+    token: str,
+    plan_ids: list[str],
+    pollers: int,
+    interval_s: float,
+    duration_s: float,
+    out: str,
+) -> None:
+    import httpx
+
+    lat_ms: list[float] = []
+    errors: dict[str, int] = {}
+    statuses: set[str] = set()
+    headers = {"Authorization": f"Bearer {token}"}
+    limits = httpx.Limits(max_connections=pollers + 8, max_keepalive_connections=pollers + 8)
+    async with httpx.AsyncClient(
+        base_url=api, headers=headers, limits=limits, timeout=10
+    ) as client:
+        end = time.monotonic() + duration_s
+
+        async def poller(i: int) -> None:
+            await asyncio.sleep(interval_s * i / pollers)  # spread the phases
+            url = f"/v1/plans/{plan_ids[i % len(plan_ids)]}"
+            nxt = time.monotonic()
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                try:
+                    r = await client.get(url)
+                    dt = (time.perf_counter() - t0) * 1000.0
+                    if r.status_code != 200:
+                        errors[str(r.status_code)] = errors.get(str(r.status_code), 0) + 1
+                    else:
+                        statuses.add(r.json()["status"])
+                        lat_ms.append(dt)
+                except httpx.HTTPError as exc:
+                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                nxt += interval_s
+                await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+
+        await asyncio.gather(*(poller(i) for i in range(pollers)))
+    Path(out).write_text(
+        json.dumps({"lat_ms": lat_ms, "errors": errors, "statuses": sorted(statuses)})
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--pollers", type=int, default=100)
+    ap.add_argument(
+        "--interval", type=float, default=0.25, help="seconds between one poller's GETs"
+    )
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--planners", type=int, default=2)
+    ap.add_argument(
+        "--client", nargs=4, metavar=("API", "TOKEN", "IDS", "OUT"), help=argparse.SUPPRESS
+    )
+    args = ap.parse_args()
+    if args.client:
+        api, token, ids, out = args.client
+        asyncio.run(
+            client_main(api, token, ids.split(","), args.pollers, args.interval, args.duration, out)
+        )
+        return 0
+
+    import httpx
+    import redis
+
+    from services.cli.serve import Stack
+    from services.settings import Settings
+    from services.stores.api_keys import ApiKeyStore
+
+    with tempfile.TemporaryDirectory(prefix="capstan-bench-") as tmp:
+        os.environ.pop("REDIS_URL", None)
+        os.environ["CAPSTAN_RATE_LIMIT_PER_MINUTE"] = "0"  # measure the API, not the limiter
+        settings = Settings(data_dir=Path(tmp), redis_url=None)
+        stack = Stack(settings, 0, 0, worker_concurrency=args.planners, quiet=True)
+        try:
+            stack.start()
+            rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
+            token, _ = ApiKeyStore(rc).create("bench", {"plans:read", "plans:write"})
+            rc.close()
+            h = {"Authorization": f"Bearer {token}"}
+            ids = []
+            for seed in range(args.planners):
+                body = {**SCENE, "seed": seed, "time_limit_s": args.duration + 30}
+                r = httpx.post(stack.api_url + "/v1/plans", json=body, headers=h)
+                r.raise_for_status()
+                ids.append(r.json()["id"])
+            deadline = time.monotonic() + 30
+            while any(
+                httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] != "running"
+                for i in ids
+            ):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("jobs did not start")
+                time.sleep(0.1)
+            out = Path(tmp) / "poll.json"
+            subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--pollers",
+                    str(args.pollers),
+                    "--interval",
+                    str(args.interval),
+                    "--duration",
+                    str(args.duration),
+                    "--client",
+                    stack.api_url,
+                    token,
+                    ",".join(ids),
+                    str(out),
+                ],
+                check=True,
+            )
+            res = json.loads(out.read_text())
+            still = [
+                httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] for i in ids
+            ]
+            for i in ids:
+                httpx.post(f"{stack.api_url}/v1/plans/{i}/cancel", headers=h)
+        finally:
+            stack.stop()
+    lat = res["lat_ms"]
+    n_err = sum(res["errors"].values())
+    cmd = "python " + " ".join(
+        shlex.quote(a) for a in [os.path.relpath(__file__, REPO), *sys.argv[1:]]
+    )
+    print(f"command: {cmd}")
+    print(
+        f"{args.pollers} pollers every {args.interval:g} s for {args.duration:g} s from a "
+        f"second process ({len(lat) / args.duration:.0f} req/s) while {args.planners} "
+        f"planning processes ran "
+        f"(statuses seen: {','.join(res['statuses'])}; at the end: {','.join(still)})"
+    )
+    print(
+        f"GET /v1/plans/{{id}}: n={len(lat)} p50 {percentile(lat, 50):.2f} ms, "
+        f"p90 {percentile(lat, 90):.2f} ms, p99 {percentile(lat, 99):.2f} ms, "
+        f"max {max(lat):.2f} ms; "
+        f"errors {n_err} {res['errors'] or ''}"
+    )
+    ok = n_err == 0 and percentile(lat, 99) <= 25.0
+    print(f"target p99 <= 25 ms and no errors: {'met' if ok else 'NOT met'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
