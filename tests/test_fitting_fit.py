@@ -126,13 +126,14 @@ def test_ordering_constraints_hold_when_the_data_violate_them() -> None:
         assert m.pierce_force_rot_mN <= m.pierce_force_norot_mN
         assert m.mu_rot <= m.mu_norot
         if method is FitMethod.FORCE_DOUBLE:  # the data contradict the ordering: it binds
-            assert res.active_constraints
-            for c in res.active_constraints:
-                lhs = {
-                    "F_p_rot == F_p_norot": (m.pierce_force_rot_mN, m.pierce_force_norot_mN),
-                    "mu_rot == mu_norot": (m.mu_rot, m.mu_norot),
-                }[c]
-                assert lhs[0] == pytest.approx(lhs[1], rel=1e-9)
+            pairs = {
+                "F_p_rot == F_p_norot": (m.pierce_force_rot_mN, m.pierce_force_norot_mN),
+                "mu_rot == mu_norot": (m.mu_rot, m.mu_norot),
+            }
+            binding = [c for c in res.active_constraints if c in pairs]
+            assert binding
+            for c in binding:
+                assert pairs[c][0] == pytest.approx(pairs[c][1], rel=1e-9)
 
 
 def test_parametrisation_round_trip_and_projection() -> None:

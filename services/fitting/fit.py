@@ -63,6 +63,8 @@ _LN_FP = (math.log(1e-3), math.log(1e6))
 _LN_MU = (math.log(1e-8), math.log(10.0))
 _LN_MUFC = (math.log(1e-6), math.log(1e5))
 _RHO = (0.0, 1e3)
+_PARAM_NAMES_SINGLE = ("F_p", "mu", "mu f_c")
+_PARAM_NAMES_DOUBLE = ("F_p_rot", "rho_F", "mu_rot", "rho_mu", "mu_rot f_c")
 
 
 class FitMethod(enum.StrEnum):
@@ -182,7 +184,7 @@ class FitResult:
     run_ids: tuple[str, ...]
     per_run: tuple[RunResidual, ...]
     f_shear_estimated: bool
-    active_constraints: tuple[str, ...] = ()  # ordering constraints at equality
+    active_constraints: tuple[str, ...] = ()  # ordering constraints at equality, bounds hit
 
 
 # ----------------------------------------------------------------------------- params
@@ -528,6 +530,16 @@ def fit(
             active.append("F_p_rot == F_p_norot")
         if theta[3] <= 1e-12:
             active.append("mu_rot == mu_norot")
+    # A log parameter on its plausibility bound means the data do not determine it (e.g.
+    # mu -> 0 with mu f_c fixed: the linear limit of the model); say so instead of hiding it.
+    names = _PARAM_NAMES_DOUBLE if double else _PARAM_NAMES_SINGLE
+    for i, name in enumerate(names):
+        if name.startswith("rho"):
+            continue
+        if theta[i] <= lo[i] + 1e-6:
+            active.append(f"{name} at lower bound {math.exp(lo[i]):.3g}")
+        elif theta[i] >= hi[i] - 1e-6:
+            active.append(f"{name} at upper bound {math.exp(hi[i]):.3g}")
     return FitResult(
         method=method,
         model=model,
