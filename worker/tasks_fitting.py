@@ -26,8 +26,10 @@ RUN_FIT = "capstan.fitting.run_fit"
 
 
 @signals.worker_init.connect
+@signals.worker_process_init.connect
 def _warm_fitting(**_: Any) -> None:
-    """Load/compile the fitting kernels before the pool forks (never inside a job)."""
+    """Load/compile the fitting kernels (numba on-disk cache) at worker and pool-process
+    start, never inside a job."""
     from services.fitting.engine import warmup
 
     warmup()
