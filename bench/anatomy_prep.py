@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import shlex
 import subprocess
@@ -338,6 +339,11 @@ def main() -> None:
     ap.add_argument("--band-mm", type=float, default=3.0)
     ap.add_argument("--triangles", type=int, default=300_000)
     ap.add_argument("--samples", type=int, default=4000, help="points for the error measurement")
+    ap.add_argument(
+        "--cold-jit",
+        action="store_true",
+        help="give the child an empty numba cache, so prep includes JIT compilation",
+    )
     ap.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -363,20 +369,25 @@ def main() -> None:
             "--spacing-mm", str(args.spacing_mm), "--band-mm", str(args.band_mm),
             "--samples", str(args.samples),
         ]  # fmt: skip
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT)
+        env = dict(os.environ)
+        if args.cold_jit:
+            env["NUMBA_CACHE_DIR"] = str(folder / "numba-cache")
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT, env=env)
         if proc.returncode != 0:
             print(proc.stderr, file=sys.stderr)
             raise SystemExit(proc.returncode)
         child_peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
         result = json.loads(proc.stdout.strip().splitlines()[-1])
     result["child_peak_rss_mb_total"] = child_peak_mb
+    result["numba_cache"] = "cold (JIT included)" if args.cold_jit else "warm"
     print(json.dumps(result, indent=2))
     ok_time = result["prep_total_s"] <= 60.0
     ok_mem = result["peak_rss_mb_after_prep"] <= 2048.0
     print(
         f"prep {result['prep_total_s']:.1f} s (ingest {result['ingest_s']:.1f} s, grid "
         f"{result['grid_build_s']:.1f} s), peak RSS {result['peak_rss_mb_after_prep']:.0f} MB "
-        f"for {result['triangles']} triangles at {args.spacing_mm} mm -> "
+        f"for {result['triangles']} triangles at {args.spacing_mm} mm, numba cache "
+        f"{'cold' if args.cold_jit else 'warm'} -> "
         f"{'OK' if ok_time and ok_mem else 'OVER TARGET'} (<= 60 s, <= 2048 MB)"
     )
 

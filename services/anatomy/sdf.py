@@ -452,8 +452,9 @@ def polyline_min_clearance(
 ) -> float:
     """Lower bound of the field over the whole continuous polyline (N, 3).
 
-    Segments are sampled every <= ``step_mm``; between samples the Lipschitz bound of the
-    two neighbours applies, so the result holds for every point of the polyline.
+    Segments are sampled every <= ``step_mm`` (the grid spacing if ``step_mm <= 0``);
+    between samples the Lipschitz bound of the two neighbours applies, so the result holds
+    for every point of the polyline.
     """
     n = points.shape[0]
     p = np.empty(3)
@@ -463,7 +464,7 @@ def polyline_min_clearance(
         a = points[s]
         b = points[s + 1]
         seg = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
-        m = max(1, math.ceil(seg / step_mm))
+        m = max(1, math.ceil(seg / (step_mm if step_mm > 0.0 else spacing)))
         piece = seg / m
         for q in range(1, m + 1):
             t = q / m
@@ -496,7 +497,7 @@ def polyline_clear(
         a = points[s]
         b = points[s + 1]
         seg = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
-        m = max(1, math.ceil(seg / step_mm))
+        m = max(1, math.ceil(seg / (step_mm if step_mm > 0.0 else spacing)))
         piece = seg / m
         for q in range(1, m + 1):
             t = q / m
@@ -525,7 +526,7 @@ def arc_min_clearance(
 
     Chord length <= arc length, so the Lipschitz argument uses the arc-length step.
     """
-    m = max(1, math.ceil(length_mm / step_mm))
+    m = max(1, math.ceil(length_mm / (step_mm if step_mm > 0.0 else spacing)))
     piece = length_mm / m
     p = np.empty(3)
     prev = grid_lower_bound_mm(values, origin, spacing, start)
@@ -554,7 +555,7 @@ def arc_clear(
     step_mm: float,
 ) -> bool:
     """True if the field is certainly >= ``required_mm`` along the arc (early exit)."""
-    m = max(1, math.ceil(length_mm / step_mm))
+    m = max(1, math.ceil(length_mm / (step_mm if step_mm > 0.0 else spacing)))
     piece = length_mm / m
     p = np.empty(3)
     prev = grid_lower_bound_mm(values, origin, spacing, start)
