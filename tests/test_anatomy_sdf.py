@@ -441,3 +441,9 @@ def test_hollow_obstacle_cavity_is_outside() -> None:
     band = np.abs(exact) <= g.band_mm
     np.testing.assert_allclose(v[band], exact[band], atol=1e-5)
     assert np.all(v[d_inner < -1e-9] > 0)  # the cavity is free space
+
+
+def test_warm_up_compiles_every_kernel() -> None:
+    assert sdf.warm_up() >= 0.0
+    for fn in (sdf.grid_clearance_mm, sdf.arc_clear, sdf._band_dist2, sdf._compose_field):
+        assert fn.signatures  # type: ignore[attr-defined]

@@ -976,3 +976,47 @@ def get_or_build_grid(
     )
     save_grid(grid, cache_dir, key)
     return grid
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every anatomy kernel on a tiny problem.
+
+    Call at worker start so no job pays JIT time; returns the seconds it took.
+    """
+    from services.anatomy import kernels
+
+    started = time.perf_counter()
+    s = 5.0
+    verts = np.array(
+        [[0, 0, 0], [s, 0, 0], [s, s, 0], [0, s, 0], [0, 0, s], [s, 0, s], [s, s, s], [0, s, s]],
+        dtype=np.float64,
+    )
+    faces = np.array(
+        [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+         [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]],
+        dtype=np.int64,
+    )  # fmt: skip
+    tris = np.ascontiguousarray(verts[faces])
+    origin = np.full(3, -2.0)
+    shape = (6, 6, 6)
+    values = signed_field(tris, tris, origin, 2.0, shape, band_mm=2.0, positive_inside=False)
+    pts = np.array([[1.0, 1.0, 1.0], [9.0, 2.0, 3.0]])
+    t = np.array([1.0, 0.0, 0.0])
+    b = np.array([0.0, 1.0, 0.0])
+    trilinear_many(values, origin, 2.0, pts)
+    lower_bounds_many(values, origin, 2.0, pts)
+    grid_clearance_mm(values, origin, 2.0, pts[0])
+    grid_boundary_depth_mm(values, origin, 2.0, pts[0])
+    polyline_min_clearance(values, origin, 2.0, pts, 0.5)
+    polyline_clear(values, origin, 2.0, pts, 1.0, 0.5)
+    arc_min_clearance(values, origin, 2.0, pts[1], t, b, 0.02, 3.0, 0.5)
+    arc_clear(values, origin, 2.0, pts[1], t, b, 0.02, 3.0, 1.0, 0.5)
+    centres = np.array([[0.0, 0.0, 0.0]])
+    radii = np.array([1.0])
+    kernels.spheres_point_clearance(centres, radii, pts[0])
+    kernels.spheres_segment_clearance(centres, radii, pts[0], pts[1])
+    kernels.spheres_polyline_min_clearance(centres, radii, pts)
+    kernels.spheres_arc_min_clearance(centres, radii, pts[1], t, b, 0.02, 3.0)
+    kernels.winding_number(tris, pts[0])
+    kernels.winding_numbers(tris, pts)
+    return time.perf_counter() - started
