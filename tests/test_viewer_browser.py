@@ -68,7 +68,9 @@ def heat_pixels(px: np.ndarray) -> int:
     return int(np.count_nonzero((r > 140) & (r > b + 50) & (r > g)))
 
 
-def upload_anatomy(client: httpx.Client, auth: dict[str, str], redis_client: redis.Redis, tenant: str) -> str:
+def upload_anatomy(
+    client: httpx.Client, auth: dict[str, str], redis_client: redis.Redis, tenant: str
+) -> str:
     files = anatomy_files()
     resp = client.post(
         "/v1/anatomies",
@@ -104,28 +106,43 @@ def test_plan_viewer_live(
         # The key left the address bar (kept in session storage only).
         assert "key=" not in browser.execute("return location.href;")
         assert browser.execute("return document.body.dataset.bestIndex;") == "1"
-        browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame")
+        browser.wait_for(
+            "Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame"
+        )
 
         px = canvas_pixels(browser)
         differs = np.any(np.abs(px.astype(int) - BACKGROUND_RGB) > 12, axis=-1)
         assert differs.mean() > 0.01, f"canvas looks blank ({differs.mean():.4f} non-background)"
         assert heat_pixels(px) > 30, "no force-coloured tube pixels"
-        best_before = browser.execute("return document.querySelector('[data-testid=best-cost]').textContent;")
+        best_before = browser.execute(
+            "return document.querySelector('[data-testid=best-cost]').textContent;"
+        )
 
         # A better solution arrives from the "worker": over SSE, without reloading the page.
         plan.add(sols[2])
-        browser.wait_for("document.body.dataset.solutionCount === '3'", what="third solution over SSE")
+        browser.wait_for(
+            "document.body.dataset.solutionCount === '3'", what="third solution over SSE"
+        )
         assert browser.execute("return document.body.dataset.bestIndex;") == "2"
         assert browser.execute("return document.body.dataset.live;") == "1"
-        best_after = browser.execute("return document.querySelector('[data-testid=best-cost]').textContent;")
+        best_after = browser.execute(
+            "return document.querySelector('[data-testid=best-cost]').textContent;"
+        )
         peak = sols[2].cost.max_normal_force_mN_per_mm
         assert peak is not None
         assert best_after != best_before
         assert f"{float(f'{peak:.3g}'):g}" in best_after, (best_after, peak)
-        star = browser.execute("return document.querySelector('tr[data-index=\"2\"] td').textContent;")
+        star = browser.execute(
+            "return document.querySelector('tr[data-index=\"2\"] td').textContent;"
+        )
         assert "★" in star
         # The f_perp chart of the (followed) best solution has its curve drawn.
-        assert browser.execute("return document.querySelectorAll('[data-testid=chart-f] path').length;") >= 1
+        assert (
+            browser.execute(
+                "return document.querySelectorAll('[data-testid=chart-f] path').length;"
+            )
+            >= 1
+        )
 
         plan.finish()
         browser.wait_for("document.body.dataset.status === 'succeeded'", what="final status")
@@ -137,7 +154,9 @@ def test_plan_viewer_live(
         assert not errors, errors
 
 
-def test_plan_viewer_asks_for_key(api: Any, browser: Browser, redis_client: redis.Redis, tenant: str, api_key: Callable[..., str]) -> None:
+def test_plan_viewer_asks_for_key(
+    api: Any, browser: Browser, redis_client: redis.Redis, tenant: str, api_key: Callable[..., str]
+) -> None:
     """Without #key the page asks (401 from the API), then works with the key typed in."""
     key = api_key(tenant, "plans:read")
     plan = SeededPlan(redis_client, tenant, None)
@@ -155,24 +174,34 @@ def test_plan_viewer_asks_for_key(api: Any, browser: Browser, redis_client: redi
     assert not errors, errors
 
 
-def test_force_profile_viewer(api: Any, browser: Browser, tenant: str, api_key: Callable[..., str]) -> None:
+def test_force_profile_viewer(
+    api: Any, browser: Browser, tenant: str, api_key: Callable[..., str]
+) -> None:
     key = api_key(tenant, "models:read")
     browser.get(f"{api.url}/v1/force-profiles/viewer#key={key}")
     browser.wait_for("document.body.dataset.ready === '1'", what="page ready")
-    doc = json.loads(browser.execute("return document.querySelector('[data-testid=path-input]').value;"))
+    doc = json.loads(
+        browser.execute("return document.querySelector('[data-testid=path-input]').value;")
+    )
     browser.click("[data-testid=evaluate]")
     browser.wait_for("document.body.dataset.evaluations === '1'", what="evaluation drawn")
     page_peak = float(browser.execute("return document.body.dataset.peak;"))
 
     # Independent check: the same path under the parameters the server resolved.
     with httpx.Client(base_url=api.url, timeout=30) as client:
-        resp = client.post("/v1/force-profiles", headers={"Authorization": f"Bearer {key}"}, json=doc)
+        resp = client.post(
+            "/v1/force-profiles", headers={"Authorization": f"Bearer {key}"}, json=doc
+        )
         assert resp.status_code == 200, resp.text
     model = FrictionParameters.model_validate(resp.json()["parameters"]).to_model()
-    expected = evaluate(PathIn.model_validate(doc["path"]).to_domain(), model).max_normal_force_mN_per_mm
+    expected = evaluate(
+        PathIn.model_validate(doc["path"]).to_domain(), model
+    ).max_normal_force_mN_per_mm
     assert page_peak == pytest.approx(expected, rel=1e-9)
 
-    browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame")
+    browser.wait_for(
+        "Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame"
+    )
     px = canvas_pixels(browser)
     assert heat_pixels(px) > 30, "no force-coloured tube pixels"
     ARTIFACTS.mkdir(exist_ok=True)

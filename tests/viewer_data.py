@@ -8,6 +8,7 @@ shown what the planner would report, without running a planner for seconds per t
 from __future__ import annotations
 
 import io
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -69,7 +70,9 @@ def arc_solution(
             SegmentOut(
                 start_position_mm=(float(p[0]), float(p[1]), float(p[2])),
                 start_tangent=(float(t[0]), float(t[1]), float(t[2])),
-                bend_direction=(float(b[0]), float(b[1]), float(b[2])) if k > 0 else (0.0, 0.0, 0.0),
+                bend_direction=(float(b[0]), float(b[1]), float(b[2]))
+                if k > 0
+                else (0.0, 0.0, 0.0),
                 length_mm=length,
                 curvature_per_mm=k,
                 commands=SegmentCommands(
@@ -94,7 +97,8 @@ def arc_solution(
         else:
             p = p + t * length
     path = SegmentPath(
-        length_mm=np.array([s[0] for s in segments]), curvature_per_mm=np.array([s[1] for s in segments])
+        length_mm=np.array([s[0] for s in segments]),
+        curvature_per_mm=np.array([s[1] for s in segments]),
     )
     ev = evaluate(path, MODEL)
     prof = ev.profile
@@ -138,7 +142,9 @@ def sample_solutions() -> list[Solution]:
         arc_solution(i, 0.4 + 1.1 * i, segs, bends[i]) for i, segs in enumerate(SOLUTION_SEGMENTS)
     ]
     peaks = [s.cost.max_normal_force_mN_per_mm for s in sols]
-    assert all(a is not None and b is not None and b < a for a, b in zip(peaks, peaks[1:], strict=False)), peaks
+    assert all(a is not None and b is not None and b < a for a, b in itertools.pairwise(peaks)), (
+        peaks
+    )
     return sols
 
 
@@ -193,10 +199,27 @@ class SeededPlan:
         force = sol.cost.max_normal_force_mN_per_mm
         assert force is not None
         code, _ = self.store.add_solution(
-            self.tenant, self.id, self.attempt, self.count, force, sol.model_dump_json(), force, sol.cost.length_mm
+            self.tenant,
+            self.id,
+            self.attempt,
+            self.count,
+            force,
+            sol.model_dump_json(),
+            force,
+            sol.cost.length_mm,
         )
         assert code == 1, code
         self.count += 1
 
     def finish(self) -> None:
-        assert self.store.finish(self.tenant, self.id, self.anatomy_id, self.attempt, "succeeded", "time limit reached") == 1
+        assert (
+            self.store.finish(
+                self.tenant,
+                self.id,
+                self.anatomy_id,
+                self.attempt,
+                "succeeded",
+                "time limit reached",
+            )
+            == 1
+        )

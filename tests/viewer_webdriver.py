@@ -46,9 +46,14 @@ CHROMIUM_FLAGS = (
 
 def browser_missing_reason() -> str | None:
     if not CHROMIUM.exists():
-        return "Debian chromium not installed (/usr/bin/chromium): apt-get install -y chromium chromium-driver"
+        return (
+            "Debian chromium not installed (/usr/bin/chromium): "
+            "apt-get install -y chromium chromium-driver"
+        )
     if not CHROMEDRIVER.exists():
-        return "chromedriver not installed (/usr/bin/chromedriver): apt-get install -y chromium-driver"
+        return (
+            "chromedriver not installed (/usr/bin/chromedriver): apt-get install -y chromium-driver"
+        )
     return None
 
 
@@ -106,7 +111,9 @@ class Browser:
             raise
 
     def _call(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
-        r = self.http.request(method, path, json=body if body is not None else ({} if method == "POST" else None))
+        r = self.http.request(
+            method, path, json=body if body is not None else ({} if method == "POST" else None)
+        )
         payload = r.json()
         value = payload.get("value")
         if r.status_code != 200:
@@ -134,7 +141,9 @@ class Browser:
                 return last
             time.sleep(0.05)
         state = self.execute("return JSON.stringify(document.body ? document.body.dataset : null);")
-        raise AssertionError(f"timed out waiting for {what or expression} (last {last!r}; body data {state})")
+        raise AssertionError(
+            f"timed out waiting for {what or expression} (last {last!r}; body data {state})"
+        )
 
     def click(self, css: str) -> None:
         el = self._call("POST", self._s("/element"), {"using": "css selector", "value": css})
@@ -173,6 +182,9 @@ class Browser:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()

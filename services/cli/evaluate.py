@@ -109,6 +109,12 @@ def evaluate_command(
         float,
         typer.Option("--samples-per-mm", help="Density of the returned profile."),
     ] = DEFAULT_SAMPLES_PER_MM,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            "--plot", help="Also write a picture (.png/.svg/.pdf): shape by force, n(s), f_perp(s)."
+        ),
+    ] = None,
 ) -> None:
     """Evaluate the shaft-to-tissue force model on a path; print the result as JSON."""
     try:
@@ -118,6 +124,13 @@ def evaluate_command(
         path = load_path_json(path_json).to_domain()
         result = evaluate(path, model, samples_per_mm=samples_per_mm)
         out = ForceEvaluationOut.from_evaluation(result, model)
+        if plot is not None:
+            from services.plots import plot_evaluation
+
+            try:
+                plot_evaluation(path, result, model, plot)
+            except OSError as exc:
+                raise InputError(f"--plot {plot}: cannot write: {exc.strerror or exc}") from None
     except (InputError, ValueError) as exc:
         _fail(str(exc))
     except Exception as exc:  # a bug, still reported as one line per the CLI contract

@@ -201,6 +201,12 @@ def plan_command(
         Path | None, typer.Option("--grid-cache", help="directory for cached distance grids")
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress output")] = False,
+    plots: Annotated[
+        Path | None,
+        typer.Option(
+            "--plots", help="directory for PNGs: paths by force (xy/xz/yz), profile, cost"
+        ),
+    ] = None,
 ) -> None:
     """Plan a needle path for SCENE.json and write every improved solution to --out."""
     if objective is not None and objective not in ("force", "length"):
@@ -326,11 +332,24 @@ def plan_command(
         signal.signal(signal.SIGINT, previous)
     if out is not None:
         _write_atomic(out, outcome.model_dump_json() + "\n")
+    if plots is not None:
+        _write_plots(outcome, problem, anatomy, plots, log)
     log(f"{outcome.status}: {outcome.message}")
     if outcome.status == "cancelled":
         raise typer.Exit(EXIT_INTERRUPTED)
     if outcome.status == "no_solution":
         raise typer.Exit(EXIT_NO_SOLUTION)
+
+
+def _write_plots(outcome: Any, problem: Any, anatomy: Any, plots: Path, log: Any) -> None:
+    """After the result is safely written: a plotting failure must not lose the plan."""
+    from services.plots import plan_plots
+
+    try:
+        for written in plan_plots(outcome, problem, anatomy, plots):
+            log(f"wrote {written}")
+    except OSError as exc:
+        _fail(f"--plots {plots}: cannot write: {exc.strerror or exc}")
 
 
 __all__ = ["load_scene", "plan_command"]
