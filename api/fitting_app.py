@@ -26,9 +26,14 @@ TAGS = [
 
 
 def _routers() -> list[APIRouter]:
-    from api.routers import fitting_datasets, fitting_fits, fitting_parameter_sets
+    from api.routers import audit, fitting_datasets, fitting_fits, fitting_parameter_sets
 
-    return [fitting_datasets.router, fitting_fits.router, fitting_parameter_sets.router]
+    return [
+        fitting_datasets.router,
+        fitting_fits.router,
+        fitting_parameter_sets.router,
+        audit.router,
+    ]
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -15,9 +15,9 @@ DESCRIPTION = (
 
 
 def _routers() -> list[APIRouter]:
-    from api.routers import anatomies, force_profiles, plans, viewer
+    from api.routers import anatomies, audit, force_profiles, plans, viewer
 
-    return [anatomies.router, plans.router, force_profiles.router, viewer.router]
+    return [anatomies.router, plans.router, force_profiles.router, viewer.router, audit.router]
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -67,6 +67,7 @@ from services.cli import evaluate as _evaluate  # noqa: E402
 app.command(name="evaluate")(_evaluate.evaluate_command)
 app.command(name="plan")(__import__("services.cli.plan", fromlist=["plan_command"]).plan_command)
 __import__("services.cli.serve", fromlist=["register"]).register(app)  # serve, demo
+__import__("services.cli.keys", fromlist=["register"]).register(app)  # keys create/revoke/list
 app.command(name="synth")(__import__("services.cli.synth").cli.synth.synth_command)
 app.command(name="fit")(__import__("services.cli.fit").cli.fit.fit_command)
 

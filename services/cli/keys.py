@@ -1,0 +1,139 @@
+"""``capstan keys create|revoke|list``: API keys in the Redis of ``REDIS_URL``.
+
+``create`` prints the new key (``cap_key_..._...``) as the only line on stdout, so scripts can
+capture it (``KEY=$(capstan keys create ...)``); everything else goes to stderr. Only the
+sha256 of the secret is stored: a lost key cannot be recovered, only revoked and replaced.
+Both writes land in the audit trail (actor ``cli``). Bad input exits 2, an unknown key 1.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Annotated, NoReturn
+
+import redis
+import typer
+
+from services.settings import ALL_SCOPES, get_settings
+from services.stores import audit
+from services.stores.api_keys import ApiKeyError, ApiKeyStore, parse_token
+from services.stores.keys import get_keys, is_valid_id
+
+EXIT_NOT_FOUND = 1
+EXIT_BAD_INPUT = 2
+EXIT_UNAVAILABLE = 3
+CLI_ACTOR = "cli"
+
+keys_app = typer.Typer(
+    name="keys",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="Create, revoke and list API keys (Redis of REDIS_URL).",
+)
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
+    typer.echo(f"Error: {' '.join(message.split())}", err=True)
+    raise typer.Exit(code)
+
+
+def _client() -> redis.Redis:
+    """Sync client on REDIS_URL; fails with one line when unset or unreachable."""
+    get_settings.cache_clear()
+    url = get_settings().redis_url
+    if not url:
+        _fail(
+            "REDIS_URL is not set; export the URL of the service's Redis (with `capstan serve`, "
+            "the `redis:` line it prints on stderr)"
+        )
+    client = redis.Redis.from_url(url, decode_responses=True, socket_connect_timeout=5)
+    try:
+        client.ping()
+    except redis.RedisError as exc:
+        _fail(f"cannot reach Redis at REDIS_URL ({type(exc).__name__})", EXIT_UNAVAILABLE)
+    return client
+
+
+def _key_id(value: str) -> str:
+    """Accept either a key ID (``key_...``) or a whole key (``cap_key_..._secret``)."""
+    parsed = parse_token(value)
+    if parsed is not None:
+        return parsed[0]
+    if is_valid_id(value, "apikey"):
+        return value
+    _fail("give a key ID (key_...) or the whole API key (cap_key_...)")
+
+
+@keys_app.command("create")
+def create_command(
+    tenant: Annotated[str, typer.Option(help="Tenant (hospital) the key acts for.")],
+    scopes: Annotated[
+        str, typer.Option(help=f"Comma-separated scopes: {', '.join(sorted(ALL_SCOPES))}.")
+    ],
+    label: Annotated[
+        str, typer.Option(help="Operator note (who/what uses the key); no patient data.")
+    ] = "",
+) -> None:
+    """Create an API key; prints it once on stdout (only its hash is stored)."""
+    wanted = {s.strip() for s in scopes.split(",") if s.strip()}
+    unknown = wanted - ALL_SCOPES
+    if unknown:
+        _fail(f"unknown scope(s) {', '.join(sorted(unknown))}; use {', '.join(sorted(ALL_SCOPES))}")
+    if len(label) > 200:
+        _fail("--label must be at most 200 characters")
+    with _client() as client:
+        try:
+            token, rec = ApiKeyStore(client, get_keys()).create(tenant, wanted, label=label)
+        except ApiKeyError as exc:
+            _fail(f"--tenant/--scopes: {exc}")
+        audit.record(client, CLI_ACTOR, rec.tenant, "apikey.create", rec.key_id, keys=get_keys())
+    typer.echo(
+        f"created {rec.key_id} for tenant {rec.tenant} with scopes {','.join(sorted(rec.scopes))}",
+        err=True,
+    )
+    sys.stdout.write(token + "\n")
+    sys.stdout.flush()
+
+
+@keys_app.command("revoke")
+def revoke_command(
+    key: Annotated[str, typer.Argument(help="Key ID (key_...) or the whole API key.")],
+) -> None:
+    """Revoke a key: every later request with it answers 401."""
+    key_id = _key_id(key)
+    with _client() as client:
+        store = ApiKeyStore(client, get_keys())
+        rec = store.get(key_id)
+        if rec is None:
+            _fail(f"no API key {key_id}", EXIT_NOT_FOUND)
+        if rec.revoked_at is None:
+            store.revoke(key_id)
+            audit.record(client, CLI_ACTOR, rec.tenant, "apikey.revoke", key_id, keys=get_keys())
+            typer.echo(f"revoked {key_id} (tenant {rec.tenant})", err=True)
+        else:
+            typer.echo(f"{key_id} was already revoked", err=True)
+
+
+@keys_app.command("list")
+def list_command(
+    tenant: Annotated[str | None, typer.Option(help="Only this tenant's keys.")] = None,
+) -> None:
+    """One line per key: ID, tenant, scopes, created, revoked (never the secret)."""
+    with _client() as client:
+        records = ApiKeyStore(client, get_keys()).list(tenant)
+    for rec in records:
+        created = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(rec.created_at))
+        revoked = (
+            time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(rec.revoked_at))
+            if rec.revoked_at
+            else "-"
+        )
+        typer.echo(
+            f"{rec.key_id}\t{rec.tenant}\t{','.join(sorted(rec.scopes))}\t{created}\t{revoked}"
+        )
+
+
+def register(app: typer.Typer) -> None:
+    """Called from services/cli/main.py (one line)."""
+    app.add_typer(keys_app, name="keys")
