@@ -307,7 +307,8 @@ def start_worker(
         fh.close()
         sp = ServiceProc(proc, log, name=f"worker-{n}")
         _procs.append(sp)
-        sp.extra["hostname"] = wait_worker(redis_url, sp, queues, timeout_s, set())
+        url = (env or {}).get("REDIS_URL", redis_url)
+        sp.extra["hostname"] = wait_worker(url, sp, queues, timeout_s, set())
         return sp
 
     return start

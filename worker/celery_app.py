@@ -57,7 +57,10 @@ def make_celery() -> Celery:
         task_reject_on_worker_lost=True,
         task_acks_on_failure_or_timeout=True,
         worker_prefetch_multiplier=1,
-        worker_cancel_long_running_tasks_on_connection_loss=True,
+        # A Redis restart must not kill running jobs: task code retries through the outage
+        # (worker_redis) and finishes; the late ack may be lost, so the message comes back
+        # after the visibility timeout and is skipped (job already terminal).
+        worker_cancel_long_running_tasks_on_connection_loss=False,
         task_soft_time_limit=s.soft_time_limit_s(longest_s),
         task_time_limit=s.hard_time_limit_s(longest_s),
         broker_connection_retry_on_startup=True,

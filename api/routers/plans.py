@@ -80,6 +80,9 @@ class PlanOut(BaseModel):
     solution_count: int
     best: BestCost | None
     attempts: int
+    """Deliveries that started running (more than 1 after a worker stopped or handed back)."""
+    worker_losses: int
+    """Deliveries whose worker died mid-job (the job fails after CAPSTAN_MAX_JOB_ATTEMPTS)."""
     links: dict[str, str]
 
 
@@ -118,6 +121,7 @@ def plan_out(rec: PlanRecord) -> PlanOut:
         solution_count=rec.solution_count,
         best=best,
         attempts=rec.attempt,
+        worker_losses=rec.crashes,
         links={
             "self": base,
             "solutions": base + "/solutions",

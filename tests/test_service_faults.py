@@ -1,0 +1,278 @@
+"""Injected faults with real processes: worker kill -9 / SIGTERM, Redis restart, API restart.
+
+Runs against its own Redis (a module-private server) so killing workers cannot disturb the
+session's shared planning service.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import signal
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import httpx
+import psutil
+import pytest
+import redis
+
+from services.stores.embedded import EmbeddedRedis
+from services.stores.keys import get_keys
+from tests.test_service_plans import scene, sse_events
+
+pytestmark = pytest.mark.slow
+
+TENANT = "faults"
+
+
+@pytest.fixture(scope="module")
+def fault_redis(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmbeddedRedis]:
+    server = EmbeddedRedis(tmp_path_factory.mktemp("fault-redis"))
+    server.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def fenv(fault_redis: EmbeddedRedis) -> dict[str, str]:
+    return {"REDIS_URL": fault_redis.url, "CAPSTAN_MAX_JOB_ATTEMPTS": "3"}
+
+
+@pytest.fixture(scope="module")
+def fapi(start_api: Callable[..., Any], fenv: dict[str, str]) -> Any:
+    return start_api("api.planning_app:create_app", env=fenv)
+
+
+@pytest.fixture(scope="module")
+def fauth(fault_redis: EmbeddedRedis) -> dict[str, str]:
+    from services.stores.api_keys import ApiKeyStore
+
+    client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
+    token, _ = ApiKeyStore(client).create(TENANT, {"plans:read", "plans:write"})
+    client.close()
+    return {"Authorization": f"Bearer {token}"}
+
+
+def job_hash(url: str, plan_id: str) -> dict[str, str]:
+    client = redis.Redis.from_url(url, decode_responses=True)
+    try:
+        return client.hgetall(get_keys().plan(TENANT, plan_id))  # type: ignore[return-value]
+    finally:
+        client.close()
+
+
+def wait_for(pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def status(c: httpx.Client, auth: dict[str, str], plan_id: str) -> dict[str, Any]:
+    r = c.get(f"/v1/plans/{plan_id}", headers=auth)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def final(c: httpx.Client, auth: dict[str, str], plan_id: str, timeout_s: float) -> dict[str, Any]:
+    return wait_for(
+        lambda: (s := status(c, auth, plan_id))["status"] not in ("queued", "running") and s,
+        timeout_s,
+        f"{plan_id} to finish",
+    )
+
+
+def assert_solutions_intact(
+    c: httpx.Client, auth: dict[str, str], plan_id: str
+) -> list[dict[str, Any]]:
+    sols: list[dict[str, Any]] = c.get(
+        f"/v1/plans/{plan_id}/solutions", params={"limit": 500}, headers=auth
+    ).json()["items"]
+    assert [s["index"] for s in sols] == list(range(len(sols)))
+    costs = [s["cost"]["max_normal_force_mN_per_mm"] for s in sols]
+    assert all(b < a for a, b in itertools.pairwise(costs)), costs
+    return sols
+
+
+def pool_child(worker: Any) -> psutil.Process:
+    children = psutil.Process(worker.pid).children()
+    assert children, "prefork pool child not found"
+    return children[0]
+
+
+def test_kill_9_of_the_planning_process_redelivers_once(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    worker = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        plan = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=6, seed=21), headers=fauth
+        ).json()
+        wait_for(lambda: status(c, fauth, plan["id"])["solution_count"] >= 2, 20, "2 solutions")
+        before = status(c, fauth, plan["id"])["solution_count"]
+        pool_child(worker).kill()  # SIGKILL mid-job
+        done = final(c, fauth, plan["id"], 30)
+        assert done["status"] == "succeeded", done
+        assert done["attempts"] == 2 and done["worker_losses"] == 1
+        sols = assert_solutions_intact(c, fauth, plan["id"])
+        assert len(sols) >= before == len({json.dumps(s["points_mm"]) for s in sols[:before]})
+        # the redelivered run continued the same budget instead of starting a fresh one
+        assert done["progress"]["elapsed_s"] <= 6 + 1.5
+    worker.stop()
+
+
+def test_a_job_whose_worker_keeps_dying_fails_with_a_reason(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    worker = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        plan = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=60, seed=8), headers=fauth
+        ).json()
+        for attempt in (1, 2, 3):
+
+            def running(a: int = attempt) -> bool:
+                return (
+                    job_hash(fault_redis.url, plan["id"]).get("attempt") == str(a)
+                    and status(c, fauth, plan["id"])["status"] == "running"
+                )
+
+            wait_for(
+                running,
+                30,
+                f"attempt {attempt} running",
+            )
+            time.sleep(0.3)
+            pool_child(worker).kill()
+        done = final(c, fauth, plan["id"], 30)
+        assert done["status"] == "failed" and "stopped unexpectedly 3 time(s)" in done["message"]
+        assert done["worker_losses"] == 3
+        assert_solutions_intact(c, fauth, plan["id"])
+        # the worker itself survived and takes new work
+        nxt = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=0.5, seed=2), headers=fauth
+        ).json()
+        assert final(c, fauth, nxt["id"], 30)["status"] == "succeeded"
+    worker.stop()
+
+
+def test_sigterm_hands_the_job_back_and_it_completes_elsewhere(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    a = start_worker(queues=("planning",), env=fenv)
+    b = start_worker(queues=("planning",), env=fenv)
+    by_host = {a.extra["hostname"]: a, b.extra["hostname"]: b}
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        plan = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=5, seed=4), headers=fauth
+        ).json()
+        wait_for(lambda: status(c, fauth, plan["id"])["solution_count"] >= 1, 20, "a solution")
+        first = by_host[job_hash(fault_redis.url, plan["id"])["worker"]]
+        other = b if first is a else a
+        t0 = time.monotonic()
+        first.proc.send_signal(signal.SIGTERM)  # warm shutdown of the main process
+        first.proc.wait(15)
+        assert time.monotonic() - t0 < 10  # handed back, not waited out
+        done = final(c, fauth, plan["id"], 30)
+        assert done["status"] == "succeeded" and done["attempts"] == 2
+        assert done["worker_losses"] == 0
+        assert job_hash(fault_redis.url, plan["id"])["worker"] == other.extra["hostname"]
+        assert_solutions_intact(c, fauth, plan["id"])
+    other.stop()
+
+
+def test_api_restart_while_following_sse_resumes_without_gap_or_duplicate(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_api: Callable[..., Any],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    worker = start_worker(queues=("planning",), env=fenv)
+    api = start_api("api.planning_app:create_app", env=fenv)
+    with httpx.Client(timeout=10) as c:
+        plan = c.post(
+            api.url + "/v1/plans", json=scene("force", time_limit_s=4, seed=9), headers=fauth
+        ).json()
+        url = f"/v1/plans/{plan['id']}/events"
+        seen: list[dict[str, str]] = []
+        for ev in sse_events(c, api.url + url, fauth):
+            seen.append(ev)
+            if len(seen) >= 5:
+                api.signal(signal.SIGKILL)  # the API dies under the client
+                break
+        api2 = start_api("api.planning_app:create_app", env=fenv)
+        rest = list(sse_events(c, api2.url + url, {**fauth, "Last-Event-ID": seen[-1]["id"]}))
+        ids = [e["id"] for e in seen + rest]
+        client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
+        stored = [eid for eid, _ in client.xrange(get_keys().plan_events(TENANT, plan["id"]))]  # type: ignore[union-attr]
+        client.close()
+        assert ids == stored and json.loads(rest[-1]["data"])["final"] is True
+    api2.stop()
+    worker.stop()
+
+
+def test_redis_restart_mid_job_keeps_data_and_answers_503_while_down(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    worker = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        done = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=0.5, seed=1), headers=fauth
+        ).json()
+        finished = final(c, fauth, done["id"], 20)
+        sols_before = assert_solutions_intact(c, fauth, done["id"])
+        running = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=6, seed=3), headers=fauth
+        ).json()
+        wait_for(lambda: status(c, fauth, running["id"])["solution_count"] >= 1, 20, "a solution")
+        time.sleep(1.2)  # let everysec fsync what was written so far
+
+        fault_redis.stop()
+        r = c.get(f"/v1/plans/{done['id']}", headers=fauth)
+        assert r.status_code == 503 and int(r.headers["retry-after"]) >= 1
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert c.get("/readyz").status_code == 503
+        time.sleep(1.0)
+        fault_redis.start()
+
+        again = wait_for(
+            lambda: (
+                (x := c.get(f"/v1/plans/{done['id']}", headers=fauth)).status_code == 200
+                and x.json()
+            ),
+            15,
+            "API to answer again",
+        )
+        assert (
+            again["status"] == finished["status"]
+            and again["solution_count"] == finished["solution_count"]
+        )
+        assert assert_solutions_intact(c, fauth, done["id"]) == sols_before
+        end = final(c, fauth, running["id"], 40)
+        assert end["status"] in ("succeeded", "failed"), end
+        assert end["solution_count"] >= 1
+        assert_solutions_intact(c, fauth, running["id"])
+    worker.stop()
