@@ -23,6 +23,10 @@ interface Tube {
   mesh: THREE.Mesh<THREE.BufferGeometry, THREE.MeshBasicMaterial>;
   values: number[] | null;
   ringCount: number;
+  points: Vec3[];
+  radius: number;
+  /** Cyan rim (a colour the heat map does not use) behind the best path: it is the darkest (lowest force) and must still stand out. */
+  halo: THREE.Mesh<THREE.BufferGeometry, THREE.MeshBasicMaterial> | null;
 }
 
 export class SceneView {
@@ -40,7 +44,7 @@ export class SceneView {
 
   constructor(private readonly container: HTMLElement) {
     try {
-      this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+      this.renderer = new THREE.WebGLRenderer({ antialias: true });
     } catch (err) {
       this.available = false;
       const msg = document.createElement("div");
@@ -166,7 +170,7 @@ export class SceneView {
     const geometry = tubeGeometry(points, radius);
     const mesh = new THREE.Mesh(geometry, new THREE.MeshBasicMaterial({ vertexColors: true }));
     mesh.userData.tubeId = id;
-    const tube: Tube = { mesh, values, ringCount: points.length };
+    const tube: Tube = { mesh, values, ringCount: points.length, points, radius, halo: null };
     this.tubes.set(id, tube);
     this.colourTube(tube, vmax);
     this.scene.add(mesh);
@@ -179,6 +183,7 @@ export class SceneView {
     this.scene.remove(old.mesh);
     old.mesh.geometry.dispose();
     old.mesh.material.dispose();
+    this.setHalo(old, false);
     this.tubes.delete(id);
   }
 
@@ -197,7 +202,22 @@ export class SceneView {
     m.depthWrite = opacity === 1;
     m.needsUpdate = true;
     t.mesh.renderOrder = style.emphasis === "other" ? 3 : 4;
+    this.setHalo(t, style.emphasis === "best");
     this.requestRender();
+  }
+
+  private setHalo(t: Tube, on: boolean): void {
+    if (on && !t.halo) {
+      const material = new THREE.MeshBasicMaterial({ color: 0x22d3ee, side: THREE.BackSide });
+      t.halo = new THREE.Mesh(tubeGeometry(t.points, t.radius * 1.25), material);
+      t.halo.renderOrder = 4;
+      this.scene.add(t.halo);
+    } else if (!on && t.halo) {
+      this.scene.remove(t.halo);
+      t.halo.geometry.dispose();
+      t.halo.material.dispose();
+      t.halo = null;
+    }
   }
 
   private colourTube(t: Tube, vmax: number): void {
