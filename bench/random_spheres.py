@@ -178,10 +178,13 @@ def summarize(rows: list[dict[str, Any]], checkpoints: list[float]) -> str:
         its = [by_env[e][obj]["iterations"] for e in envs if obj in by_env[e]]
         wall = [by_env[e][obj]["wall_s"] for e in envs if obj in by_env[e]]
         if its:
+            per_run = statistics.median([i / w for i, w in zip(its, wall, strict=True)])
+            restarts = statistics.median(
+                [by_env[e][obj]["restarts"] for e in envs if obj in by_env[e]]
+            )
             lines.append(
                 f"iterations/s ({obj} planner): {sum(its) / sum(wall):,.0f} "
-                f"(median per run {statistics.median([i / w for i, w in zip(its, wall, strict=True)]):,.0f}); "
-                f"restarts median {statistics.median([by_env[e][obj]['restarts'] for e in envs if obj in by_env[e]])}"
+                f"(median per run {per_run:,.0f}); restarts median {restarts}"
             )
     for t in checkpoints:
         fr: list[float] = []

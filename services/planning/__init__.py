@@ -51,4 +51,10 @@ def warmup() -> float:
         search.step(200)
         search.drop(max(1, search.n - 1)) if search.n > 1 else None
         rgrrt.prune(search.F, search.parent, search.n, 1e9, 1e9, search.F[0, : search.n], False)
+    try:  # the optional OMPL ALG's compiled helpers
+        from services.planning.ompl_alg import warmup_kernels
+    except ImportError:  # pragma: no cover - ompl not installed
+        pass
+    else:
+        warmup_kernels(prepare(problem))
     return time.monotonic() - t0

@@ -232,6 +232,9 @@ class _Runner:
                 self.on_progress(self.progress())
                 next_progress = self.elapsed() + PROGRESS_INTERVAL_S
         progress = self.progress()
+        close = getattr(alg, "close", None)
+        if close is not None:
+            close()
         if self.on_progress is not None:
             self.on_progress(progress)
         n = len(self.solutions)

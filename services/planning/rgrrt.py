@@ -326,7 +326,9 @@ def _edge(
     ux = F[UX, j]
     uy = F[UY, j]
     uz = F[UZ, j]
-    k, length, phi, nx, ny, nz, dist = arc_to_point(F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, x, y, z)
+    k, length, phi, nx, ny, nz, _dist = arc_to_point(
+        F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, x, y, z
+    )
     if not phi < 0.5 * math.pi:
         return math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     return k, length, ux, uy, uz, nx, ny, nz
@@ -372,7 +374,9 @@ def _root_arc(
     ux = ax * cos_phi + e2x * c + e3x * s
     uy = ay * cos_phi + e2y * c + e3y * s
     uz = az * cos_phi + e2z * c + e3z * s
-    k, length, phi, nx, ny, nz, dist = arc_to_point(F[PX, 0], F[PY, 0], F[PZ, 0], ux, uy, uz, x, y, z)
+    k, length, phi, nx, ny, nz, _dist = arc_to_point(
+        F[PX, 0], F[PY, 0], F[PZ, 0], ux, uy, uz, x, y, z
+    )
     if not (phi < 0.5 * math.pi and k <= kmax):
         return 0.0, d, ax, ay, az, 0.0, 0.0, 0.0
     return k, length, ux, uy, uz, nx, ny, nz
