@@ -22,7 +22,7 @@ from PIL import Image
 from schemas.forcemodel import FrictionParameters, PathIn
 from services.forcemodel.evaluate import evaluate
 from services.stores.anatomies import AnatomyStore
-from tests.viewer_data import SeededPlan, anatomy_files, sample_solutions
+from tests.viewer_data import SeededPlan, anatomy_files, arc_solution, sample_solutions
 from tests.viewer_webdriver import Browser, browser_missing_reason
 
 pytestmark = [
@@ -62,10 +62,23 @@ def canvas_pixels(browser: Browser) -> np.ndarray:
     return np.asarray(img.crop((x, y, x + w, y + h)))
 
 
-def heat_pixels(px: np.ndarray) -> int:
-    """Pixels coloured like the heat map's warm half (inferno ~0.4-1: red/orange/yellow)."""
+def warm_heat_pixels(px: np.ndarray) -> int:
+    """Opaque tube pixels from the light half of inferno (orange to yellow, ~0.7-0.95)."""
     r, g, b = (px[..., i].astype(int) for i in range(3))
-    return int(np.count_nonzero((r > 140) & (r > b + 50) & (r > g)))
+    return int(np.count_nonzero((r > 200) & (g > 90) & (b < 60)))
+
+
+def dark_heat_pixels(px: np.ndarray) -> int:
+    """Tube pixels from the dark (low-force) end of inferno: black to purple. Nothing else in
+    the scene (grey background, reddish obstacles, markers, white box) is that dark."""
+    r, g, b = (px[..., i].astype(int) for i in range(3))
+    return int(np.count_nonzero((g < 40) & (np.maximum(r, b) < 130)))
+
+
+def cyan_pixels(px: np.ndarray) -> int:
+    """The rim drawn around the best path."""
+    r, g, b = (px[..., i].astype(int) for i in range(3))
+    return int(np.count_nonzero((r < 100) & (g > 170) & (b > 190)))
 
 
 def upload_anatomy(
@@ -113,7 +126,8 @@ def test_plan_viewer_live(
         px = canvas_pixels(browser)
         differs = np.any(np.abs(px.astype(int) - BACKGROUND_RGB) > 12, axis=-1)
         assert differs.mean() > 0.01, f"canvas looks blank ({differs.mean():.4f} non-background)"
-        assert heat_pixels(px) > 30, "no force-coloured tube pixels"
+        assert dark_heat_pixels(px) > 30, "no force-coloured tube pixels"
+        assert cyan_pixels(px) > 20, "the best path is not highlighted"
         best_before = browser.execute(
             "return document.querySelector('[data-testid=best-cost]').textContent;"
         )
@@ -136,6 +150,11 @@ def test_plan_viewer_live(
             "return document.querySelector('tr[data-index=\"2\"] td').textContent;"
         )
         assert "★" in star
+        # ... and the 3D view was redrawn with it.
+        browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0")
+        after = canvas_pixels(browser)
+        changed = np.any(np.abs(after.astype(int) - px.astype(int)) > 30, axis=-1)
+        assert changed.sum() > 50, "the 3D view did not change for the new best path"
         # The f_perp chart of the (followed) best solution has its curve drawn.
         assert (
             browser.execute(
@@ -203,8 +222,43 @@ def test_force_profile_viewer(
         "Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame"
     )
     px = canvas_pixels(browser)
-    assert heat_pixels(px) > 30, "no force-coloured tube pixels"
+    assert warm_heat_pixels(px) > 30 and dark_heat_pixels(px) > 30, "no heat-map tube pixels"
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer-force-profile.png").write_bytes(browser.screenshot_png())
+    errors = severe(browser.console())
+    assert not errors, errors
+
+
+def test_length_plan_without_force_model(
+    api: Any, browser: Browser, redis_client: redis.Redis, tenant: str, api_key: Callable[..., str]
+) -> None:
+    """A length plan without friction has no profile: grey tubes, the colour bar says so."""
+    key = api_key(tenant, "plans:read")
+    plan = SeededPlan(redis_client, tenant, None, objective="length")
+    for i in range(3):
+        s = arc_solution(i, 0.5 + i, [(20.0, 0.0), (30.0, 0.01), (40.0 - 3 * i, 0.0)])
+        plan.add(
+            s.model_copy(
+                update={
+                    "objective": "length",
+                    "profile": None,
+                    "cost": s.cost.model_copy(update={"max_normal_force_mN_per_mm": None}),
+                }
+            )
+        )
+    browser.get(f"{api.url}/v1/plans/{plan.id}/viewer#key={key}")
+    browser.wait_for("document.body.dataset.solutionCount === '3'", what="three solutions")
+    note = browser.execute("return document.querySelector('[data-testid=colour-bar]').textContent;")
+    assert "no force model" in note
+    title = browser.execute(
+        "return document.querySelector('[data-testid=chart-cost] svg').ariaLabel;"
+    )
+    assert title == "Best length against time"
+    browser.wait_for(
+        "Number(document.querySelector('.viewbox').dataset.frames) > 0", what="a frame"
+    )
+    px = canvas_pixels(browser)
+    assert dark_heat_pixels(px) == 0 and warm_heat_pixels(px) == 0  # not a heat map
+    assert cyan_pixels(px) > 20
     errors = severe(browser.console())
     assert not errors, errors

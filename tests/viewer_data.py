@@ -35,15 +35,16 @@ MODEL = get_preset("shear-double")
 ENTRY_MM = (30.0, 30.0, 4.0)
 
 
-def problem() -> PlanningProblem:
+def problem(objective: str = "force") -> PlanningProblem:
+    friction = FrictionParameters.from_model(MODEL).model_dump() if objective == "force" else None
     return PlanningProblem.model_validate(
         {
             "workspace": {"min_mm": [0, 0, 0], "max_mm": [60, 60, 100]},
             "spheres": [{"center_mm": [38, 30, 50], "radius_mm": 5.0}],
             "target": {"position_mm": [30, 30, 92], "approach_direction": [0, 0, 1]},
             "insertion": {"position_mm": list(ENTRY_MM), "max_angle_deg": 45},
-            "objective": "force",
-            "friction": FrictionParameters.from_model(MODEL).model_dump(),
+            "objective": objective,
+            "friction": friction,
             "time_limit_s": 60.0,
             "seed": 1,
         }
@@ -170,12 +171,15 @@ def anatomy_files() -> list[tuple[str, bytes, str, str]]:
 class SeededPlan:
     """A running plan (attempt 1) in the store; add solutions and finish it like a worker."""
 
-    def __init__(self, client: redis.Redis, tenant: str, anatomy_id: str | None) -> None:
+    def __init__(
+        self, client: redis.Redis, tenant: str, anatomy_id: str | None, objective: str = "force"
+    ) -> None:
         self.store = PlanStore(client)
         self.tenant = tenant
         self.anatomy_id = anatomy_id
         self.id = new_id("plan")
-        prob = problem()
+        prob = problem(objective)
+        self.objective = objective
         res = self.store.submit(
             tenant,
             self.id,
@@ -197,13 +201,14 @@ class SeededPlan:
 
     def add(self, sol: Solution) -> None:
         force = sol.cost.max_normal_force_mN_per_mm
-        assert force is not None
+        cost = force if self.objective == "force" else sol.cost.length_mm
+        assert cost is not None
         code, _ = self.store.add_solution(
             self.tenant,
             self.id,
             self.attempt,
             self.count,
-            force,
+            cost,
             sol.model_dump_json(),
             force,
             sol.cost.length_mm,

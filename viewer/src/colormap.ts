@@ -23,4 +23,4 @@ export function cssColour(t: number): string {
 }
 
 /** Colour of a path without a force model (length objective without friction parameters). */
-export const NO_FORCE_RGB: [number, number, number] = [0.55, 0.6, 0.66];
+export const NO_FORCE_RGB: [number, number, number] = [0.86, 0.87, 0.89];

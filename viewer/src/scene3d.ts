@@ -290,7 +290,7 @@ function tubeGeometry(points: Vec3[], radius: number): THREE.BufferGeometry {
       const b = i * RADIAL_SEGMENTS + ((j + 1) % RADIAL_SEGMENTS);
       const c = a + RADIAL_SEGMENTS;
       const d = b + RADIAL_SEGMENTS;
-      index.push(a, c, b, b, c, d);
+      index.push(a, b, c, b, d, c); // counter-clockwise seen from outside: normals point out
     }
   }
   const g = new THREE.BufferGeometry();
