@@ -70,6 +70,7 @@ __import__("services.cli.serve", fromlist=["register"]).register(app)  # serve, 
 __import__("services.cli.keys", fromlist=["register"]).register(app)  # keys create/revoke/list
 app.command(name="synth")(__import__("services.cli.synth").cli.synth.synth_command)
 app.command(name="fit")(__import__("services.cli.fit").cli.fit.fit_command)
+app.command(name="phantom")(__import__("services.cli.phantom").cli.phantom.phantom_command)
 
 if __name__ == "__main__":
     app()
