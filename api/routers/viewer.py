@@ -283,19 +283,23 @@ def _display_stl(
     meta = next((s for s in rec.structures if s["name"] == structure), None)
     if meta is None:
         return None
-    key = (str(meta["content_sha256"]), max_triangles)
+    key = (f"{meta['content_sha256']}:{meta['role']}", max_triangles)
     hit = _cache.get(key)
     if hit is not None:
         return hit
-    try:
-        upload = next(u for u in store.mesh_uploads(tenant, anatomy_id) if u.structure == structure)
-    except (KeyError, StopIteration):
+    index = next((i for i, f in enumerate(rec.files) if f["structure"] == structure), None)
+    if index is None:
         return None
+    # Only this structure's bytes (an anatomy can hold many large meshes).
+    data = request.app.state.redis_bin.get(keys_of(request).anatomy_mesh(tenant, anatomy_id, index))
+    if data is None:
+        return None
+    fmt = rec.files[index]["format"]
     s = load_mesh(
-        upload.data,
-        upload.filename,
-        role=upload.role,  # type: ignore[arg-type]
-        structure=upload.structure,
+        data,
+        f"mesh.{fmt}",
+        role=rec.files[index]["role"],  # type: ignore[arg-type]
+        structure=structure,
         max_triangles=max(
             settings_of(request).max_triangles_per_anatomy, int(meta["triangle_count"])
         ),
@@ -306,7 +310,7 @@ def _display_stl(
         "X-Capstan-Triangles": str(dm.triangle_count),
         "X-Capstan-Original-Triangles": str(dm.original_triangle_count),
         "X-Capstan-Simplified": "true" if dm.decimated else "false",
-        "ETag": f'"{key[0][:40]}-{max_triangles}"',
+        "ETag": f'"{key[0][:40]}-{meta["role"][0]}-{max_triangles}"',
     }
     value = (binary_stl(dm.vertices_mm, dm.faces), headers)
     _cache.put(key, value)
