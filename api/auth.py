@@ -7,6 +7,7 @@ simply not found (404, never 403). ``/healthz`` is the only unauthenticated rout
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections.abc import Awaitable, Callable
@@ -30,6 +31,12 @@ class Principal:
 
     def has(self, scope: str) -> bool:
         return "admin" in self.scopes or scope in self.scopes
+
+
+# (key_id, sha256(secret)) -> (principal, monotonic expiry): a poll does not need a Redis
+# round trip to re-verify its key; revocation takes effect within CAPSTAN_AUTH_CACHE_S.
+_verified: dict[tuple[str, str], tuple[Principal, float]] = {}
+_CACHE_MAX = 10_000
 
 
 def _settings(request: Request) -> Settings:
@@ -64,26 +71,39 @@ async def authenticate(request: Request) -> Principal:
     k = request.app.state.keys
     limit = settings.rate_limit_per_minute
     window = int(time.time() // 60)
-    async with r.pipeline(transaction=False) as pipe:
-        pipe.hgetall(k.api_key(key_id))
-        if limit:
-            pipe.incr(k.rate_window(key_id, window))
-            pipe.expire(k.rate_window(key_id, window), 120)
-        results = await pipe.execute()
-    store = ApiKeyStore(request.app.state.redis, k)
-    rec = store.verify_hash(key_id, secret, results[0])
-    if rec is None:
-        raise ProblemError("unauthorized", "the API key is unknown or revoked", headers=challenge)
-    if limit and int(results[1]) > limit:
-        retry = max(1, math.ceil((window + 1) * 60 - time.time()))
-        raise ProblemError(
-            "rate-limited",
-            f"more than {limit} requests in this minute for this API key",
-            headers={"Retry-After": str(retry)},
-        )
-    p = Principal(rec.key_id, rec.tenant, rec.scopes)
-    request.state.principal = p
-    return p
+    digest = hashlib.sha256(secret.encode()).hexdigest()
+    now = time.monotonic()
+    cached_p = _verified.get((key_id, digest))
+    principal = cached_p[0] if cached_p is not None and cached_p[1] > now else None
+    if principal is None or limit:
+        async with r.pipeline(transaction=False) as pipe:
+            if principal is None:
+                pipe.hgetall(k.api_key(key_id))
+            if limit:
+                pipe.incr(k.rate_window(key_id, window))
+                pipe.expire(k.rate_window(key_id, window), 120)
+            results = await pipe.execute()
+        if principal is None:
+            rec = ApiKeyStore(request.app.state.redis, k).verify_hash(key_id, secret, results[0])
+            if rec is None:
+                raise ProblemError(
+                    "unauthorized", "the API key is unknown or revoked", headers=challenge
+                )
+            principal = Principal(rec.key_id, rec.tenant, rec.scopes)
+            if settings.auth_cache_s > 0:
+                if len(_verified) > _CACHE_MAX:
+                    _verified.clear()
+                _verified[(key_id, digest)] = (principal, now + settings.auth_cache_s)
+            results = results[1:]
+        if limit and int(results[0]) > limit:
+            retry = max(1, math.ceil((window + 1) * 60 - time.time()))
+            raise ProblemError(
+                "rate-limited",
+                f"more than {limit} requests in this minute for this API key",
+                headers={"Retry-After": str(retry)},
+            )
+    request.state.principal = principal
+    return principal
 
 
 def require(*scopes: str) -> Callable[..., Awaitable[Principal]]:

@@ -62,6 +62,9 @@ class Settings(BaseSettings):
     )
     default_tenant: str = "default"
     rate_limit_per_minute: int = Field(default=1200, ge=0, description="per API key; 0 = off")
+    auth_cache_s: float = Field(
+        default=2.0, ge=0, description="verified keys cached per API process; revocation delay"
+    )
 
     # --- Limits --------------------------------------------------------------------------------
     max_triangles_per_anatomy: int = Field(default=2_000_000, ge=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -108,7 +109,7 @@ def _demo_app(settings: Settings) -> TestClient:
 def test_problems_auth_and_limits(
     service_settings: None, redis_url: str, tenant: str, api_key: Callable[..., str]
 ) -> None:
-    settings = Settings(max_body_bytes=2048)
+    settings = Settings(max_body_bytes=2048, auth_cache_s=0)
     with _demo_app(settings) as client:
         # 401 without / with a bad key; never a stack trace
         r = client.post("/v1/echo", json={"time_limit_s": 1})
@@ -162,6 +163,19 @@ def test_problems_auth_and_limits(
         assert store.revoke(token.split("_")[1] + "_" + token.split("_")[2])
         r = client.post("/v1/echo", json={"time_limit_s": 1}, headers=writer)
         assert r.status_code == 401
+
+
+def test_revocation_applies_within_the_auth_cache_ttl(
+    service_settings: None, redis_url: str, tenant: str, api_key: Callable[..., str]
+) -> None:
+    with _demo_app(Settings(auth_cache_s=0.5)) as client:
+        token = api_key(tenant, "plans:write")
+        h = {"Authorization": "Bearer " + token}
+        assert client.post("/v1/echo", json={"time_limit_s": 1}, headers=h).status_code == 200
+        store = ApiKeyStore(redis.Redis.from_url(redis_url, decode_responses=True))
+        assert store.revoke("_".join(token.split("_")[1:3]))
+        time.sleep(0.6)
+        assert client.post("/v1/echo", json={"time_limit_s": 1}, headers=h).status_code == 401
 
 
 def test_rate_limit_429(service_settings: None, tenant: str, api_key: Callable[..., str]) -> None:
