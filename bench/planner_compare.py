@@ -31,6 +31,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rg-rrt": {"algorithm": "rg-rrt", "reuse_tree": True},
     "rg-rrt-cold": {"algorithm": "rg-rrt", "reuse_tree": False},
     "ompl-rrt": {"algorithm": "ompl-rrt"},
+    "rg-rrt-plain": {"algorithm": "rg-rrt", "parent_radius_mm": 0.0},
+    "rg-rrt-r100k": {"algorithm": "rg-rrt", "restart_iterations": 100_000},
+    "rg-rrt-r1m": {"algorithm": "rg-rrt", "restart_iterations": 1_000_000},
 }
 
 

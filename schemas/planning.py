@@ -141,8 +141,13 @@ class PlannerOptions(_Model):
     """Growth of the restart limit per restart (SPEC: 5%)."""
     reuse_tree: bool = True
     """Keep the tree between rounds of Algorithm 1 (drop only nodes above the new bound)."""
-    max_step_mm: float = Field(default=0.0, ge=0.0, le=10_000.0)
-    """Longest edge the tree may add (0 = no limit: extend all the way to the sample)."""
+    max_step_mm: float = Field(default=10.0, ge=0.0, le=10_000.0)
+    """Longest edge the tree adds toward a sample (0 = extend all the way to the sample).
+    10 mm measured best on the random-sphere benchmark (bench/random_spheres.py)."""
+    parent_radius_mm: float = Field(default=25.0, ge=0.0, le=10_000.0)
+    """Once a solution bounds the cost, a new node takes as parent the cheapest node within
+    this radius that reaches it by one admissible arc (RRT*-style choose-parent, no rewiring);
+    0 = plain RG-RRT (nearest reachable node) throughout."""
 
 
 class PlanningProblem(_Model):

@@ -45,7 +45,7 @@ class Alg(Protocol):
     n: int
 
     def try_root(self) -> FoundPlan | None: ...
-    def step(self, n_iterations: int) -> FoundPlan | None: ...
+    def step(self, n_iterations: int, max_work: int = ...) -> FoundPlan | None: ...
     def set_bound(self, c_max: float, reuse: bool) -> None: ...
     def restart(self) -> None: ...
     def drop(self, node: int) -> None: ...
@@ -191,6 +191,7 @@ class _Runner:
         optimal = False
         root_tried = False
         batch = 256
+        work_rate = 2e8  # work units per second, re-measured every batch
         next_progress = self.elapsed() + PROGRESS_INTERVAL_S
         while True:
             now = self.elapsed()
@@ -209,14 +210,21 @@ class _Runner:
                     self.handle(found)
                 continue
             it0 = alg.iterations
+            w0 = getattr(alg, "work", 0)
             t_batch = time.monotonic()
             remaining = self.problem.time_limit_s - now
+            target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
             # restarts fall on exact iteration counts, so a seed fixes the whole sequence of
-            # solutions (only where the time limit cuts it depends on the machine)
+            # solutions (only where the time limit cuts it depends on the machine); the work
+            # budget only splits batches, it never changes what the search does
             until_restart = max(1, math.ceil(self.restart_limit) - self.since)
-            found = alg.step(min(batch, until_restart))
+            max_work = max(1000, int(work_rate * target))
+            found = alg.step(min(batch, until_restart), max_work)
             dt = time.monotonic() - t_batch
             done = alg.iterations - it0
+            dw = getattr(alg, "work", 0) - w0
+            if dw > 0 and dt > 0.0:
+                work_rate = max(1e6, 0.5 * work_rate + 0.5 * dw / dt)
             self.since += done
             if found is not None:
                 self.handle(found)
@@ -225,9 +233,7 @@ class _Runner:
                 self.since = 0
                 self.restart_limit *= 1.0 + self.problem.options.restart_growth
             if done > 0 and dt > 0.0:
-                rate = done / dt
-                target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
-                batch = int(min(MAX_BATCH, max(MIN_BATCH, rate * target)))
+                batch = int(min(MAX_BATCH, max(MIN_BATCH, done / dt * target)))
             if self.on_progress is not None and self.elapsed() >= next_progress:
                 self.on_progress(self.progress())
                 next_progress = self.elapsed() + PROGRESS_INTERVAL_S

@@ -315,7 +315,7 @@ class OmplRrtSearch:
     def drop(self, node: int) -> None:
         self._new_planner()
 
-    def step(self, n_iterations: int) -> FoundPlan | None:
+    def step(self, n_iterations: int, max_work: int = 0) -> FoundPlan | None:
         """Run OMPL until about n_iterations propagations were made, or a solution."""
         stop_at = self.iterations + max(1, n_iterations)
         ptc = ob.PlannerTerminationCondition(lambda: self.iterations >= stop_at)

@@ -169,6 +169,7 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
     prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0
     prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM
     prm[rgrrt.P_GSPACING] = gspacing
+    prm[rgrrt.P_PARENT_RADIUS] = problem.options.parent_radius_mm
     return PreparedProblem(
         problem=problem,
         friction=friction,

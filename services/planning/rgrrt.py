@@ -59,7 +59,8 @@ P_MIN_EDGE = 20  # shortest edge added (mm)
 P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
 P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declaring contact
 P_GSPACING = 23
-N_PRM = 24
+P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
+N_PRM = 26
 
 OBJ_FORCE = 0.0
 OBJ_LENGTH = 1.0
@@ -486,6 +487,106 @@ def try_connect(
             return best_e, best_c
 
 
+MAX_PARENT_CANDIDATES = 8
+
+
+@njit(cache=True, nogil=True)
+def _choose_parent(
+    F: np.ndarray,
+    n: int,
+    qx: float,
+    qy: float,
+    qz: float,
+    root_free: bool,
+    spheres: np.ndarray,
+    gmeta: np.ndarray,
+    gorigin: np.ndarray,
+    gvals: np.ndarray,
+    prm: np.ndarray,
+    fparams: np.ndarray,
+    lb: float,
+    out: np.ndarray,
+) -> int:
+    """Among nodes within the parent radius that reach q with one admissible arc, the one
+    giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
+    whose arc is collision-free. Writes (k, L, ux, uy, uz, nx, ny, nz, n_rot, n_norot, s_rot,
+    s_norot, peak, cost) into out and returns the parent index, or -1.
+
+    Only used once a solution bounds the cost (round 1 stays plain RG-RRT, so both objectives
+    share their first solution for a given seed)."""
+    kmax = prm[P_KMAX]
+    cmax = prm[P_CMAX]
+    max_len = prm[P_MAX_LEN]
+    r = prm[P_PARENT_RADIUS]
+    r2 = r * r
+    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH
+    m = MAX_PARENT_CANDIDATES
+    cj = np.full(m, -1, dtype=np.int64)
+    ck = np.full(m, math.inf)
+    ck2 = np.full(m, math.inf)
+    count = 0
+    for i in range(n):
+        dx = qx - F[PX, i]
+        dy = qy - F[PY, i]
+        dz = qz - F[PZ, i]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 > r2 or d2 == 0.0:
+            continue
+        k, length, ux, uy, uz, nx, ny, nz = _edge(F, i, qx, qy, qz, root_free)
+        if not k <= kmax or length < prm[P_MIN_EDGE]:
+            continue
+        plen = F[PLEN, i] + length
+        if plen + lb > max_len:
+            continue
+        nr, nn, fsr, fsn, pk, cost = _chain_cost(F, i, k, length, fparams, prm)
+        if cost > cmax or (is_length and cost + lb > cmax):
+            continue
+        key2 = max(nr, nn)
+        # insert into the small sorted candidate list (by cost, then axial force)
+        pos = count if count < m else m
+        while pos > 0 and (
+            ck[pos - 1] > cost * (1.0 + 1e-12)
+            or (abs(ck[pos - 1] - cost) <= 1e-12 * cost and ck2[pos - 1] > key2)
+        ):
+            pos -= 1
+        if pos >= m:
+            continue
+        for t in range(min(count, m - 1), pos, -1):
+            cj[t] = cj[t - 1]
+            ck[t] = ck[t - 1]
+            ck2[t] = ck2[t - 1]
+        cj[pos] = i
+        ck[pos] = cost
+        ck2[pos] = key2
+        if count < m:
+            count += 1
+    for t in range(count):
+        i = cj[t]
+        k, length, ux, uy, uz, nx, ny, nz = _edge(F, i, qx, qy, qz, root_free)
+        if not arc_free(
+            F[PX, i], F[PY, i], F[PZ, i], ux, uy, uz, nx, ny, nz, k, length, qx, qy, qz, math.inf,
+            spheres, gmeta, gorigin, gvals, prm,
+        ):  # fmt: skip
+            continue
+        nr, nn, fsr, fsn, pk, cost = _chain_cost(F, i, k, length, fparams, prm)
+        out[0] = k
+        out[1] = length
+        out[2] = ux
+        out[3] = uy
+        out[4] = uz
+        out[5] = nx
+        out[6] = ny
+        out[7] = nz
+        out[8] = nr
+        out[9] = nn
+        out[10] = fsr
+        out[11] = fsn
+        out[12] = pk
+        out[13] = cost
+        return i
+    return -1
+
+
 @njit(cache=True, nogil=True)
 def grow(
     F: np.ndarray,
@@ -500,11 +601,15 @@ def grow(
     fparams: np.ndarray,
     rng: np.ndarray,
     n_iterations: int,
+    max_work: int,
     out: np.ndarray,
 ) -> None:
-    """Run up to n_iterations RG-RRT iterations (sampled tip positions).
+    """Run up to n_iterations RG-RRT iterations (sampled tip positions) or ``max_work`` work
+    units (nodes scanned + a collision-check estimate), whichever comes first: the caller
+    calibrates work units to wall time, so a batch stays short even as the tree grows.
 
-    Writes out = [status, n_nodes, solution node, solution entry, iterations done] and stops
+    Writes out = [status, n_nodes, solution node, solution entry, iterations done, work] and
+    stops
     early on a solution (a node connected to an entry with cost <= c_max) or a full tree.
     """
     cap = F.shape[1]
@@ -520,14 +625,19 @@ def grow(
     root[1] = F[PY, 0]
     root[2] = F[PZ, 0]
     x = np.empty(3)
+    cp = np.empty(14)
+    use_cp = prm[P_PARENT_RADIUS] > 0.0 and math.isfinite(cmax)
     n = n_nodes
     it = 0
     out[0] = ST_BUDGET
-    while it < n_iterations:
+    work = 0
+    check_work = 16 + spheres.shape[0] + 200 * gmeta.shape[0]
+    while it < n_iterations and work < max_work:
         if n >= cap:
             out[0] = ST_FULL
             break
         it += 1
+        work += n + 8
         goal_e = _sample(rng, prm, entries, root, x)
         j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free)
         if j < 0:
@@ -566,7 +676,20 @@ def grow(
             continue
         if is_length and cost + lb > cmax:
             continue
-        if not arc_free(
+        work += check_work
+        if use_cp:
+            work += n
+            j = _choose_parent(
+                F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
+            )  # fmt: skip
+            if j < 0:
+                continue
+            k, length = cp[0], cp[1]
+            ux, uy, uz, nbx, nby, nbz = cp[2], cp[3], cp[4], cp[5], cp[6], cp[7]
+            nr, nn, fsr, fsn, pk, cost = cp[8], cp[9], cp[10], cp[11], cp[12], cp[13]
+            plen = F[PLEN, j] + length
+            th = k * length
+        elif not arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k, length, qx, qy, qz,
             # arc length from the entry is unknown during growth: never inside an exemption
             math.inf, spheres, gmeta, gorigin, gvals, prm,
@@ -611,6 +734,7 @@ def grow(
             break
     out[1] = n
     out[4] = it
+    out[5] = work
 
 
 @njit(cache=True, nogil=True)

@@ -44,7 +44,8 @@ class RgRrtSearch:
         self.F = np.zeros((rgrrt.N_ROWS, INITIAL_CAPACITY))
         self.parent = np.zeros(INITIAL_CAPACITY, dtype=np.int64)
         self.n = 0
-        self.out = np.zeros(5, dtype=np.int64)
+        self.out = np.zeros(6, dtype=np.int64)
+        self.work = 0
         self.iterations = 0
         self.restarts = 0
         self.reset_tree()
@@ -111,25 +112,28 @@ class RgRrtSearch:
             return None
         return self._extract(0, int(e), float(cost))
 
-    def step(self, n_iterations: int) -> FoundPlan | None:
-        """Run up to n_iterations sampled tip positions; return a plan if one was found."""
+    def step(self, n_iterations: int, max_work: int = 1 << 62) -> FoundPlan | None:
+        """Run up to n_iterations sampled tip positions (or max_work work units, see
+        :func:`rgrrt.grow`); return a plan if one was found."""
         p = self.prep
         while True:
             rgrrt.grow(
                 self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
-                p.prm, p.fparams, self.rng, n_iterations, self.out,
+                p.prm, p.fparams, self.rng, n_iterations, max_work, self.out,
             )  # fmt: skip
-            status, n, node, entry, done = (int(v) for v in self.out)
+            status, n, node, entry, done, work = (int(v) for v in self.out)
             self.n = n
             self.iterations += done
+            self.work += work
             n_iterations -= done
+            max_work -= work
             if status == rgrrt.ST_SOLUTION:
                 cost = self._connection_cost(node, entry)
                 return self._extract(node, entry, cost)
             if status == rgrrt.ST_FULL:
                 if not self._grow_capacity():
                     self.restart()
-                if n_iterations > 0:
+                if n_iterations > 0 and max_work > 0:
                     continue
             return None
 
