@@ -28,6 +28,34 @@ sys.path.insert(0, str(REPO))
 from bench.sse_latency import SCENE, percentile  # noqa: E402
 
 
+class _Conn:
+    """Minimal HTTP/1.1 keep-alive client: the load generator must not be the bottleneck
+    (httpx's async pool costs more CPU per request than the API under test)."""
+
+    def __init__(self, host: str, port: int, headers: str) -> None:
+        self.host, self.port, self.headers = host, port, headers
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def get(self, path: str) -> tuple[int, bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        assert self.reader is not None
+        self.writer.write(
+            f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n{self.headers}\r\n".encode()
+        )
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        code = int(lines[0].split()[1])
+        length = 0
+        for line in lines[1:]:
+            name, _, value = line.partition(":")
+            if name.lower() == "content-length":
+                length = int(value)
+        body = await self.reader.readexactly(length)
+        return code, body
+
+
 async def client_main(
     api: str,
     token: str,
@@ -37,38 +65,36 @@ async def client_main(
     duration_s: float,
     out: str,
 ) -> None:
-    import httpx
-
     lat_ms: list[float] = []
     errors: dict[str, int] = {}
     statuses: set[str] = set()
-    headers = {"Authorization": f"Bearer {token}"}
-    limits = httpx.Limits(max_connections=pollers + 8, max_keepalive_connections=pollers + 8)
-    async with httpx.AsyncClient(
-        base_url=api, headers=headers, limits=limits, timeout=10
-    ) as client:
-        end = time.monotonic() + duration_s
+    hostport = api.split("//", 1)[1]
+    host, port = hostport.rsplit(":", 1)
+    headers = f"Authorization: Bearer {token}\r\nAccept: application/json\r\n"
+    end = time.monotonic() + duration_s
 
-        async def poller(i: int) -> None:
-            await asyncio.sleep(interval_s * i / pollers)  # spread the phases
-            url = f"/v1/plans/{plan_ids[i % len(plan_ids)]}"
-            nxt = time.monotonic()
-            while time.monotonic() < end:
-                t0 = time.perf_counter()
-                try:
-                    r = await client.get(url)
-                    dt = (time.perf_counter() - t0) * 1000.0
-                    if r.status_code != 200:
-                        errors[str(r.status_code)] = errors.get(str(r.status_code), 0) + 1
-                    else:
-                        statuses.add(r.json()["status"])
-                        lat_ms.append(dt)
-                except httpx.HTTPError as exc:
-                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
-                nxt += interval_s
-                await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+    async def poller(i: int) -> None:
+        conn = _Conn(host, int(port), headers)
+        await asyncio.sleep(interval_s * i / pollers)  # spread the phases
+        path = f"/v1/plans/{plan_ids[i % len(plan_ids)]}"
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            t0 = time.perf_counter()
+            try:
+                code, body = await conn.get(path)
+                dt = (time.perf_counter() - t0) * 1000.0
+                if code != 200:
+                    errors[str(code)] = errors.get(str(code), 0) + 1
+                else:
+                    statuses.add(json.loads(body)["status"])
+                    lat_ms.append(dt)
+            except (OSError, asyncio.IncompleteReadError, ValueError) as exc:
+                errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                conn = _Conn(host, int(port), headers)
+            nxt += interval_s
+            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
 
-        await asyncio.gather(*(poller(i) for i in range(pollers)))
+    await asyncio.gather(*(poller(i) for i in range(pollers)))
     Path(out).write_text(
         json.dumps({"lat_ms": lat_ms, "errors": errors, "statuses": sorted(statuses)})
     )

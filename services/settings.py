@@ -84,7 +84,7 @@ class Settings(BaseSettings):
     cancel_poll_s: float = Field(default=0.05, gt=0)
     fitting_max_time_s: float = Field(default=1800.0, gt=0)
     worker_nice: int = Field(
-        default=5, ge=0, le=19, description="CPU niceness of pool processes: APIs stay responsive"
+        default=10, ge=0, le=19, description="CPU niceness of pool processes: APIs stay responsive"
     )
 
     @model_validator(mode="after")
