@@ -9,10 +9,13 @@ text), and ``/healthz`` + ``/readyz``.
 from __future__ import annotations
 
 import logging
+import sys
 import time
+import traceback
 import uuid
-from collections.abc import AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncIterator, Iterable, MutableMapping, Sequence
 from contextlib import asynccontextmanager
+from typing import Any
 
 import structlog
 from fastapi import APIRouter, FastAPI, Request
@@ -34,25 +37,55 @@ from services.stores.workers import live_workers_async
 _logging_configured = False
 
 
+def _traceback_without_messages(
+    _: Any, __: str, event: MutableMapping[str, Any]
+) -> MutableMapping[str, Any]:
+    """Render ``exc_info`` as exception type + stack frames only: an exception's message may
+    quote request content (names, free text), which must never reach the logs."""
+    exc_info = event.pop("exc_info", None)
+    if exc_info is True:
+        exc_info = sys.exc_info()
+    elif isinstance(exc_info, BaseException):
+        exc_info = (type(exc_info), exc_info, exc_info.__traceback__)
+    if isinstance(exc_info, tuple) and exc_info[0] is not None:
+        frames = "".join(traceback.format_list(traceback.extract_tb(exc_info[2])))
+        event["exception"] = f"{exc_info[0].__qualname__} (message withheld)\n{frames}"
+    return event
+
+
 def configure_logging(level: str = "info") -> None:
-    """JSON lines via structlog; stdlib loggers (uvicorn) share the same handler."""
+    """JSON lines via structlog; the ``capstan.*`` stdlib loggers go through the same
+    processors, so every line carries the request id and no exception message."""
     global _logging_configured
     if _logging_configured:
         return
     _logging_configured = True
     lvl = getattr(logging, level.upper(), logging.INFO)
+    shared: list[Any] = [
+        structlog.contextvars.merge_contextvars,
+        structlog.processors.add_log_level,
+        structlog.processors.TimeStamper(fmt="iso", utc=True),
+    ]
     structlog.configure(
-        processors=[
-            structlog.contextvars.merge_contextvars,
-            structlog.processors.add_log_level,
-            structlog.processors.TimeStamper(fmt="iso", utc=True),
-            structlog.processors.format_exc_info,
-            structlog.processors.JSONRenderer(),
-        ],
+        processors=[*shared, _traceback_without_messages, structlog.processors.JSONRenderer()],
         wrapper_class=structlog.make_filtering_bound_logger(lvl),
         cache_logger_on_first_use=True,
     )
-    logging.getLogger("capstan").setLevel(lvl)
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(
+        structlog.stdlib.ProcessorFormatter(
+            foreign_pre_chain=[*shared, structlog.stdlib.add_logger_name],
+            processors=[
+                structlog.stdlib.ProcessorFormatter.remove_processors_meta,
+                _traceback_without_messages,
+                structlog.processors.JSONRenderer(),
+            ],
+        )
+    )
+    stdlib = logging.getLogger("capstan")
+    stdlib.handlers = [handler]
+    stdlib.propagate = False
+    stdlib.setLevel(lvl)
     # uvicorn's own access log would print raw query strings; ours replaces it.
     logging.getLogger("uvicorn.access").disabled = True
 
