@@ -54,6 +54,8 @@ CMAP_MAX = 0.95
 PROJECTIONS = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
 ROLE_COLOURS = {"obstacle": "#c8553d", "boundary": "#5b8cc9", "sphere": "#c8553d"}
 OUTLINE_TRIANGLES = 6000
+SLAB_MARGIN_MM = 10.0
+"""Anatomy drawn in a projection: within this distance of the paths across the projection."""
 PLOT_FORMATS = (".png", ".svg", ".pdf")
 
 FloatArray = npt.NDArray[np.float64]
@@ -132,13 +134,23 @@ def _coloured_line(
     ax.add_collection(lc)
 
 
-def _outlines(anatomy: Anatomy | None) -> list[tuple[str, FloatArray]]:
-    """(role, triangles (M,3,3)) per structure, simplified: a projected shadow, not geometry."""
+def _slab_outlines(
+    anatomy: Anatomy | None, axis: int, lo_mm: float, hi_mm: float
+) -> list[tuple[str, FloatArray]]:
+    """(role, triangles (M,3,3)) of each structure whose centroids lie in a slab across the
+    projection axis, simplified: a projected shadow of what is near the paths (projecting
+    a whole thorax through its depth would hide everything), not exact geometry."""
     out: list[tuple[str, FloatArray]] = []
     if anatomy is None:
         return out
     for s in anatomy.structures:
-        dm = simplify_for_display(s.mesh.vertices, s.mesh.faces, OUTLINE_TRIANGLES)
+        v = np.asarray(s.mesh.vertices, dtype=np.float64)
+        f = np.asarray(s.mesh.faces, dtype=np.int64)
+        c = v[f][:, :, axis].mean(axis=1)
+        sel = f[(c >= lo_mm) & (c <= hi_mm)]
+        if len(sel) == 0:
+            continue
+        dm = simplify_for_display(v, sel, OUTLINE_TRIANGLES)
         out.append((s.role, dm.vertices_mm[dm.faces]))
     return out
 
@@ -165,10 +177,15 @@ def _paths_figure(
     axes = fig.subplots(1, 3)
     values = [force_along(s) for s in solutions]
     peaks = [float(np.max(v)) for v in values if v is not None and v.size]
-    vmax = max(peaks) if peaks else 1.0
-    norm = Normalize(vmin=0.0, vmax=vmax if vmax > 0 else 1.0)
-    outlines = _outlines(anatomy)
+    vmax = max(peaks) if peaks else 0.0
+    shear = problem.friction.shear_force_mN_per_mm if problem.friction else None
+    # All-straight paths have no normal force: keep a meaningful scale (up to f_shear).
+    norm = Normalize(vmin=0.0, vmax=vmax if vmax > 0 else (shear or 1.0))
     best = len(solutions) - 1
+    near = [problem.target.position_mm, problem.insertion.position_mm]
+    near += [p for sol in solutions for p in sol.points_mm]
+    near_lo = np.min(np.asarray(near), axis=0) - SLAB_MARGIN_MM
+    near_hi = np.max(np.asarray(near), axis=0) + SLAB_MARGIN_MM
     lo = np.asarray(problem.workspace.min_mm)
     hi = np.asarray(problem.workspace.max_mm)
     for ax, (name, i, j) in zip(axes, PROJECTIONS, strict=True):
@@ -183,7 +200,8 @@ def _paths_figure(
                 linewidth=0.8,
             )
         )
-        for role, tris in outlines:
+        flat = 3 - i - j  # the axis the projection flattens
+        for role, tris in _slab_outlines(anatomy, flat, float(near_lo[flat]), float(near_hi[flat])):
             alpha = 0.05 if role == "obstacle" else 0.02
             ax.add_collection(
                 PolyCollection(
@@ -231,8 +249,11 @@ def _paths_figure(
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel(f"{name[0]} (mm)")
         ax.set_ylabel(f"{name[1]} (mm)")
-        ax.set_title(f"{name} projection", fontsize=10)
-    shear = problem.friction.shear_force_mN_per_mm if problem.friction else None
+        title = f"{name} projection"
+        if anatomy is not None:
+            axis_name = "xyz"[flat]
+            title += f" (anatomy with {near_lo[flat]:.0f} ≤ {axis_name} ≤ {near_hi[flat]:.0f} mm)"
+        ax.set_title(title, fontsize=10)
     if peaks:
         _colourbar(fig, norm, list(axes), shear)
     if not solutions:

@@ -62,6 +62,10 @@ def canvas_pixels(browser: Browser) -> np.ndarray:
     return np.asarray(img.crop((x, y, x + w, y + h)))
 
 
+def frames(browser: Browser) -> int:
+    return int(browser.execute("return Number(document.querySelector('.viewbox').dataset.frames);"))
+
+
 def warm_heat_pixels(px: np.ndarray) -> int:
     """Opaque tube pixels from the light half of inferno (orange to yellow, ~0.7-0.95)."""
     r, g, b = (px[..., i].astype(int) for i in range(3))
@@ -128,11 +132,23 @@ def test_plan_viewer_live(
         assert differs.mean() > 0.01, f"canvas looks blank ({differs.mean():.4f} non-background)"
         assert dark_heat_pixels(px) > 30, "no force-coloured tube pixels"
         assert cyan_pixels(px) > 20, "the best path is not highlighted"
+        # The legend lists the structures (and the inline spheres); hiding one redraws.
+        rows = browser.execute(
+            "return [...document.querySelectorAll('.legend-row')].map(r => r.dataset.structure);"
+        )
+        assert sorted(rows) == ["lung surface", "spheres (1)", "vessel"]
+        drawn = frames(browser)
+        browser.click(".legend-row[data-structure=vessel] input[type=checkbox]")
+        browser.wait_for(f"Number(document.querySelector('.viewbox').dataset.frames) > {drawn}")
+        hidden = canvas_pixels(browser)
+        assert np.any(np.abs(hidden.astype(int) - px.astype(int)) > 30, axis=-1).sum() > 100
+        browser.click(".legend-row[data-structure=vessel] input[type=checkbox]")
         best_before = browser.execute(
             "return document.querySelector('[data-testid=best-cost]').textContent;"
         )
 
         # A better solution arrives from the "worker": over SSE, without reloading the page.
+        drawn = frames(browser)
         plan.add(sols[2])
         browser.wait_for(
             "document.body.dataset.solutionCount === '3'", what="third solution over SSE"
@@ -151,7 +167,7 @@ def test_plan_viewer_live(
         )
         assert "★" in star
         # ... and the 3D view was redrawn with it.
-        browser.wait_for("Number(document.querySelector('.viewbox').dataset.frames) > 0")
+        browser.wait_for(f"Number(document.querySelector('.viewbox').dataset.frames) > {drawn}")
         after = canvas_pixels(browser)
         changed = np.any(np.abs(after.astype(int) - px.astype(int)) > 30, axis=-1)
         assert changed.sum() > 50, "the 3D view did not change for the new best path"

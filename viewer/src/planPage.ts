@@ -5,8 +5,8 @@ import { ApiError, followEvents, getAll, getJson, request, setApiKey, type SseEv
 import { lineChart } from "./chart";
 import { forceAlong, maxOf } from "./profile";
 import { SceneView } from "./scene3d";
-import type { PlanOut, Progress, Scene, Solution, Vec3 } from "./types";
-import { askForKey, banner, ColourBar, fmt, h } from "./ui";
+import type { PlanOut, Progress, Scene, Solution } from "./types";
+import { askForKey, banner, ColourBar, fmt, h, Legend } from "./ui";
 
 const TERMINAL = new Set(["succeeded", "no_solution", "failed", "cancelled"]);
 
@@ -21,6 +21,7 @@ export class PlanPage {
   private readonly root = document.body;
   private view!: SceneView;
   private bar = new ColourBar();
+  private legend = new Legend();
   private entries = new Map<number, Entry>();
   private bestIndex = -1;
   private selected: number | null = null;
@@ -108,7 +109,7 @@ export class PlanPage {
       this.el.chartCost,
       h("div", { class: "tablebox" }, table),
     );
-    this.el.viewBox.append(this.bar.root, this.el.note);
+    this.el.viewBox.append(this.bar.root, this.legend.root, this.el.note);
     this.root.append(header, h("main", {}, this.el.viewBox, side));
   }
 
@@ -130,7 +131,9 @@ export class PlanPage {
     const v = this.view;
     const r = Math.max(0.5, scene.needle.outer_diameter_mm);
     v.addBox(scene.workspace.min_mm, scene.workspace.max_mm);
-    for (const s of scene.spheres) v.addSphere(s.center_mm, s.radius_mm);
+    if (scene.spheres.length) {
+      this.legend.add(`spheres (${scene.spheres.length})`, "obstacle", v.addSpheres(scene.spheres));
+    }
     v.addMarker(scene.target.position_mm, 0x2fbf71, r * 1.6, "target");
     v.addMarker(scene.insertion.position_mm, 0x3b82f6, r * 1.6, "insertion");
     for (const c of scene.insertion.candidates_mm.slice(0, 500)) v.addMarker(c, 0x93c5fd, r * 0.8, "candidate");
@@ -142,22 +145,21 @@ export class PlanPage {
 
   private async loadMeshes(scene: Scene): Promise<void> {
     if (!scene.anatomy?.available) return;
-    let lo: Vec3 | null = null;
-    let hi: Vec3 | null = null;
-    for (const s of scene.anatomy.structures) {
-      const [a, b] = s.bounds_mm;
-      lo = lo ? [Math.min(lo[0], a[0]), Math.min(lo[1], a[1]), Math.min(lo[2], a[2])] : [...a];
-      hi = hi ? [Math.max(hi[0], b[0]), Math.max(hi[1], b[1]), Math.max(hi[2], b[2])] : [...b];
-    }
+    const ws = scene.workspace;
     let loaded = 0;
     await Promise.all(
       scene.anatomy.structures.map(async (s) => {
         try {
           const resp = await request(s.mesh, { headers: { Accept: "model/stl" } });
           const simplified = resp.headers.get("X-Capstan-Simplified") === "true";
-          this.view.addStl(await resp.arrayBuffer(), s.role, s.name);
+          // The surface the needle enters through (skin) and any structure enclosing the whole
+          // workspace would veil the paths: start them faint; the legend changes it.
+          const [a, b] = s.bounds_mm;
+          const encloses = [0, 1, 2].every((k) => a[k] <= ws.min_mm[k] && b[k] >= ws.max_mm[k]);
+          const faint = encloses || s.name === scene.insertion.entry_structure;
+          const layer = this.view.addStl(await resp.arrayBuffer(), s.role, s.name, faint ? 0.05 : undefined);
+          this.legend.add(s.name, s.role, layer, simplified ? `${s.triangle_count.toLocaleString("en")} triangles, simplified for display` : undefined);
           loaded += 1;
-          if (simplified) this.el.note.textContent = "anatomy simplified for display";
         } catch (err) {
           banner(this.root, `could not load structure ${s.name}: ${(err as Error).message}`);
         }
@@ -236,7 +238,10 @@ export class PlanPage {
     for (const i of this.entries.keys()) {
       this.view.style(i, { emphasis: i === this.bestIndex ? "best" : i === this.selected ? "selected" : "other" });
     }
-    this.bar.update(this.vmax > 0 ? this.vmax : this.entries.size ? null : 0, this.scene?.shear_force_mN_per_mm ?? null);
+    const shear = this.scene?.shear_force_mN_per_mm ?? null;
+    const anyForce = [...this.entries.values()].some((e) => e.values !== null);
+    // All-straight paths have zero normal force: still a force model, shown on the f_shear scale.
+    this.bar.update(anyForce || !this.entries.size ? (this.vmax > 0 ? this.vmax : (shear ?? 1)) : null, shear);
     this.root.dataset.solutionCount = String(this.entries.size);
     this.root.dataset.bestIndex = String(this.bestIndex);
     this.updateHeader();

@@ -9,11 +9,17 @@ import { colour, NO_FORCE_RGB } from "./colormap";
 import type { Vec3 } from "./types";
 
 const ROLE_STYLE = {
-  obstacle: { colour: 0xc8553d, opacity: 0.32 },
-  boundary: { colour: 0x5b8cc9, opacity: 0.1 },
+  obstacle: { colour: 0xc8553d, opacity: 0.25 },
+  boundary: { colour: 0x5b8cc9, opacity: 0.08 },
 } as const;
 
 const RADIAL_SEGMENTS = 10;
+
+export interface Layer {
+  readonly opacity: number;
+  setVisible(on: boolean): void;
+  setOpacity(value: number): void;
+}
 
 export interface TubeStyle {
   emphasis: "best" | "selected" | "other";
@@ -119,14 +125,15 @@ export class SceneView {
     this.requestRender();
   }
 
-  addStl(buffer: ArrayBuffer, role: "obstacle" | "boundary", name: string): void {
+  /** A translucent anatomy structure; the handle lets the page show, hide and fade it. */
+  addStl(buffer: ArrayBuffer, role: "obstacle" | "boundary", name: string, opacity?: number): Layer {
     const geometry = new STLLoader().parse(buffer);
     geometry.computeVertexNormals();
     const style = ROLE_STYLE[role];
     const material = new THREE.MeshLambertMaterial({
       color: style.colour,
       transparent: true,
-      opacity: style.opacity,
+      opacity: opacity ?? style.opacity,
       depthWrite: false,
       side: THREE.DoubleSide,
     });
@@ -135,17 +142,39 @@ export class SceneView {
     mesh.renderOrder = role === "boundary" ? 2 : 1;
     this.scene.add(mesh);
     this.requestRender();
+    return this.layer([mesh]);
   }
 
-  addSphere(centre: Vec3, radius: number): void {
-    const mesh = new THREE.Mesh(
-      new THREE.SphereGeometry(radius, 24, 16),
-      new THREE.MeshLambertMaterial({ color: ROLE_STYLE.obstacle.colour, transparent: true, opacity: 0.4, depthWrite: false }),
-    );
-    mesh.position.set(...centre);
-    mesh.renderOrder = 1;
-    this.scene.add(mesh);
+  addSpheres(spheres: { center_mm: Vec3; radius_mm: number }[]): Layer {
+    const material = new THREE.MeshLambertMaterial({
+      color: ROLE_STYLE.obstacle.colour,
+      transparent: true,
+      opacity: 0.4,
+      depthWrite: false,
+    });
+    const meshes = spheres.map((s) => {
+      const mesh = new THREE.Mesh(new THREE.SphereGeometry(s.radius_mm, 24, 16), material);
+      mesh.position.set(...s.center_mm);
+      mesh.renderOrder = 1;
+      this.scene.add(mesh);
+      return mesh;
+    });
     this.requestRender();
+    return this.layer(meshes);
+  }
+
+  private layer(meshes: THREE.Mesh<THREE.BufferGeometry, THREE.MeshLambertMaterial>[]): Layer {
+    return {
+      opacity: meshes[0]?.material.opacity ?? 0,
+      setVisible: (on: boolean) => {
+        for (const m of meshes) m.visible = on;
+        this.requestRender();
+      },
+      setOpacity: (value: number) => {
+        for (const m of meshes) m.material.opacity = value;
+        this.requestRender();
+      },
+    };
   }
 
   addMarker(position: Vec3, colourHex: number, radius: number, name: string): void {

@@ -2,6 +2,7 @@
 
 import { formatNumber, niceTicks } from "./chart";
 import { cssColour } from "./colormap";
+import type { Layer } from "./scene3d";
 
 export function h<K extends keyof HTMLElementTagNameMap>(
   tag: K,
@@ -92,4 +93,31 @@ export function askForKey(root: HTMLElement, reason: string): Promise<string> {
     root.append(overlay);
     input.focus();
   });
+}
+
+const ROLE_SWATCH = { obstacle: "#c8553d", boundary: "#5b8cc9" } as const;
+
+/** Structures in the 3D view: show/hide and opacity per structure. */
+export class Legend {
+  private list = h("div", { class: "legend-items" });
+  readonly root: HTMLElement = h("details", { class: "legend", open: "" }, h("summary", {}, "anatomy"), this.list);
+  private count = 0;
+
+  constructor() {
+    this.root.hidden = true;
+  }
+
+  add(name: string, role: "obstacle" | "boundary", layer: Layer, note?: string): void {
+    this.root.hidden = false;
+    this.count += 1;
+    const id = `layer-${this.count}`;
+    const box = h("input", { type: "checkbox", id, checked: "" });
+    const slider = h("input", { type: "range", min: "0", max: "1", step: "0.02", value: String(layer.opacity), "aria-label": `${name} opacity` });
+    const swatch = h("span", { class: "swatch" });
+    swatch.style.background = ROLE_SWATCH[role];
+    box.addEventListener("change", () => layer.setVisible(box.checked));
+    slider.addEventListener("input", () => layer.setOpacity(Number(slider.value)));
+    const label = h("label", { for: id, title: `${role}${note ? `; ${note}` : ""}` }, swatch, name);
+    this.list.append(h("div", { class: "legend-row", "data-structure": name }, box, label, slider));
+  }
 }
