@@ -276,3 +276,29 @@ def test_redis_restart_mid_job_keeps_data_and_answers_503_while_down(
         assert end["solution_count"] >= 1
         assert_solutions_intact(c, fauth, running["id"])
     worker.stop()
+
+
+def test_kill_9_of_the_whole_worker_is_reaped_and_resumed_elsewhere(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    """Main process and pool child die together (machine loss): no prefork parent requeues the
+    message, so a surviving worker's reaper must bring the job back (not the 1 h visibility
+    timeout)."""
+    doomed = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        plan = c.post(
+            "/v1/plans", json=scene("force", time_limit_s=5, seed=13), headers=fauth
+        ).json()
+        wait_for(lambda: status(c, fauth, plan["id"])["solution_count"] >= 1, 20, "a solution")
+        survivor = start_worker(queues=("planning",), env=fenv)
+        doomed.signal(signal.SIGKILL)  # the whole process group at once
+        done = final(c, fauth, plan["id"], 60)
+        assert done["status"] == "succeeded", done
+        assert done["worker_losses"] == 1 and done["attempts"] == 2
+        assert job_hash(fault_redis.url, plan["id"])["worker"] == survivor.extra["hostname"]
+        assert_solutions_intact(c, fauth, plan["id"])
+    survivor.stop()

@@ -182,6 +182,8 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
         while not _heartbeat_stop.is_set():
             try:
                 worker_store.beat(client, keys, hostname, queues, s.worker_heartbeat_ttl_s)
+                if PLANNING_QUEUE in queues:
+                    _reap(client, keys, s.worker_heartbeat_ttl_s)
             except Exception as exc:  # Redis restarting: keep trying, readiness follows
                 log.warning("heartbeat failed: %s", type(exc).__name__)
             _heartbeat_stop.wait(s.worker_heartbeat_s)
@@ -192,6 +194,18 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     _heartbeat_thread = threading.Thread(target=loop, name="capstan-heartbeat", daemon=True)
     _heartbeat_thread.start()
     log.info("worker ready: %s queues=%s", hostname, ",".join(queues))
+
+
+def _reap(client: Any, keys: Any, ttl_s: float) -> None:
+    """Re-enqueue running jobs whose worker vanished without a trace (see reap_orphans)."""
+    from services.stores.plans import reap_orphans
+    from worker.tasks_planning import enqueue_plan
+
+    live = set(worker_store.live_workers(client, keys, ttl_s))
+    for tenant, plan_id in reap_orphans(client, keys, live, lock_s=3 * ttl_s):
+        limit = client.hget(keys.plan(tenant, plan_id), "time_limit_s")
+        log.warning("re-enqueueing %s: its worker stopped heartbeating", plan_id)
+        enqueue_plan(tenant, plan_id, float(limit or 0.0))
 
 
 @signals.worker_shutting_down.connect

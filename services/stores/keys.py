@@ -218,6 +218,14 @@ class RedisKeys:
         return f"{self.p}:audit"
 
     # --- workers --------------------------------------------------------------------------------
+    def running_jobs(self) -> str:
+        """Set of ``"{tenant} {plan_id}"`` currently running (the orphan reaper scans it)."""
+        return f"{self.p}:plans:running"
+
+    def reap_claim(self, tenant: str, plan_id: str) -> str:
+        """Short-lived claim so one reaper re-enqueues an orphaned job once."""
+        return f"{self.plan(tenant, plan_id)}:reaped"
+
     def worker_heartbeats(self) -> str:
         """Sorted set member=``hostname`` score=unix time of the last heartbeat."""
         return f"{self.p}:workers"

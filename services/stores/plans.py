@@ -35,7 +35,8 @@ local function status_event(stream, status, message, final)
   local data = cjson.encode({status=status, message=message, final=final})
   return redis.call('XADD', stream, '*', 'type', 'status', 'data', data)
 end
--- KEYS: job, events, active, anatomy_jobs(or ''), cancel
+-- KEYS: job, events, active, anatomy_jobs(or ''), cancel, running (global set of
+-- "tenant plan_id" being run, for the orphan reaper)
 local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status, message, now)
   redis.call('HSET', job, 'status', status, 'message', message, 'finished_at', now,
              'updated_at', now)
@@ -43,6 +44,7 @@ local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status
   redis.call('SREM', active, plan_id)
   if anatomy_jobs ~= '' then redis.call('SREM', anatomy_jobs, plan_id) end
   redis.call('DEL', cancel)
+  redis.call('SREM', KEYS[6], redis.call('HGET', job, 'tenant') .. ' ' .. plan_id)
   return xid
 end
 """
@@ -76,7 +78,7 @@ return {'ok', xid}
 """
 )
 
-# KEYS: job, events, active, anatomy_jobs(or ''), cancel
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel, running
 # ARGV: plan_id, max_crashes, worker, now
 _START = (
     _LUA_COMMON
@@ -109,6 +111,7 @@ if not redis.call('HGET', KEYS[1], 'started_at') then
   redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
 end
 status_event(KEYS[2], 'running', 'attempt ' .. attempt, false)
+redis.call('SADD', KEYS[6], redis.call('HGET', KEYS[1], 'tenant') .. ' ' .. ARGV[1])
 return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') or '0',
         redis.call('HGET', KEYS[1], 'best_cost') or '', tostring(prior)}
 """
@@ -140,7 +143,7 @@ redis.call('XADD', KEYS[2], '*', 'type', 'progress', 'data', ARGV[2])
 return 1
 """
 
-# KEYS: job, events, active, anatomy_jobs(or ''), cancel
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel, running
 # ARGV: plan_id, attempt ('' = any), status, message, now, progress_json ('' = keep)
 _FINISH = (
     _LUA_COMMON
@@ -155,19 +158,20 @@ return 1
 """
 )
 
-# KEYS: job, events   ARGV: attempt, message, now, elapsed_s
+# KEYS: job, events, running   ARGV: attempt, message, now, elapsed_s, member
 _HAND_BACK = (
     _LUA_COMMON
     + """
 if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return -1 end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
 redis.call('HSET', KEYS[1], 'status', 'queued', 'updated_at', ARGV[3], 'run_s_current', ARGV[4])
+redis.call('SREM', KEYS[3], ARGV[5])
 status_event(KEYS[2], 'queued', ARGV[2], false)
 return 1
 """
 )
 
-# KEYS: job, events, active, anatomy_jobs(or ''), cancel   ARGV: plan_id, now
+# KEYS: job, events, active, anatomy_jobs(or ''), cancel, running   ARGV: plan_id, now
 _CANCEL = (
     _LUA_COMMON
     + """
@@ -328,6 +332,7 @@ class PlanStore:
             k.active_plans(tenant),
             k.anatomy_jobs(tenant, anatomy_id) if anatomy_id else "",
             k.plan_cancel(tenant, plan_id),
+            k.running_jobs(),
         ]
 
     # ---------------------------------------------------------------- API side
@@ -522,8 +527,14 @@ class PlanStore:
         k = self.k
         return int(
             self._hand_back(
-                keys=[k.plan(tenant, plan_id), k.plan_events(tenant, plan_id)],
-                args=[str(attempt), message, repr(time.time()), repr(elapsed_s)],
+                keys=[k.plan(tenant, plan_id), k.plan_events(tenant, plan_id), k.running_jobs()],
+                args=[
+                    str(attempt),
+                    message,
+                    repr(time.time()),
+                    repr(elapsed_s),
+                    f"{tenant} {plan_id}",
+                ],
             )
         )
 
@@ -538,3 +549,33 @@ class PlanStore:
         pipe.exists(worker_drain_key)
         cancel, attempt, drain = pipe.execute()
         return bool(cancel), attempt, bool(drain)
+
+
+def reap_orphans(
+    client: redis.Redis, keys: RedisKeys, live_worker_ids: set[str], lock_s: float
+) -> list[tuple[str, str]]:
+    """Running jobs whose worker has no live heartbeat: (tenant, plan_id) to re-enqueue.
+
+    A worker killed outright (machine loss, kill -9 of the whole group) leaves its message
+    unacknowledged until the broker's visibility timeout; this brings the job back within a
+    few heartbeats instead. Each orphan is claimed once (SET NX) so reapers do not pile up;
+    the fencing token makes a late second delivery harmless.
+    """
+    out = []
+    members: set[str] = client.smembers(keys.running_jobs())  # type: ignore[assignment]
+    for member in members:
+        tenant, _, plan_id = member.partition(" ")
+        try:
+            key = keys.plan(tenant, plan_id)
+        except ValueError:
+            client.srem(keys.running_jobs(), member)
+            continue
+        status, worker = client.hmget(key, ["status", "worker"])
+        if status != "running":
+            client.srem(keys.running_jobs(), member)
+            continue
+        if worker in live_worker_ids:
+            continue
+        if client.set(keys.reap_claim(tenant, plan_id), "1", nx=True, ex=max(1, int(lock_s))):
+            out.append((tenant, plan_id))
+    return out
