@@ -278,3 +278,40 @@ def test_length_plan_without_force_model(
     assert cyan_pixels(px) > 20
     errors = severe(browser.console())
     assert not errors, errors
+
+
+def test_plan_viewer_resumes_after_a_redis_outage(
+    api: Any,
+    browser: Browser,
+    redis_server: Any,
+    redis_client: redis.Redis,
+    tenant: str,
+    api_key: Callable[..., str],
+) -> None:
+    """The API ends the event stream when Redis goes away; the page reconnects with
+    Last-Event-ID and gets the solution found meanwhile, once, without a reload."""
+    key = api_key(tenant, "plans:read")
+    plan = SeededPlan(redis_client, tenant, None)
+    sols = sample_solutions()
+    plan.add(sols[0])
+    browser.get(f"{api.url}/v1/plans/{plan.id}/viewer#key={key}")
+    browser.wait_for("document.body.dataset.stream === 'open'", what="event stream open")
+    redis_server.stop()
+    try:
+        browser.wait_for(
+            "document.body.dataset.stream === 'reconnecting'", what="reconnecting", timeout_s=30
+        )
+    finally:
+        redis_server.start()
+    plan.add(sols[1])
+    browser.wait_for(
+        "document.body.dataset.solutionCount === '2'", what="solution after outage", timeout_s=40
+    )
+    browser.wait_for("document.body.dataset.stream === 'open'", what="stream open again")
+    plan.add(sols[2])
+    browser.wait_for("document.body.dataset.solutionCount === '3'", what="third solution")
+    assert browser.execute("return document.querySelectorAll('tr[data-index]').length;") == 3
+    assert browser.execute("return document.body.dataset.live;") == "2"
+    # Failed requests while Redis was down (503s) are expected; nothing else.
+    errors = [m for m in severe(browser.console()) if "503" not in m]
+    assert not errors, errors
