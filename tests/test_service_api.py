@@ -150,6 +150,19 @@ def test_force_profile_matches_closed_form(
         assert r.status_code == 422, r.text
 
 
+def read_all(c: TestClient, headers: dict[str, str]) -> list[dict[str, Any]]:
+    """Every audit entry visible to ``headers`` (pages over the shared trail)."""
+    out: list[dict[str, Any]] = []
+    params: dict[str, Any] = {"limit": 500}
+    for _ in range(1000):
+        page = c.get("/v1/audit", params=params, headers=headers).json()
+        out += page["items"]
+        if page["next_cursor"] is None:
+            return out
+        params["after"] = page["next_cursor"]
+    raise AssertionError("audit paging did not end")
+
+
 def test_audit_trail_is_admin_only_and_tenant_scoped(
     make_client: Callable[..., TestClient], tenant: str, api_key: Callable[..., str]
 ) -> None:
@@ -160,7 +173,7 @@ def test_audit_trail_is_admin_only_and_tenant_scoped(
     plan = c.post("/v1/plans", json=scene("length", time_limit_s=1), headers=writer).json()
     c.post(f"/v1/plans/{plan['id']}/cancel", headers=writer)
     assert c.get("/v1/audit", headers=writer).status_code == 403
-    entries = c.get("/v1/audit", params={"limit": 1000}, headers=admin).json()["items"]
+    entries = read_all(c, admin)
     mine = [(e["action"], e["resource"]) for e in entries]
     assert ("plan.create", plan["id"]) in mine and ("plan.cancel", plan["id"]) in mine
     assert all(e["tenant"] == tenant for e in entries)
@@ -168,5 +181,5 @@ def test_audit_trail_is_admin_only_and_tenant_scoped(
         writer["Authorization"].split("_")[1] + "_" + writer["Authorization"].split("_")[2]
     )
     assert {e["actor"] for e in entries} == {writer_key_id}
-    theirs = c.get("/v1/audit", params={"limit": 1000}, headers=other_admin).json()["items"]
+    theirs = read_all(c, other_admin)
     assert all(e["tenant"] == tenant + "z" for e in theirs)
