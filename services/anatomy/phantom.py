@@ -87,11 +87,16 @@ SKIN_THICKNESS_MM = 2.5
 """The skin is a closed layer (outer body surface + dermis underside), an obstacle that a
 percutaneous plan may cross only as its entry structure."""
 
+TRANSBRONCHIAL_TOLERANCE_DEG = 10.0
+"""Insertion-direction tolerance of a transbronchial scene: the needle leaves the
+bronchoscope's working channel close to the channel's axis."""
+
 _GAP_TREE_PLEURA_MM = 1.0
 _GAP_SAME_TREE_MM = 0.5
 _GAP_OTHER_TREE_MM = 1.0
 _GAP_TUMOUR_MM = 3.0
 _CENTROID_PULL = 0.55
+_MAX_BRANCH_COS = math.cos(math.radians(85.0))
 _NEEDLE_CENTRELINE_CLEARANCE_MM = 1.5  # 1 mm OD needle / 2 + 1 mm clearance (SPEC 5)
 
 
@@ -151,7 +156,9 @@ def segment_segment_distance(
         s = np.where(low, np.clip(-c / a, 0.0, 1.0), s)
         s = np.where(high, np.clip((b - c) / a, 0.0, 1.0), s)
         t = np.clip(t, 0.0, 1.0)
-        t = np.where(e > eps, t, 0.0)
+        point2 = e <= eps  # second segment degenerate: closest point of segment 1 to it
+        s = np.where(point2, np.clip(-c / a, 0.0, 1.0), s)
+        t = np.where(point2, 0.0, t)
     c1 = p1[None, :] + s[:, None] * d1[None, :]
     c2 = p2 + t[:, None] * d2
     out: FloatArray = np.linalg.norm(c1 - c2, axis=1)
@@ -396,7 +403,8 @@ class BranchTable:
     """Centrelines of one tree, one row per straight branch (for tests, viewers, analysis).
 
     ``parent`` is -1 at a root; ``region`` is "mediastinum" for the extrapulmonary part
-    (trachea, pulmonary trunk, mediastinal veins) or the lung side.
+    (trachea, pulmonary trunk, mediastinal veins), "hilum" for the stem that enters the lung
+    through the hilum, else the lung side ("right"/"left") of an intrapulmonary branch.
     """
 
     name: str
@@ -795,6 +803,10 @@ class _TreeBuilder:
                 direction = _unit((1.0 - _CENTROID_PULL) * murray + _CENTROID_PULL * _unit(to_c))
             else:
                 direction = murray
+            cos_back = float(direction @ d)
+            if cos_back < _MAX_BRANCH_COS:  # no branch folds back past 85 degrees
+                perp = _unit(direction - cos_back * d)
+                direction = _MAX_BRANCH_COS * d + math.sqrt(1.0 - _MAX_BRANCH_COS**2) * perp
             reach = float(np.linalg.norm(to_c))
             length = float(np.clip(0.5 * reach, 4.0 * radii[i], 9.0 * radii[i])) * shrink
             length = max(length, 3.0 * radii[i] + 2.0)
@@ -1189,6 +1201,15 @@ class PercutaneousSite:
     line_clearance_mm: float
     """Distance from the straight line inside the lung to the nearest airway or vessel."""
 
+    @property
+    def straight_line_blocked(self) -> bool:
+        """Does the straight insertion pass within 1 mm of a vessel or airway (or through one)?
+
+        A 1 mm needle keeping 1 mm clearance needs 1.5 mm; below 1 mm the line is clearly
+        blocked and a plan must steer around.
+        """
+        return self.line_clearance_mm < 1.0
+
 
 @dataclass(frozen=True)
 class TransbronchialPose:
@@ -1271,7 +1292,8 @@ class LungPhantom:
         the best site first and nearby sites with similar directions as ``candidates_mm``;
         the exemption covers the chest wall up to the pleura (the pleural boundary applies
         after it; ribs and vessels never are exempt). Transbronchial: the best airway-wall
-        pose, ``entry_structure = "airways"``, 5 mm exemption. The workspace is the box
+        pose, ``entry_structure = "airways"``, 5 mm exemption, direction tolerance
+        ``TRANSBRONCHIAL_TOLERANCE_DEG``. The workspace is the box
         around entries and target grown by ``roi_margin_mm``, clipped to the lung.
         """
         from schemas.forcemodel import FrictionParameters
@@ -1292,6 +1314,7 @@ class LungPhantom:
                 for s in self.percutaneous_sites[1:]
                 if float(np.linalg.norm(s.skin_point_mm - best.skin_point_mm)) <= 35.0
                 and float(s.direction @ best.direction) >= math.cos(math.radians(15.0))
+                and s.straight_line_blocked == best.straight_line_blocked
             ][: max(0, max_candidates - 1)]
             sites = [best, *near]
             insertion: dict[str, object] = {
@@ -1312,7 +1335,7 @@ class LungPhantom:
             insertion = {
                 "position_mm": _vec(pose.position_mm),
                 "direction": _vec(pose.direction),
-                "max_angle_deg": 30.0,
+                "max_angle_deg": TRANSBRONCHIAL_TOLERANCE_DEG,
                 "entry_structure": "airways",
                 "exemption_length_mm": 5.0,
             }
@@ -1448,19 +1471,8 @@ def _fcl_segment_distance(obj: object, a: FloatArray, b: FloatArray, radius: flo
     """Exact distance from a capsule (segment a-b, radius) to a mesh surface (<= 0 if touching)."""
     import fcl
 
-    axis = b - a
-    length = float(np.linalg.norm(axis))
-    if length < 1e-9:
-        geom: object = fcl.Sphere(radius)
-        rot = np.eye(3)
-    else:
-        z = axis / length
-        u, v = _perpendicular_frame(z)
-        rot = np.stack([u, v, z], axis=1)
-        geom = fcl.Capsule(radius, length)
-    cap = fcl.CollisionObject(geom, fcl.Transform(rot, 0.5 * (a + b)))
-    res = fcl.DistanceResult()
-    return float(fcl.distance(cap, obj, fcl.DistanceRequest(), res)) - 0.0
+    cap = _fcl_capsule(a, b, radius)
+    return float(fcl.distance(cap, obj, fcl.DistanceRequest(), fcl.DistanceResult()))
 
 
 def generate_lung_phantom(
@@ -1571,7 +1583,7 @@ def generate_lung_phantom(
             bid,
             hilum[side] + 30.0 * _unit(lat + np.array([0, 0.1, -0.25])),
             r_main[side] * 0.999,
-            side,
+            "hilum",
         )
         nid = airways._commit(b, check=False)
         if not airways._make_junction(bid, [nid]):
@@ -1595,7 +1607,7 @@ def generate_lung_phantom(
     for side, bid in zip(sides, kids, strict=True):
         s = lungs[side].lateral_sign
         tip = hilum[side] + np.array([s * 40.0, -24.0, -10.0]) + jit(1.5)
-        b = arteries.add_branch_from(bid, tip, arteries.branches[bid].radius * 0.999, side)
+        b = arteries.add_branch_from(bid, tip, arteries.branches[bid].radius * 0.999, "hilum")
         nid = arteries._commit(b, check=True)
         if nid < 0 or not arteries._make_junction(bid, [nid]):
             raise RuntimeError(f"{side} pulmonary artery collides with the airways")
@@ -1609,7 +1621,7 @@ def generate_lung_phantom(
             stem = h + np.array([s * 6.0, 18.0, dz])
             tip = h + np.array([s * 40.0, 26.0, dz * 1.1])
             first = veins.add_root_chain([start, stem], [r_vein])
-            b = veins.add_branch_from(first, tip, r_vein * 0.999, side)
+            b = veins.add_branch_from(first, tip, r_vein * 0.999, "hilum")
             nid = veins._commit(b, check=True)
             if nid < 0 or not veins._make_junction(first, [nid]):
                 raise RuntimeError(f"{side} {key} collides")
@@ -1663,7 +1675,7 @@ def generate_lung_phantom(
     )
     tumour = Tumour(tc, tumour_r, tside, tumour_depth)
     objs = {s.name: _fcl_object(s.mesh) for s in structures}
-    perc = _percutaneous_sites(tumour, lungs[tside], torso, objs, rng)
+    perc = _percutaneous_sites(tumour, lung_mesh[tside], skin_mesh, lungs[tside].lateral_sign, objs)
     trees = {b.name: b.table() for b in (airways, arteries, veins)}
     poses = _transbronchial_poses(tumour, airways, trees["airways"], inside[tside], objs, rng)
     return LungPhantom(
@@ -1687,33 +1699,54 @@ def _fibonacci_sphere(n: int) -> FloatArray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
+def _ray_hits(mesh: trimesh.Trimesh, origin: FloatArray, direction: FloatArray) -> FloatArray:
+    """Sorted distances t > 0 at which the ray crosses the mesh (Moller-Trumbore, all faces)."""
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    v0 = tri[:, 0]
+    e1 = tri[:, 1] - v0
+    e2 = tri[:, 2] - v0
+    pvec = np.cross(direction[None, :], e2)
+    det = np.einsum("ij,ij->i", e1, pvec)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tvec = origin[None, :] - v0
+    u = np.einsum("ij,ij->i", tvec, pvec) * inv
+    qvec = np.cross(tvec, e1)
+    v = (qvec @ direction) * inv
+    t = np.einsum("ij,ij->i", e2, qvec) * inv
+    hit = ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0) & (t > 1e-9)
+    out: FloatArray = np.sort(t[hit])
+    return out
+
+
 def _percutaneous_sites(
     tumour: Tumour,
-    lung: _LungShape,
-    torso: _Torso,
+    pleura_mesh: trimesh.Trimesh,
+    body_mesh: trimesh.Trimesh,
+    lateral_sign: float,
     objs: dict[str, object],
-    rng: np.random.Generator,
 ) -> tuple[PercutaneousSite, ...]:
-    """Skin points whose straight line to the tumour crosses only the costal pleura."""
-    del rng  # deterministic scan; kept for signature symmetry
+    """Skin points whose straight line to the tumour crosses the costal pleura once.
+
+    Points are exact ray/mesh intersections, so they lie on the exported body surface and
+    pleura (not on the implicit shapes they were meshed from).
+    """
     tc = tumour.centre_mm
-    lateral = np.array([lung.lateral_sign, 0.0, 0.0])
+    lateral = np.array([lateral_sign, 0.0, 0.0])
     sites = []
     for u in _fibonacci_sphere(600):
         if float(u @ lateral) < 0.15 or abs(float(u[2])) > 0.6:
             continue
-        t_pl = _ray_exit(lung.f, tc, u, 300.0, step=0.5)
-        t_sk = _ray_exit(torso.f, tc, u, 600.0, step=0.5)
-        if t_pl is None or t_sk is None or t_sk <= t_pl + MIN_CHEST_WALL_MM * 0.8:
+        t_pl_all = _ray_hits(pleura_mesh, tc, u)
+        t_sk_all = _ray_hits(body_mesh, tc, u)
+        # one pleural crossing (no re-entry into the lung) and one body-surface crossing
+        if len(t_pl_all) != 1 or len(t_sk_all) != 1:
             continue
-        if t_sk > 200.0:
+        t_pl, t_sk = float(t_pl_all[0]), float(t_sk_all[0])
+        if t_sk <= t_pl + MIN_CHEST_WALL_MM * 0.8 or t_sk > 200.0:
             continue
         skin = tc + t_sk * u
         pleura = tc + t_pl * u
-        # the line must not re-enter the lung or cross the diaphragm between pleura and skin
-        mid = tc + np.linspace(t_pl + 0.5, t_sk - 0.5, 20)[:, None] * u
-        if (lung.f(mid) < 0).any():
-            continue
         rib_c = _fcl_segment_distance(objs["ribs"], skin, pleura, 1e-3)
         if rib_c < _NEEDLE_CENTRELINE_CLEARANCE_MM + 2.0:
             continue
@@ -1727,19 +1760,16 @@ def _percutaneous_sites(
                 skin_point_mm=skin,
                 direction=-u,
                 pleura_point_mm=pleura,
-                chest_wall_depth_mm=float(t_sk - t_pl),
-                distance_to_target_mm=float(t_sk),
+                chest_wall_depth_mm=t_sk - t_pl,
+                distance_to_target_mm=t_sk,
                 rib_clearance_mm=rib_c,
                 line_clearance_mm=line_c,
             )
         )
-    # feasible first (straight line clear of the needle's required clearance), then shorter
-    sites.sort(
-        key=lambda s: (
-            -min(s.line_clearance_mm, 4.0),
-            s.distance_to_target_mm,
-        )
-    )
+    # Sites whose straight line is blocked by a vessel or airway first: there the needle has
+    # to steer (with a free line the straight plan is optimal for both objectives and
+    # the case says nothing about force). Then the shortest insertions.
+    sites.sort(key=lambda s: (not s.straight_line_blocked, s.distance_to_target_mm))
     return tuple(sites)
 
 
@@ -1832,7 +1862,15 @@ def _transbronchial_poses(
                 line_clearance_mm=line_c,
             )
         )
-    poses.sort(key=lambda q: (-min(q.line_clearance_mm, 3.0), q.distance_to_target_mm))
+
+    # Prefer poses that make the needle steer (off the target line by more than the scene's
+    # direction tolerance) at a moderate distance, then a clear straight line, then short.
+    def rank(q: TransbronchialPose) -> tuple[bool, float, float]:
+        steer = q.angle_to_target_deg >= TRANSBRONCHIAL_TOLERANCE_DEG + 3.0
+        moderate = 25.0 <= q.distance_to_target_mm <= 80.0
+        return (not (steer and moderate), -min(q.line_clearance_mm, 3.0), q.distance_to_target_mm)
+
+    poses.sort(key=rank)
     return tuple(poses)
 
 
