@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench-quick clean
+.PHONY: install browsers demo test lint clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,12 +14,19 @@ $(STAMP): requirements.lock pyproject.toml
 
 install: $(STAMP)
 
+## Debian's Chromium + ChromeDriver for the viewer's browser tests (best effort: root + apt only).
+browsers:
+	@test -x /usr/bin/chromium -a -x /usr/bin/chromedriver \
+	  || { test "$$(id -u)" = 0 && command -v apt-get >/dev/null \
+	       && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; } \
+	  || echo "note: chromium not installed; browser tests will be skipped"
+
 ## Main job: the whole stack on an embedded Redis, planning the bundled example over HTTP.
 demo: $(STAMP)
 	$(BIN)/capstan demo
 
 ## Installs and runs the whole test suite (what CI runs through .ci/run).
-test: $(STAMP)
+test: $(STAMP) browsers
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
