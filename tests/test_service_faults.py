@@ -302,3 +302,49 @@ def test_kill_9_of_the_whole_worker_is_reaped_and_resumed_elsewhere(
         assert job_hash(fault_redis.url, plan["id"])["worker"] == survivor.extra["hostname"]
         assert_solutions_intact(c, fauth, plan["id"])
     survivor.stop()
+
+
+def test_a_job_stored_but_never_sent_to_the_broker_is_recovered(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    """The API process dies right after the submit script stored the job (202 never sent or
+    the Celery message never published): a worker's reaper sends it after the grace period."""
+    from schemas.planning import PlanningProblem
+    from services.stores.keys import new_id
+    from services.stores.plans import PlanStore
+    from worker.celery_app import UNENQUEUED_GRACE_S
+
+    client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
+    problem = PlanningProblem.model_validate(
+        {**scene("length", time_limit_s=0.5), "friction": None}
+    )
+    plan_id = new_id("plan")
+    store = PlanStore(client)
+    res = store.submit(
+        TENANT,
+        plan_id,
+        problem_json=problem.model_dump_json(),
+        objective="length",
+        time_limit_s=0.5,
+        body_sha256="x",
+        anatomy_id=None,
+        parameter_set=None,
+        max_active=100,
+        idempotency_key_sha256=None,
+        idempotency_ttl_s=60,
+    )
+    assert res.outcome == "ok"
+    # pretend the submit happened before the grace period
+    member = f"{TENANT} {plan_id}"
+    client.zadd(get_keys().unenqueued_plans(), {member: time.time() - UNENQUEUED_GRACE_S - 1})
+    worker = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        done = final(c, fauth, plan_id, 30)
+        assert done["status"] == "succeeded" and done["attempts"] == 1
+    assert client.zscore(get_keys().unenqueued_plans(), member) is None
+    client.close()
+    worker.stop()

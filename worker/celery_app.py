@@ -25,6 +25,8 @@ from services.stores import workers as worker_store
 from services.stores.keys import get_keys
 
 PLANNING_QUEUE = "planning"
+UNENQUEUED_GRACE_S = 30.0
+"""A stored job whose message is not confirmed sent after this long is re-sent."""
 FITTING_QUEUE = "fitting"
 # Loud failure instead of silently using someone's localhost Redis.
 _UNSET_BROKER = "redis://redis-url-not-set.invalid:6379/0"
@@ -198,14 +200,20 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
 def _reap(client: Any, keys: Any, ttl_s: float) -> None:
     """Re-enqueue running jobs whose worker vanished without a trace (see reap_orphans)."""
-    from services.stores.plans import reap_orphans
+    from services.stores.plans import reap_orphans, reap_unenqueued
     from worker.tasks_planning import enqueue_plan
 
     live = set(worker_store.live_workers(client, keys, ttl_s))
-    for tenant, plan_id in reap_orphans(client, keys, live, lock_s=3 * ttl_s):
-        limit = client.hget(keys.plan(tenant, plan_id), "time_limit_s")
-        log.warning("re-enqueueing %s: its worker stopped heartbeating", plan_id)
-        enqueue_plan(tenant, plan_id, float(limit or 0.0))
+    orphans = reap_orphans(client, keys, live, lock_s=3 * ttl_s)
+    lost = reap_unenqueued(client, keys, older_than_s=UNENQUEUED_GRACE_S)
+    for why, jobs in (
+        ("its worker stopped heartbeating", orphans),
+        ("never reached the broker", lost),
+    ):
+        for tenant, plan_id in jobs:
+            limit = client.hget(keys.plan(tenant, plan_id), "time_limit_s")
+            log.warning("re-enqueueing %s: %s", plan_id, why)
+            enqueue_plan(tenant, plan_id, float(limit or 0.0))
 
 
 @signals.worker_shutting_down.connect

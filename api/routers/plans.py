@@ -269,6 +269,7 @@ async def submit_plan(
 
     try:
         await in_thread(enqueue_plan, tenant, plan_id, problem.time_limit_s)
+        await in_thread(store.mark_enqueued, tenant, plan_id)
     except Exception:
         rec = await in_thread(store.get, tenant, plan_id)
         if rec is not None:

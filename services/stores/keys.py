@@ -222,6 +222,11 @@ class RedisKeys:
         """Set of ``"{tenant} {plan_id}"`` currently running (the orphan reaper scans it)."""
         return f"{self.p}:plans:running"
 
+    def unenqueued_plans(self) -> str:
+        """Sorted set ``"{tenant} {plan_id}"`` by submit time, removed once the broker has the
+        message; entries that stay are re-sent by the reaper."""
+        return f"{self.p}:plans:unenqueued"
+
     def reap_claim(self, tenant: str, plan_id: str) -> str:
         """Short-lived claim so one reaper re-enqueues an orphaned job once."""
         return f"{self.plan(tenant, plan_id)}:reaped"

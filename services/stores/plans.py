@@ -49,7 +49,7 @@ local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status
 end
 """
 
-# KEYS: job, events, index, active, idem, anatomy, anatomy_jobs
+# KEYS: job, events, index, active, idem, anatomy, anatomy_jobs, unenqueued
 # ARGV: plan_id, member, max_active, has_idem, idem_value, idem_ttl, has_anatomy, now, n_fields,
 #       field, value, ...
 _SUBMIT = (
@@ -74,6 +74,8 @@ redis.call('ZADD', KEYS[3], 0, ARGV[2])
 redis.call('SADD', KEYS[4], ARGV[1])
 if ARGV[7] == '1' then redis.call('SADD', KEYS[7], ARGV[1]) end
 if ARGV[4] == '1' then redis.call('SET', KEYS[5], ARGV[5], 'EX', tonumber(ARGV[6])) end
+local tenant = redis.call('HGET', KEYS[1], 'tenant')
+redis.call('ZADD', KEYS[8], tonumber(ARGV[8]), tenant .. ' ' .. ARGV[1])
 return {'ok', xid}
 """
 )
@@ -384,6 +386,7 @@ class PlanStore:
                 idem_key or k.plan(tenant, plan_id) + ":noidem",
                 k.anatomy(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
                 k.anatomy_jobs(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
+                k.unenqueued_plans(),
             ],
             args=[
                 plan_id,
@@ -407,6 +410,10 @@ class PlanStore:
         if outcome == "ok":
             return SubmitResult("ok", plan_id=plan_id)
         return SubmitResult(outcome)
+
+    def mark_enqueued(self, tenant: str, plan_id: str) -> None:
+        """The broker holds the job's message: nothing for the reaper to recover."""
+        self.r.zrem(self.k.unenqueued_plans(), f"{tenant} {plan_id}")
 
     def get(self, tenant: str, plan_id: str) -> PlanRecord | None:
         if not is_valid_id(plan_id, "plan"):
@@ -577,5 +584,26 @@ def reap_orphans(
         if worker in live_worker_ids:
             continue
         if client.set(keys.reap_claim(tenant, plan_id), "1", nx=True, ex=max(1, int(lock_s))):
+            out.append((tenant, plan_id))
+    return out
+
+
+def reap_unenqueued(
+    client: redis.Redis, keys: RedisKeys, older_than_s: float
+) -> list[tuple[str, str]]:
+    """Queued jobs whose message never reached the broker (the API died between storing the
+    job and sending it): (tenant, plan_id) to enqueue. ZREM is the claim: one reaper wins."""
+    cutoff = time.time() - older_than_s
+    members: list[str] = client.zrangebyscore(keys.unenqueued_plans(), "-inf", cutoff)  # type: ignore[assignment]
+    out = []
+    for member in members:
+        if not client.zrem(keys.unenqueued_plans(), member):
+            continue  # another reaper took it
+        tenant, _, plan_id = member.partition(" ")
+        try:
+            status = client.hget(keys.plan(tenant, plan_id), "status")
+        except ValueError:
+            continue
+        if status == "queued":
             out.append((tenant, plan_id))
     return out
