@@ -60,7 +60,11 @@ P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
 P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declaring contact
 P_GSPACING = 23
 P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
+P_CELL = 25  # cell size (mm) of the node grid used for neighbour queries in large trees
 N_PRM = 26
+
+GRID_MIN_NODES = 1500
+"""Below this tree size a linear scan beats walking grid cells (same answers either way)."""
 
 OBJ_FORCE = 0.0
 OBJ_LENGTH = 1.0
@@ -269,11 +273,77 @@ def _entry_bound(prm: np.ndarray, entries: np.ndarray, x: float, y: float, z: fl
 
 
 @njit(cache=True, nogil=True)
+def _cell_of(
+    prm: np.ndarray, dims: np.ndarray, x: float, y: float, z: float
+) -> tuple[int, int, int]:
+    """Cell of the point's projection onto the workspace box (nodes all lie in it)."""
+    c = prm[P_CELL]
+    ix = min(dims[0] - 1, max(0, int((x - prm[P_WLO]) / c)))
+    iy = min(dims[1] - 1, max(0, int((y - prm[P_WLO + 1]) / c)))
+    iz = min(dims[2] - 1, max(0, int((z - prm[P_WLO + 2]) / c)))
+    return ix, iy, iz
+
+
+@njit(cache=True, nogil=True)
+def grid_insert(
+    F: np.ndarray, j: int, prm: np.ndarray, dims: np.ndarray, head: np.ndarray, nxt: np.ndarray
+) -> None:
+    ix, iy, iz = _cell_of(prm, dims, F[PX, j], F[PY, j], F[PZ, j])
+    cell = (ix * dims[1] + iy) * dims[2] + iz
+    nxt[j] = head[cell]
+    head[cell] = j
+
+
+@njit(cache=True, nogil=True)
+def grid_rebuild(
+    F: np.ndarray, n: int, prm: np.ndarray, dims: np.ndarray, head: np.ndarray, nxt: np.ndarray
+) -> None:
+    head[:] = -1
+    for j in range(n):
+        grid_insert(F, j, prm, dims, head, nxt)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _reach_test(
+    F: np.ndarray, j: int, x: float, y: float, z: float, k2: float, best: int, bestd: float
+) -> tuple[int, float]:
+    dx = x - F[PX, j]
+    dy = y - F[PY, j]
+    dz = z - F[PZ, j]
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 > bestd or (d2 == bestd and j > best):
+        return best, bestd
+    along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
+    if along <= 0.0:
+        return best, bestd
+    perp2 = d2 - along * along
+    if 4.0 * perp2 > k2 * d2 * d2:
+        return best, bestd
+    return j, d2
+
+
+@njit(cache=True, nogil=True)
 def nearest_reachable(
-    F: np.ndarray, n: int, x: float, y: float, z: float, kmax: float, root_free: bool
+    F: np.ndarray,
+    n: int,
+    x: float,
+    y: float,
+    z: float,
+    kmax: float,
+    root_free: bool,
+    prm: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
 ) -> int:
-    """Index of the nearest node (Euclidean) that reaches x with one arc of curvature <= kmax
-    and phi < pi/2, or -1. Reachability: u.d > 0 and 2|d_perp| <= kmax |d|^2."""
+    """Index of the nearest node (Euclidean; ties: lowest index) that reaches x with one arc
+    of curvature <= kmax and phi < pi/2, or -1. Reachability: u.d > 0 and
+    2|d_perp| <= kmax |d|^2. A free-heading root reaches everything (straight).
+
+    Small trees: linear scan. Large trees: cells in shells of growing Chebyshev radius r
+    around x's cell, stopping once ((r - 1) * cell)^2 exceeds the best distance found
+    (every node of shell r is at least (r - 1) * cell away) -- the same answer, far fewer
+    nodes visited when a reachable node is near."""
     best = -1
     bestd = math.inf
     k2 = kmax * kmax
@@ -285,27 +355,59 @@ def nearest_reachable(
         bestd = dx * dx + dy * dy + dz * dz
         best = 0
         start = 1
-    px = F[PX]
-    py = F[PY]
-    pz = F[PZ]
-    ux = F[UX]
-    uy = F[UY]
-    uz = F[UZ]
-    for j in range(start, n):
-        dx = x - px[j]
-        dy = y - py[j]
-        dz = z - pz[j]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= bestd:
-            continue
-        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
-        if along <= 0.0:
-            continue
-        perp2 = d2 - along * along
-        if 4.0 * perp2 > k2 * d2 * d2:
-            continue
-        bestd = d2
-        best = j
+    if n < GRID_MIN_NODES:
+        px = F[PX]
+        py = F[PY]
+        pz = F[PZ]
+        ux = F[UX]
+        uy = F[UY]
+        uz = F[UZ]
+        for j in range(start, n):
+            dx = x - px[j]
+            dy = y - py[j]
+            dz = z - pz[j]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 >= bestd:
+                continue
+            along = dx * ux[j] + dy * uy[j] + dz * uz[j]
+            if along <= 0.0:
+                continue
+            perp2 = d2 - along * along
+            if 4.0 * perp2 > k2 * d2 * d2:
+                continue
+            bestd = d2
+            best = j
+        return best
+    c = prm[P_CELL]
+    nx = dims[0]
+    ny = dims[1]
+    nz = dims[2]
+    ix, iy, iz = _cell_of(prm, dims, x, y, z)
+    rmax = max(nx, max(ny, nz))
+    for r in range(rmax + 1):
+        if r >= 1:
+            lim = (r - 1) * c
+            if lim * lim > bestd:
+                break
+        for di in range(-r, r + 1):
+            cx = ix + di
+            if cx < 0 or cx >= nx:
+                continue
+            for dj in range(-r, r + 1):
+                cy = iy + dj
+                if cy < 0 or cy >= ny:
+                    continue
+                full = r == 0 or abs(di) == r or abs(dj) == r
+                dk = -r
+                while dk <= r:
+                    cz = iz + dk
+                    if 0 <= cz < nz:
+                        j = head[(cx * ny + cy) * nz + cz]
+                        while j >= 0:
+                            if j >= start:
+                                best, bestd = _reach_test(F, j, x, y, z, k2, best, bestd)
+                            j = nxt[j]
+                    dk += 1 if full else 2 * r
     return best
 
 
@@ -506,6 +608,9 @@ def _choose_parent(
     fparams: np.ndarray,
     lb: float,
     out: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
 ) -> int:
     """Among nodes within the parent radius that reach q with one admissible arc, the one
     giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
@@ -525,20 +630,59 @@ def _choose_parent(
     ck = np.full(m, math.inf)
     ck2 = np.full(m, math.inf)
     count = 0
-    for i in range(n):
-        dx = qx - F[PX, i]
-        dy = qy - F[PY, i]
-        dz = qz - F[PZ, i]
+    use_grid = n >= GRID_MIN_NODES
+    if use_grid:
+        c = prm[P_CELL]
+        gx, gy, gz = _cell_of(prm, dims, qx, qy, qz)
+        span = math.ceil(r / c)
+        x0 = max(0, gx - span)
+        x1 = min(dims[0] - 1, gx + span)
+        y0 = max(0, gy - span)
+        y1 = min(dims[1] - 1, gy + span)
+        z0 = max(0, gz - span)
+        z1 = min(dims[2] - 1, gz + span)
+        cx = x0
+        cy = y0
+        cz = z0
+        i = head[(cx * dims[1] + cy) * dims[2] + cz]
+    else:
+        i = 0
+    while True:
+        # next candidate: index order (linear) or cell by cell (grid)
+        if use_grid:
+            while i < 0:
+                cz += 1
+                if cz > z1:
+                    cz = z0
+                    cy += 1
+                    if cy > y1:
+                        cy = y0
+                        cx += 1
+                if cx > x1:
+                    break
+                i = head[(cx * dims[1] + cy) * dims[2] + cz]
+            if i < 0:
+                break
+            cur = i
+            i = nxt[i]
+        else:
+            if i >= n:
+                break
+            cur = i
+            i += 1
+        dx = qx - F[PX, cur]
+        dy = qy - F[PY, cur]
+        dz = qz - F[PZ, cur]
         d2 = dx * dx + dy * dy + dz * dz
         if d2 > r2 or d2 == 0.0:
             continue
-        k, length, ux, uy, uz, nx, ny, nz = _edge(F, i, qx, qy, qz, root_free)
+        k, length, ux, uy, uz, nx, ny, nz = _edge(F, cur, qx, qy, qz, root_free)
         if not k <= kmax or length < prm[P_MIN_EDGE]:
             continue
-        plen = F[PLEN, i] + length
+        plen = F[PLEN, cur] + length
         if plen + lb > max_len:
             continue
-        nr, nn, fsr, fsn, pk, cost = _chain_cost(F, i, k, length, fparams, prm)
+        nr, nn, fsr, fsn, pk, cost = _chain_cost(F, cur, k, length, fparams, prm)
         if cost > cmax or (is_length and cost + lb > cmax):
             continue
         key2 = max(nr, nn)
@@ -555,7 +699,7 @@ def _choose_parent(
             cj[t] = cj[t - 1]
             ck[t] = ck[t - 1]
             ck2[t] = ck2[t - 1]
-        cj[pos] = i
+        cj[pos] = cur
         ck[pos] = cost
         ck2[pos] = key2
         if count < m:
@@ -603,6 +747,9 @@ def grow(
     n_iterations: int,
     max_work: int,
     out: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
 ) -> None:
     """Run up to n_iterations RG-RRT iterations (sampled tip positions) or ``max_work`` work
     units (nodes scanned + a collision-check estimate), whichever comes first: the caller
@@ -632,14 +779,15 @@ def grow(
     out[0] = ST_BUDGET
     work = 0
     check_work = 16 + spheres.shape[0] + 200 * gmeta.shape[0]
+    big = GRID_MIN_NODES
     while it < n_iterations and work < max_work:
         if n >= cap:
             out[0] = ST_FULL
             break
         it += 1
-        work += n + 8
+        work += (n if n < big else 600) + 8
         goal_e = _sample(rng, prm, entries, root, x)
-        j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free)
+        j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free, prm, dims, head, nxt)
         if j < 0:
             continue
         if goal_e >= 0:
@@ -678,9 +826,10 @@ def grow(
             continue
         work += check_work
         if use_cp:
-            work += n
+            work += n if n < big else 600
             j = _choose_parent(
                 F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
+                dims, head, nxt,
             )  # fmt: skip
             if j < 0:
                 continue
@@ -725,6 +874,7 @@ def grow(
             F[ENY, n] = 0.0
             F[ENZ, n] = 0.0
         parent[n] = j
+        grid_insert(F, n, prm, dims, head, nxt)
         n += 1
         e, _c = try_connect(F, n - 1, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)
         if e >= 0:

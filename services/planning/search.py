@@ -23,6 +23,7 @@ __all__ = ["FoundPlan", "RgRrtSearch"]
 
 INITIAL_CAPACITY = 4096
 MAX_CAPACITY = 1 << 20
+GRID_CELLS = 4096
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,14 @@ class RgRrtSearch:
         self.rng = make_state(seed)
         self.F = np.zeros((rgrrt.N_ROWS, INITIAL_CAPACITY))
         self.parent = np.zeros(INITIAL_CAPACITY, dtype=np.int64)
+        # node grid for neighbour queries in large trees (see rgrrt.nearest_reachable)
+        lo = prep.prm[rgrrt.P_WLO : rgrrt.P_WLO + 3]
+        hi = prep.prm[rgrrt.P_WHI : rgrrt.P_WHI + 3]
+        cell = max(2.0, float(np.prod(hi - lo) / GRID_CELLS) ** (1.0 / 3.0))
+        prep.prm[rgrrt.P_CELL] = cell
+        self.dims = np.maximum(1, np.ceil((hi - lo) / cell)).astype(np.int64)
+        self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int64)
+        self.nxt = np.full(INITIAL_CAPACITY, -1, dtype=np.int64)
         self.n = 0
         self.out = np.zeros(6, dtype=np.int64)
         self.work = 0
@@ -60,6 +69,10 @@ class RgRrtSearch:
             F[rgrrt.UX : rgrrt.UZ + 1, 0] = -self.prep.approach
         self.parent[0] = -1
         self.n = 1
+        self._rebuild_grid()
+
+    def _rebuild_grid(self) -> None:
+        rgrrt.grid_rebuild(self.F, self.n, self.prep.prm, self.dims, self.head, self.nxt)
 
     def restart(self) -> None:
         self.restarts += 1
@@ -74,8 +87,11 @@ class RgRrtSearch:
         F[:, : self.n] = self.F[:, : self.n]
         parent = np.zeros(new_cap, dtype=np.int64)
         parent[: self.n] = self.parent[: self.n]
+        nxt = np.full(new_cap, -1, dtype=np.int64)
+        nxt[: self.n] = self.nxt[: self.n]
         self.F = F
         self.parent = parent
+        self.nxt = nxt
         return True
 
     def set_bound(self, c_max: float, reuse: bool) -> None:
@@ -93,6 +109,7 @@ class RgRrtSearch:
         max_len = float(self.prep.prm[rgrrt.P_MAX_LEN])
         is_length = self.prep.objective == "length"
         self.n = int(rgrrt.prune(self.F, self.parent, self.n, c_max, max_len, lb, is_length))
+        self._rebuild_grid()
 
     def drop(self, node: int) -> None:
         """Remove a node whose plan failed certification, so it is not found again."""
@@ -100,6 +117,7 @@ class RgRrtSearch:
             self.restart()
             return
         self.n = int(rgrrt.drop_subtree(self.F, self.parent, self.n, node))
+        self._rebuild_grid()
 
     # ------------------------------------------------------------------ search
     def try_root(self) -> FoundPlan | None:
@@ -119,7 +137,8 @@ class RgRrtSearch:
         while True:
             rgrrt.grow(
                 self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
-                p.prm, p.fparams, self.rng, n_iterations, max_work, self.out,
+                p.prm, p.fparams, self.rng, n_iterations, max_work, self.out, self.dims, self.head,
+                self.nxt,
             )  # fmt: skip
             status, n, node, entry, done, work = (int(v) for v in self.out)
             self.n = n

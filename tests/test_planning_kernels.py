@@ -1,0 +1,86 @@
+"""Compiled search kernels against brute force (numpy)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.planning import rgrrt
+
+
+def _tree(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    F = np.zeros((rgrrt.N_ROWS, n))
+    F[rgrrt.PX : rgrrt.PZ + 1] = rng.uniform(
+        [[0.0], [0.0], [0.0]], [[100.0], [80.0], [150.0]], (3, n)
+    )
+    u = rng.normal(size=(3, n)) + np.array([[0.0], [0.0], [-2.0]])
+    F[rgrrt.UX : rgrrt.UZ + 1] = u / np.linalg.norm(u, axis=0)
+    prm = np.zeros(rgrrt.N_PRM)
+    prm[rgrrt.P_WLO : rgrrt.P_WLO + 3] = (0.0, 0.0, 0.0)
+    prm[rgrrt.P_WHI : rgrrt.P_WHI + 3] = (100.0, 80.0, 150.0)
+    prm[rgrrt.P_CELL] = 7.0
+    dims = np.ceil(np.array([100.0, 80.0, 150.0]) / 7.0).astype(np.int64)
+    head = np.full(int(np.prod(dims)), -1, dtype=np.int64)
+    nxt = np.full(n, -1, dtype=np.int64)
+    rgrrt.grid_rebuild(F, n, prm, dims, head, nxt)
+    return F, prm, dims, head, nxt
+
+
+def _brute(F: np.ndarray, n: int, x: np.ndarray, kmax: float, root_free: bool) -> int:
+    p = F[rgrrt.PX : rgrrt.PZ + 1, :n].T
+    u = F[rgrrt.UX : rgrrt.UZ + 1, :n].T
+    d = x[None, :] - p
+    dist = np.linalg.norm(d, axis=1)
+    cosphi = np.einsum("ij,ij->i", d, u) / dist
+    k = 2.0 * np.sqrt(np.maximum(0.0, 1.0 - cosphi**2)) / dist
+    ok = (cosphi > 0) & (k <= kmax * (1 + 1e-9))
+    if root_free:
+        ok[0] = True
+    if not ok.any():
+        return -1
+    idx = np.flatnonzero(ok)
+    return int(idx[np.argmin(dist[idx])])
+
+
+def test_grid_nearest_reachable_equals_brute_force() -> None:
+    for n, root_free in ((800, False), (6000, False), (6000, True)):
+        F, prm, dims, head, nxt = _tree(n, n)
+        rng = np.random.default_rng(1)
+        # samples inside and (goal-ball style) slightly outside the box
+        xs = rng.uniform([-10.0, -10.0, -10.0], [110.0, 90.0, 160.0], (300, 3))
+        for x in xs:
+            got = rgrrt.nearest_reachable(
+                F, n, x[0], x[1], x[2], 0.02, root_free, prm, dims, head, nxt
+            )
+            want = _brute(F, n, x, 0.02, root_free)
+            if want < 0:
+                assert got == -1
+                continue
+            assert got >= 0
+            dg = np.linalg.norm(F[rgrrt.PX : rgrrt.PZ + 1, got] - x)
+            dw = np.linalg.norm(F[rgrrt.PX : rgrrt.PZ + 1, want] - x)
+            assert math.isclose(dg, dw, rel_tol=1e-12, abs_tol=1e-12)
+
+
+def test_prune_keeps_a_subtree_below_the_bound() -> None:
+    n = 2000
+    rng = np.random.default_rng(4)
+    F = np.zeros((rgrrt.N_ROWS, n))
+    parent = np.zeros(n, dtype=np.int64)
+    parent[0] = -1
+    for j in range(1, n):
+        parent[j] = int(rng.integers(0, j))
+        F[rgrrt.COST, j] = F[rgrrt.COST, parent[j]] + rng.uniform(0, 1)  # monotone along paths
+        F[rgrrt.PLEN, j] = F[rgrrt.PLEN, parent[j]] + 1.0
+        F[rgrrt.PX, j] = j  # identity tag
+    cmax = 3.0
+    expected = [j for j in range(n) if F[rgrrt.COST, j] <= cmax]
+    kept = rgrrt.prune(F, parent, n, cmax, 1e9, np.zeros(n), False)
+    assert kept == len(expected)
+    tags = F[rgrrt.PX, :kept].astype(int).tolist()
+    assert tags == expected
+    for j in range(1, kept):
+        assert 0 <= parent[j] < j
+        assert F[rgrrt.COST, j] >= F[rgrrt.COST, parent[j]]
