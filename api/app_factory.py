@@ -8,6 +8,7 @@ text), and ``/healthz`` + ``/readyz``.
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -23,10 +24,12 @@ from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.problems import (
-    Problem,
+    PROBLEM_KINDS,
+    PROBLEM_MEDIA_TYPE,
     install_problem_handlers,
     is_outage,
     problem_response,
+    problem_responses,
     unhandled_exception_response,
 )
 from services.settings import Settings, get_settings
@@ -231,7 +234,7 @@ def health_router(ready_queues: Sequence[str]) -> APIRouter:
     @router.get(
         "/readyz",
         summary="Readiness: Redis and a worker for each queue are reachable",
-        responses={503: {"model": Problem, "description": "Not ready"}},
+        responses=problem_responses(503),
     )
     async def readyz(request: Request) -> JSONResponse:
         settings: Settings = request.app.state.settings
@@ -262,6 +265,83 @@ def health_router(ready_queues: Sequence[str]) -> APIRouter:
         )
 
     return router
+
+
+def _needs_key(dependant: Any) -> bool:
+    from api.auth import authenticate
+
+    return any(d.call is authenticate or _needs_key(d) for d in dependant.dependencies)
+
+
+def _document_common_responses(app: FastAPI) -> None:
+    """Make the OpenAPI document say what every route can really answer, in one place.
+
+    Routes document their own specific errors; this adds what the shared machinery answers
+    everywhere: 401/403/429 (API key, scope, rate limit) and 503 (Redis down) on every
+    authenticated route, 400/413/422 on every route with a body (unparseable, over the cap,
+    invalid), the Bearer security scheme, and problem+json (not FastAPI's default
+    ``application/json`` HTTPValidationError) as the only error media type.
+    """
+    from fastapi.openapi.utils import get_openapi
+    from fastapi.routing import APIRoute, iter_route_contexts
+
+    def problem(status: int) -> dict[str, Any]:
+        title = next((t for code, t in PROBLEM_KINDS.values() if code == status), "Error")
+        ref = {"$ref": "#/components/schemas/Problem"}
+        return {"description": title, "content": {PROBLEM_MEDIA_TYPE: {"schema": ref}}}
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(
+            title=app.title,
+            version=app.version,
+            description=app.description,
+            routes=app.routes,
+            tags=app.openapi_tags,
+        )
+        authed = set()
+        for ctx in iter_route_contexts(app.routes):
+            route = ctx.original_route
+            if isinstance(route, APIRoute):
+                dependant = getattr(ctx, "dependant", None) or route.dependant
+                if _needs_key(dependant):
+                    path_format = getattr(ctx, "path_format", route.path_format)
+                    authed |= {(path_format, m.lower()) for m in route.methods or ()}
+        for path, ops in doc.get("paths", {}).items():
+            for method, op in ops.items():
+                responses = op.setdefault("responses", {})
+                extra: list[int] = []
+                if (path, method) in authed:
+                    extra += [401, 403, 429, 503]
+                    op["security"] = [{"apiKey": []}]
+                if "requestBody" in op:
+                    extra += [400, 413, 422]
+                elif any(
+                    p.get("in") in ("path", "query", "header") for p in op.get("parameters", [])
+                ):
+                    extra.append(422)
+                for code in extra:
+                    responses.setdefault(str(code), problem(code))
+                for code, resp in responses.items():
+                    content = resp.get("content") or {}
+                    error = code.isdigit() and int(code) >= 400
+                    if error and (not content or "application/json" in content):
+                        resp["content"] = problem(int(code))["content"]
+        schemes = doc.setdefault("components", {}).setdefault("securitySchemes", {})
+        schemes["apiKey"] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "API key from `capstan keys create` (Authorization: Bearer cap_...)",
+        }
+        comps = doc["components"].get("schemas", {})
+        for unused in ("HTTPValidationError", "ValidationError"):
+            if unused in comps and unused not in json.dumps(doc["paths"]):
+                del comps[unused]
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def create_service_app(
@@ -306,6 +386,7 @@ def create_service_app(
     app.include_router(health_router(ready_queues))
     for r in routers:
         app.include_router(r)
+    _document_common_responses(app)
     # Outermost first: request id wraps the body cap, so 413s carry an id too.
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
     app.add_middleware(RequestContextMiddleware)
