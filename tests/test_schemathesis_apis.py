@@ -190,7 +190,8 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(fuzzed: Fuzzed, servi
         "--report-dir",
         str(report),
     ]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    # cwd: schemathesis keeps a probe cache in ./.schemathesis
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=fuzzed.tmp)
     text = out.stdout + out.stderr
     assert out.returncode == 0, text[-12000:]
     assert "passed" in text and "generated" in text, text[-3000:]
