@@ -17,6 +17,7 @@ re-prints the summary of such a file.
 
 Examples:
     .venv/bin/python bench/lung.py --runs 5 --time-limit 5
+    .venv/bin/python bench/lung.py --runs 5 --time-limit 5 --scene examples/lung/transbronchial.json
     nohup .venv/bin/python bench/lung.py --out artifacts/lung.jsonl > artifacts/lung.log 2>&1 &
 """
 
@@ -178,7 +179,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", type=int, default=100, help="runs per planner and phantom (100)")
     ap.add_argument("--time-limit", type=float, default=100.0, help="seconds per plan (100)")
     ap.add_argument("--phantoms", default="1", help="comma-separated phantom seeds (1)")
-    ap.add_argument("--detail", type=float, default=1.0, help="phantom tessellation (1.0)")
+    ap.add_argument(
+        "--detail",
+        type=float,
+        default=0.8,
+        help="phantom tessellation (0.8: seed 1 is then the bundled examples/lung)",
+    )
+    ap.add_argument(
+        "--scene",
+        type=Path,
+        default=None,
+        help="plan this scene file instead of generating phantoms (e.g. examples/lung/...)",
+    )
     ap.add_argument("--mode", choices=("percutaneous", "transbronchial"), default="percutaneous")
     ap.add_argument("--workers", type=int, default=1, help="parallel plans (2 cores: 1-2)")
     ap.add_argument("--work-dir", type=Path, default=None, help="phantoms and grid cache")
@@ -199,8 +211,13 @@ def main(argv: list[str] | None = None) -> None:
     out_fh = open(args.out, "a") if args.out else None  # noqa: SIM115 - streamed
     rows: list[dict[str, Any]] = []
     t_start = time.monotonic()
+    if args.scene is not None:
+        seeds = [-1]  # one given scene, reported as phantom -1
     for seed in seeds:
-        scene = phantom_scene(seed, args.detail, args.mode, work)
+        if args.scene is not None:
+            scene = args.scene.resolve()
+        else:
+            scene = phantom_scene(seed, args.detail, args.mode, work)
         tasks = [
             (seed, run, obj, args.time_limit)
             for run in range(args.runs)

@@ -227,8 +227,8 @@ def main(argv: list[str] | None = None) -> None:
     checkpoints = [float(x) for x in args.checkpoints.split(",") if x]
     print("command:", " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]), flush=True)
     if args.summarize:
-        rows = [json.loads(line) for line in Path(args.summarize).read_text().splitlines() if line]
-        print(summarize(rows, checkpoints))
+        saved = [json.loads(line) for line in Path(args.summarize).read_text().splitlines() if line]
+        print(summarize(saved, checkpoints))
         return
     opts: dict[str, Any] = {"algorithm": args.algorithm, "reuse_tree": not args.no_reuse}
     if args.max_step is not None:
