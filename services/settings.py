@@ -82,6 +82,9 @@ class Settings(BaseSettings):
     worker_heartbeat_s: float = Field(default=2.0, gt=0)
     worker_heartbeat_ttl_s: float = Field(default=10.0, gt=0)
     cancel_poll_s: float = Field(default=0.05, gt=0)
+    job_lease_s: float = Field(
+        default=10.0, ge=2, description="a running job whose lease lapses this long is re-sent"
+    )
     fitting_max_time_s: float = Field(default=1800.0, gt=0)
     worker_nice: int = Field(
         default=10, ge=0, le=19, description="CPU niceness of pool processes: APIs stay responsive"

@@ -348,3 +348,52 @@ def test_a_job_stored_but_never_sent_to_the_broker_is_recovered(
     assert client.zscore(get_keys().unenqueued_plans(), member) is None
     client.close()
     worker.stop()
+
+
+def test_a_running_job_whose_lease_lapsed_is_resent_while_workers_live(
+    fapi: Any,
+    fauth: dict[str, str],
+    start_worker: Callable[..., Any],
+    fenv: dict[str, str],
+    fault_redis: EmbeddedRedis,
+) -> None:
+    """A job left ``running`` with nobody renewing its lease (its task ended while Redis was
+    unreachable, so neither the final state nor the ack was recorded) is re-sent by a live
+    worker's reaper and finishes, counted as one worker loss."""
+    from schemas.planning import PlanningProblem
+    from services.stores.keys import new_id
+    from services.stores.plans import PlanStore
+
+    client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
+    problem = PlanningProblem.model_validate(
+        {**scene("length", time_limit_s=0.5), "friction": None}
+    )
+    plan_id = new_id("plan")
+    store = PlanStore(client)
+    store.submit(
+        TENANT,
+        plan_id,
+        problem_json=problem.model_dump_json(),
+        objective="length",
+        time_limit_s=0.5,
+        body_sha256="x",
+        anatomy_id=None,
+        parameter_set=None,
+        max_active=100,
+        idempotency_key_sha256=None,
+        idempotency_ttl_s=60,
+    )
+    store.mark_enqueued(TENANT, plan_id)
+    k = get_keys()
+    client.hset(
+        k.plan(TENANT, plan_id), mapping={"status": "running", "attempt": "1", "worker": "gone@x:1"}
+    )
+    client.sadd(k.running_jobs(), f"{TENANT} {plan_id}")
+    worker = start_worker(queues=("planning",), env=fenv)
+    with httpx.Client(base_url=fapi.url, timeout=10) as c:
+        done = final(c, fauth, plan_id, 30)
+        assert done["status"] == "succeeded" and done["worker_losses"] == 1
+    assert not client.sismember(k.running_jobs(), f"{TENANT} {plan_id}")
+    assert not client.exists(k.plan_lease(TENANT, plan_id))
+    client.close()
+    worker.stop()

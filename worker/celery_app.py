@@ -199,15 +199,14 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
 
 def _reap(client: Any, keys: Any, ttl_s: float) -> None:
-    """Re-enqueue running jobs whose worker vanished without a trace (see reap_orphans)."""
+    """Re-send jobs whose lease lapsed or whose message never reached the broker."""
     from services.stores.plans import reap_orphans, reap_unenqueued
     from worker.tasks_planning import enqueue_plan
 
-    live = set(worker_store.live_workers(client, keys, ttl_s))
-    orphans = reap_orphans(client, keys, live, lock_s=3 * ttl_s)
+    orphans = reap_orphans(client, keys, lock_s=3 * ttl_s)
     lost = reap_unenqueued(client, keys, older_than_s=UNENQUEUED_GRACE_S)
     for why, jobs in (
-        ("its worker stopped heartbeating", orphans),
+        ("its lease lapsed (worker or task died)", orphans),
         ("never reached the broker", lost),
     ):
         for tenant, plan_id in jobs:

@@ -136,10 +136,15 @@ class PlanJob:
     def _watch(self) -> None:
         """Poll cancel flag, fencing token and the worker's drain flag (one round trip)."""
         drain_key = get_keys().worker_draining(self.worker)
+        lease_s = self.settings.job_lease_s
+        renewed = time.monotonic()
         while not self.flags.stop.wait(self.settings.cancel_poll_s):
+            renew = None
+            if time.monotonic() - renewed >= min(1.0, lease_s / 4):
+                renew, renewed = (self.attempt, lease_s), time.monotonic()
             try:
                 cancel, attempt, drain = self.store.watch_state(
-                    self.tenant, self.plan_id, drain_key
+                    self.tenant, self.plan_id, drain_key, renew
                 )
             except Exception as exc:  # Redis restarting: keep planning, retry
                 log.warning("cancel poll failed: %s", type(exc).__name__)
@@ -200,7 +205,12 @@ class PlanJob:
             log.warning("plan %s unknown (deleted?)", self.plan_id)
             return "missing"
         started = self.store.start(
-            self.tenant, self.plan_id, plan.anatomy_id, self.worker, self.settings.max_job_attempts
+            self.tenant,
+            self.plan_id,
+            plan.anatomy_id,
+            self.worker,
+            self.settings.max_job_attempts,
+            self.settings.job_lease_s,
         )
         if started.outcome != "run":
             return started.outcome

@@ -103,6 +103,12 @@ class RedisKeys:
         """String flag set by POST cancel, polled by the worker."""
         return f"{self.plan(tenant, plan_id)}:cancel"
 
+    def plan_lease(self, tenant: str, plan_id: str) -> str:
+        """String (attempt, with TTL) refreshed by the worker running the job: when it lapses
+        the job is an orphan (worker or task died) and the reaper sends it again. Also built
+        as ``<plan key> .. ':lease'`` inside the Lua scripts."""
+        return f"{self.plan(tenant, plan_id)}:lease"
+
     def plan_index(self, tenant: str) -> str:
         """Sorted set of the tenant's plan IDs by creation time (listing)."""
         return f"{self._t(tenant)}:plans"

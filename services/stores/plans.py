@@ -43,7 +43,7 @@ local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status
   local xid = status_event(events, status, message, true)
   redis.call('SREM', active, plan_id)
   if anatomy_jobs ~= '' then redis.call('SREM', anatomy_jobs, plan_id) end
-  redis.call('DEL', cancel)
+  redis.call('DEL', cancel, job .. ':lease')
   redis.call('SREM', KEYS[6], redis.call('HGET', job, 'tenant') .. ' ' .. plan_id)
   return xid
 end
@@ -81,7 +81,7 @@ return {'ok', xid}
 )
 
 # KEYS: job, events, active, anatomy_jobs(or ''), cancel, running
-# ARGV: plan_id, max_crashes, worker, now
+# ARGV: plan_id, max_crashes, worker, now, lease_ms
 _START = (
     _LUA_COMMON
     + """
@@ -113,6 +113,7 @@ if not redis.call('HGET', KEYS[1], 'started_at') then
   redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
 end
 status_event(KEYS[2], 'running', 'attempt ' .. attempt, false)
+redis.call('SET', KEYS[1] .. ':lease', attempt, 'PX', tonumber(ARGV[5]))
 redis.call('SADD', KEYS[6], redis.call('HGET', KEYS[1], 'tenant') .. ' ' .. ARGV[1])
 return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') or '0',
         redis.call('HGET', KEYS[1], 'best_cost') or '', tostring(prior)}
@@ -168,6 +169,7 @@ if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return -1 end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
 redis.call('HSET', KEYS[1], 'status', 'queued', 'updated_at', ARGV[3], 'run_s_current', ARGV[4])
 redis.call('SREM', KEYS[3], ARGV[5])
+redis.call('DEL', KEYS[1] .. ':lease')
 status_event(KEYS[2], 'queued', ARGV[2], false)
 return 1
 """
@@ -441,11 +443,17 @@ class PlanStore:
 
     # ---------------------------------------------------------------- worker side
     def start(
-        self, tenant: str, plan_id: str, anatomy_id: str | None, worker: str, max_crashes: int
+        self,
+        tenant: str,
+        plan_id: str,
+        anatomy_id: str | None,
+        worker: str,
+        max_crashes: int,
+        lease_s: float = 10.0,
     ) -> StartResult:
         res = self._start(
             keys=self._lifecycle_keys(tenant, plan_id, anatomy_id),
-            args=[plan_id, str(max_crashes), worker, repr(time.time())],
+            args=[plan_id, str(max_crashes), worker, repr(time.time()), str(int(lease_s * 1000))],
         )
         if res[0] != "run":
             return StartResult(str(res[0]))
@@ -546,27 +554,34 @@ class PlanStore:
         )
 
     def watch_state(
-        self, tenant: str, plan_id: str, worker_drain_key: str
+        self,
+        tenant: str,
+        plan_id: str,
+        worker_drain_key: str,
+        renew_lease: tuple[int, float] | None = None,
     ) -> tuple[bool, str | None, bool]:
-        """(cancel requested, current attempt, worker draining) in one round trip."""
+        """(cancel requested, current attempt, worker draining) in one round trip; renews the
+        job's lease (attempt, seconds) when asked, only while this attempt is current."""
         k = self.k
         pipe = self.r.pipeline(transaction=False)
         pipe.exists(k.plan_cancel(tenant, plan_id))
         pipe.hget(k.plan(tenant, plan_id), "attempt")
         pipe.exists(worker_drain_key)
-        cancel, attempt, drain = pipe.execute()
+        if renew_lease is not None:
+            attempt_no, lease_s = renew_lease
+            pipe.set(k.plan_lease(tenant, plan_id), str(attempt_no), px=int(lease_s * 1000))
+        cancel, attempt, drain = pipe.execute()[:3]
         return bool(cancel), attempt, bool(drain)
 
 
-def reap_orphans(
-    client: redis.Redis, keys: RedisKeys, live_worker_ids: set[str], lock_s: float
-) -> list[tuple[str, str]]:
-    """Running jobs whose worker has no live heartbeat: (tenant, plan_id) to re-enqueue.
+def reap_orphans(client: redis.Redis, keys: RedisKeys, lock_s: float) -> list[tuple[str, str]]:
+    """Running jobs whose lease lapsed: (tenant, plan_id) to send again.
 
-    A worker killed outright (machine loss, kill -9 of the whole group) leaves its message
-    unacknowledged until the broker's visibility timeout; this brings the job back within a
-    few heartbeats instead. Each orphan is claimed once (SET NX) so reapers do not pile up;
-    the fencing token makes a late second delivery harmless.
+    The lease lapses when the worker died outright (machine loss, kill -9 of the whole
+    group: its message stays unacknowledged until the broker's visibility timeout) or when
+    the task ended without recording a final state (e.g. Redis was unreachable at that
+    moment). Each orphan is claimed once (SET NX); the fencing token makes a late second
+    delivery harmless.
     """
     out = []
     members: set[str] = client.smembers(keys.running_jobs())  # type: ignore[assignment]
@@ -577,11 +592,10 @@ def reap_orphans(
         except ValueError:
             client.srem(keys.running_jobs(), member)
             continue
-        status, worker = client.hmget(key, ["status", "worker"])
-        if status != "running":
+        if client.hget(key, "status") != "running":
             client.srem(keys.running_jobs(), member)
             continue
-        if worker in live_worker_ids:
+        if client.exists(keys.plan_lease(tenant, plan_id)):
             continue
         if client.set(keys.reap_claim(tenant, plan_id), "1", nx=True, ex=max(1, int(lock_s))):
             out.append((tenant, plan_id))
