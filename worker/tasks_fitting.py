@@ -12,13 +12,13 @@ import logging
 from typing import Any
 
 from celery import signals
-from celery.exceptions import SoftTimeLimitExceeded
+from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from services.settings import get_settings
 from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
 from services.stores.parameter_sets import ParameterSetRegistry
-from worker.celery_app import FITTING_QUEUE, celery_app, worker_redis
+from worker.celery_app import FITTING_QUEUE, celery_app, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.fitting")
 
@@ -41,10 +41,11 @@ def run_fit(tenant: str, job_id: str) -> str:
     client = worker_redis()
     keys = get_keys()
     jobs = FitJobStore(client, keys)
-    from services.fitting.jobs import execute_fit_job
+    from services.fitting.jobs import HANDED_BACK, execute_fit_job
 
+    drain_key = keys.worker_draining(worker_id())
     try:
-        return execute_fit_job(
+        outcome = execute_fit_job(
             tenant,
             job_id,
             jobs=jobs,
@@ -52,6 +53,7 @@ def run_fit(tenant: str, job_id: str) -> str:
             registry=ParameterSetRegistry(client, keys),
             max_attempts=s.max_job_attempts,
             max_time_limit_s=s.fitting_max_time_s,
+            should_drain=lambda: bool(client.exists(drain_key)),
         )
     except SoftTimeLimitExceeded:
         job = jobs.get(tenant, job_id)
@@ -62,6 +64,10 @@ def run_fit(tenant: str, job_id: str) -> str:
         job = jobs.get(tenant, job_id)
         jobs.fail(tenant, job_id, str(job.attempts), "internal-error", type(exc).__name__)
         return "failed"
+    if outcome == HANDED_BACK:
+        # warm shutdown (SIGTERM): the message goes back to the queue for another worker
+        raise Reject("worker shutting down; fit handed back", requeue=True)
+    return outcome
 
 
 def enqueue_fit(tenant: str, job_id: str, time_limit_s: float) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 
 from schemas.fitting import FitProgressOut, FitResultOut
 from services.fitting.fit import FitError, FitProgress, run_fit_job
@@ -30,6 +31,7 @@ log = logging.getLogger("capstan.fitting")
 
 PROGRESS_INTERVAL_S = 0.25
 CANCEL_POLL_S = 0.2
+HANDED_BACK = "handed-back"
 
 
 def execute_fit_job(
@@ -41,8 +43,13 @@ def execute_fit_job(
     registry: ParameterSetRegistry,
     max_attempts: int,
     max_time_limit_s: float,
+    should_drain: Callable[[], bool] | None = None,
 ) -> str:
-    """Run the job once; returns its status afterwards (or 'missing')."""
+    """Run the job once; returns its status afterwards (or 'missing').
+
+    ``should_drain`` (polled like cancellation) says the worker is shutting down warm: the
+    fit stops and the job is handed back (``HANDED_BACK``) for another worker to redo.
+    """
     state, value = jobs.start_attempt(tenant, job_id, max_attempts)
     if state == "MISSING":
         return "missing"
@@ -73,10 +80,13 @@ def execute_fit_job(
             options = dataclasses.replace(
                 options, fit=dataclasses.replace(options.fit, time_limit_s=limit_s)
             )
-            progress = _Throttle(jobs, tenant, job_id, attempt)
+            progress = _Throttle(jobs, tenant, job_id, attempt, should_drain)
             report = run_fit_job(
                 runs, options, on_progress=progress, should_cancel=progress.should_cancel
             )
+            if progress.drained:
+                jobs.hand_back(tenant, job_id, attempt)
+                return HANDED_BACK
             result = FitResultOut.from_report(report)
             if result.stopped == "cancelled":
                 jobs.finish(tenant, job_id, attempt, "cancelled", result=result.model_dump_json())
@@ -144,14 +154,23 @@ def _error(kind: str, message: str) -> str:
 class _Throttle:
     """Progress writes and cancel polls at a bounded rate (Redis is shared)."""
 
-    def __init__(self, jobs: FitJobStore, tenant: str, job_id: str, attempt: str) -> None:
+    def __init__(
+        self,
+        jobs: FitJobStore,
+        tenant: str,
+        job_id: str,
+        attempt: str,
+        should_drain: Callable[[], bool] | None = None,
+    ) -> None:
         self.jobs = jobs
         self.tenant = tenant
         self.job_id = job_id
         self.attempt = attempt
+        self.should_drain = should_drain
         self._last_progress = 0.0
         self._last_poll = 0.0
         self._cancelled = False
+        self.drained = False
 
     def __call__(self, p: FitProgress) -> None:
         now = time.monotonic()
@@ -182,6 +201,8 @@ class _Throttle:
         self._last_poll = now
         try:
             self._cancelled = self.jobs.cancel_requested(self.tenant, self.job_id)
+            if not self._cancelled and self.should_drain is not None and self.should_drain():
+                self.drained = self._cancelled = True
         except Exception as exc:
             log.warning("cancel poll failed: %s", type(exc).__name__)
         return self._cancelled

@@ -147,9 +147,20 @@ local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return {'MISSING', ''} end
 if st == 'succeeded' or st == 'failed' or st == 'cancelled' then return {'TERMINAL', st} end
 local a = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
-if a > tonumber(ARGV[1]) then return {'EXHAUSTED', tostring(a)} end
+-- deliveries handed back by a worker shutting down warm are not lost ones
+local handed = tonumber(redis.call('HGET', KEYS[1], 'handbacks') or '0')
+if a - handed > tonumber(ARGV[1]) then return {'EXHAUSTED', tostring(a)} end
 redis.call('HSET', KEYS[1], 'status', 'running', 'started_at', ARGV[2])
 return {'OK', tostring(a)}
+"""
+
+# KEYS: 1 job hash. ARGV: 1 attempt -> 'OK' | 'FENCED' | 'NOT_RUNNING'
+_HAND_BACK_LUA = """
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 'FENCED' end
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 'NOT_RUNNING' end
+redis.call('HSET', KEYS[1], 'status', 'queued')
+redis.call('HINCRBY', KEYS[1], 'handbacks', 1)
+return 'OK'
 """
 
 # KEYS: 1 job hash. ARGV: 1 attempt ('queued': only a job nobody started), 2 status, 3 now,
@@ -184,6 +195,7 @@ class FitJobStore:
         self._start = client.register_script(_START_LUA)
         self._finish = client.register_script(_FINISH_LUA)
         self._progress = client.register_script(_PROGRESS_LUA)
+        self._hand_back = client.register_script(_HAND_BACK_LUA)
 
     def create(self, tenant: str, request: FitRequest, *, created_by: str) -> FitJobOut:
         job_id = new_id("fit")
@@ -262,6 +274,11 @@ class FitJobStore:
     def fail(self, tenant: str, job_id: str, attempt: str, kind: str, message: str) -> str:
         err = FitErrorOut(kind=kind, message=message).model_dump_json()
         return self.finish(tenant, job_id, attempt, "failed", error=err)
+
+    def hand_back(self, tenant: str, job_id: str, attempt: str) -> str:
+        """A worker shutting down warm returns its running attempt: the job is ``queued``
+        again (for the redelivered message) and this delivery does not count as lost."""
+        return str(self._hand_back(keys=[self.k.fit_job(tenant, job_id)], args=[attempt]))
 
     def set_progress(
         self, tenant: str, job_id: str, attempt: str, progress: FitProgressOut
