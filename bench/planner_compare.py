@@ -31,7 +31,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rg-rrt": {"algorithm": "rg-rrt", "reuse_tree": True},
     "rg-rrt-cold": {"algorithm": "rg-rrt", "reuse_tree": False},
     "ompl-rrt": {"algorithm": "ompl-rrt"},
-    "rg-rrt-plain": {"algorithm": "rg-rrt", "parent_radius_mm": 0.0},
+    "rg-rrt-plain": {"algorithm": "rg-rrt", "parent_radius_mm": 0.0, "guide_bias": 0.0},
+    "rg-rrt-noguide": {"algorithm": "rg-rrt", "guide_bias": 0.0},
+    "rg-rrt-guide0.15": {"algorithm": "rg-rrt", "guide_bias": 0.15},
+    "rg-rrt-guide0.5": {"algorithm": "rg-rrt", "guide_bias": 0.5},
     "rg-rrt-r100k": {"algorithm": "rg-rrt", "restart_iterations": 100_000},
     "rg-rrt-r1m": {"algorithm": "rg-rrt", "restart_iterations": 1_000_000},
 }

@@ -148,6 +148,9 @@ class PlannerOptions(_Model):
     """Once a solution bounds the cost, a new node takes as parent the cheapest node within
     this radius that reaches it by one admissible arc (RRT*-style choose-parent, no rewiring);
     0 = plain RG-RRT (nearest reachable node) throughout."""
+    guide_bias: float = Field(default=0.3, ge=0.0, le=1.0)
+    """Once a solution exists, this fraction of the sampled tip positions is drawn near it
+    (gaussian, 4 mm) so the search refines around the incumbent; 0 = uniform sampling."""
 
 
 class PlanningProblem(_Model):

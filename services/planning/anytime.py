@@ -178,6 +178,9 @@ class _Runner:
         if self.on_solution is not None:
             self.on_solution(sol)
         self.rounds += 1
+        set_guide = getattr(self.alg, "set_guide", None)
+        if set_guide is not None:
+            set_guide(cert.points_mm[::4])  # ~2 mm apart
         self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
         self.since = 0
         self.restart_limit = float(self.restart_base)

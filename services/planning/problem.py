@@ -25,6 +25,7 @@ compiled checks never fails the independent certification on round-off."""
 GOAL_RADIUS_MM = 10.0
 MIN_EDGE_MM = 0.05
 GRID_STEP_MIN_MM = 0.02
+GUIDE_SIGMA_MM = 4.0
 
 
 class InvalidProblemError(ValueError):
@@ -170,6 +171,8 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
     prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM
     prm[rgrrt.P_GSPACING] = gspacing
     prm[rgrrt.P_PARENT_RADIUS] = problem.options.parent_radius_mm
+    prm[rgrrt.P_GUIDE_BIAS] = problem.options.guide_bias
+    prm[rgrrt.P_GUIDE_SIGMA] = GUIDE_SIGMA_MM
     return PreparedProblem(
         problem=problem,
         friction=friction,

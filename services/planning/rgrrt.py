@@ -61,7 +61,9 @@ P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declar
 P_GSPACING = 23
 P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
 P_CELL = 25  # cell size (mm) of the node grid used for neighbour queries in large trees
-N_PRM = 26
+P_GUIDE_BIAS = 26  # fraction of samples drawn near the best plan so far (after the first one)
+P_GUIDE_SIGMA = 27  # their spread (mm, per axis)
+N_PRM = 32
 
 GRID_MIN_NODES = 1500
 """Below this tree size a linear scan beats walking grid cells (same answers either way)."""
@@ -190,12 +192,27 @@ def arc_free(
 
 @njit(cache=True, nogil=True)
 def _sample(
-    rng: np.ndarray, prm: np.ndarray, entries: np.ndarray, root: np.ndarray, out: np.ndarray
+    rng: np.ndarray,
+    prm: np.ndarray,
+    entries: np.ndarray,
+    root: np.ndarray,
+    out: np.ndarray,
+    guide: np.ndarray,
 ) -> int:
     """Draw a tip position into ``out``; returns the entry index for exact goal samples, -1
-    for a near-entry goal sample or an ordinary one."""
+    for a near-entry goal sample or an ordinary one. ``guide`` (points of the best plan so
+    far, possibly empty) attracts a fraction of the samples: the search keeps refining
+    around the incumbent while the rest of the samples keep exploring."""
     gb = prm[P_GOAL_BIAS]
     ne = entries.shape[0]
+    ng = guide.shape[0]
+    if ng > 0 and uniform(rng) < prm[P_GUIDE_BIAS]:
+        g = min(ng - 1, int(uniform(rng) * ng))
+        sg = prm[P_GUIDE_SIGMA]
+        out[0] = guide[g, 0] + sg * normal(rng)
+        out[1] = guide[g, 1] + sg * normal(rng)
+        out[2] = guide[g, 2] + sg * normal(rng)
+        return -1
     if gb > 0.0 and uniform(rng) < gb:
         e = min(ne - 1, int(uniform(rng) * ne))
         if uniform(rng) < 0.5:
@@ -750,6 +767,7 @@ def grow(
     dims: np.ndarray,
     head: np.ndarray,
     nxt: np.ndarray,
+    guide: np.ndarray,
 ) -> None:
     """Run up to n_iterations RG-RRT iterations (sampled tip positions) or ``max_work`` work
     units (nodes scanned + a collision-check estimate), whichever comes first: the caller
@@ -786,7 +804,7 @@ def grow(
             break
         it += 1
         work += (n if n < big else 600) + 8
-        goal_e = _sample(rng, prm, entries, root, x)
+        goal_e = _sample(rng, prm, entries, root, x, guide)
         j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free, prm, dims, head, nxt)
         if j < 0:
             continue

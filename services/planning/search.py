@@ -52,6 +52,7 @@ class RgRrtSearch:
         self.dims = np.maximum(1, np.ceil((hi - lo) / cell)).astype(np.int64)
         self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int64)
         self.nxt = np.full(INITIAL_CAPACITY, -1, dtype=np.int64)
+        self.guide = np.zeros((0, 3))
         self.n = 0
         self.out = np.zeros(6, dtype=np.int64)
         self.work = 0
@@ -111,6 +112,10 @@ class RgRrtSearch:
         self.n = int(rgrrt.prune(self.F, self.parent, self.n, c_max, max_len, lb, is_length))
         self._rebuild_grid()
 
+    def set_guide(self, points_mm: np.ndarray) -> None:
+        """Points of the best plan so far: a fraction of the samples are drawn near them."""
+        self.guide = np.ascontiguousarray(points_mm, dtype=np.float64).reshape(-1, 3)
+
     def drop(self, node: int) -> None:
         """Remove a node whose plan failed certification, so it is not found again."""
         if node == 0:
@@ -138,7 +143,7 @@ class RgRrtSearch:
             rgrrt.grow(
                 self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
                 p.prm, p.fparams, self.rng, n_iterations, max_work, self.out, self.dims, self.head,
-                self.nxt,
+                self.nxt, self.guide,
             )  # fmt: skip
             status, n, node, entry, done, work = (int(v) for v in self.out)
             self.n = n
