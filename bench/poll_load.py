@@ -122,6 +122,7 @@ def main() -> int:
         return 0
 
     import httpx
+    import psutil
     import redis
 
     from services.cli.serve import Stack
@@ -140,20 +141,26 @@ def main() -> int:
             rc.close()
             h = {"Authorization": f"Bearer {token}"}
             ids = []
-            for seed in range(args.planners):
-                body = {**SCENE, "seed": seed, "time_limit_s": args.duration + 30}
+            # --planners 0: a baseline polling one finished job with the workers idle
+            want = "running" if args.planners else "succeeded"
+            for seed in range(max(1, args.planners)):
+                limit_s = args.duration + 30 if args.planners else 0.5
+                body = {**SCENE, "seed": seed, "time_limit_s": limit_s}
                 r = httpx.post(stack.api_url + "/v1/plans", json=body, headers=h)
                 r.raise_for_status()
                 ids.append(r.json()["id"])
             deadline = time.monotonic() + 30
             while any(
-                httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] != "running"
+                httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] != want
                 for i in ids
             ):
                 if time.monotonic() > deadline:
                     raise RuntimeError("jobs did not start")
                 time.sleep(0.1)
             out = Path(tmp) / "poll.json"
+            api_proc = psutil.Process(next(c.proc.pid for c in stack.children if c.name == "api"))
+            cpu0, load0 = api_proc.cpu_times(), os.getloadavg()[0]
+            t_run = time.monotonic()
             subprocess.run(
                 [
                     sys.executable,
@@ -172,6 +179,8 @@ def main() -> int:
                 ],
                 check=True,
             )
+            cpu1, t_run = api_proc.cpu_times(), time.monotonic() - t_run
+            api_cpu = (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / t_run
             res = json.loads(out.read_text())
             still = [
                 httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] for i in ids
@@ -197,6 +206,10 @@ def main() -> int:
         f"p90 {percentile(lat, 90):.2f} ms, p99 {percentile(lat, 99):.2f} ms, "
         f"max {max(lat):.2f} ms; "
         f"errors {n_err} {res['errors'] or ''}"
+    )
+    print(
+        f"API process CPU {100 * api_cpu:.0f}% of one core; machine load average "
+        f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
     )
     ok = n_err == 0 and percentile(lat, 99) <= 25.0
     print(f"target p99 <= 25 ms and no errors: {'met' if ok else 'NOT met'}")
