@@ -75,6 +75,7 @@ def test_plan_leaves_the_airway_within_the_exemption_and_keeps_clear_of_the_vess
     out = run_anytime(problem, anatomy, grid_cache_dir=str(tmp_path))
     assert out.status == "succeeded", out.message
     assert out.solutions
+    assert out.progress.elapsed_s <= problem.time_limit_s + 0.1  # incl. the last certification
     req = problem.needle.required_centreline_distance_mm
     for sol in out.solutions:
         assert check_solution(sol, problem) == []

@@ -127,6 +127,7 @@ class _Runner:
         self.restart_base = opts.restart_iterations
         self.restart_limit = float(opts.restart_iterations)
         self.since = 0
+        self.cert_reserve_s = 0.0
 
     # ------------------------------------------------------------------ helpers
     def elapsed(self) -> float:
@@ -150,9 +151,12 @@ class _Runner:
         )
 
     def handle(self, found: FoundPlan) -> None:
+        t_cert = time.monotonic()
         cert = certify_plan(
             self.prep, found.segments, claimed_cost=found.cost, cost_bound=self.best_cost
         )
+        # the search stops early enough that a last plan can still be certified in time
+        self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_cert))
         if not cert.ok:
             self.rejected += 1
             log.warning("plan rejected by certification: %s", "; ".join(cert.reasons))
@@ -198,7 +202,9 @@ class _Runner:
         next_progress = self.elapsed() + PROGRESS_INTERVAL_S
         while True:
             now = self.elapsed()
-            if now >= self.problem.time_limit_s:
+            if now >= self.problem.time_limit_s - min(
+                self.cert_reserve_s, 0.5 * self.problem.time_limit_s
+            ):
                 break
             if self.should_cancel is not None and self.should_cancel():
                 cancelled = True
