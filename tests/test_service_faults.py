@@ -105,6 +105,28 @@ def pool_child(worker: Any) -> psutil.Process:
     return children[0]
 
 
+def test_sse_heartbeats_while_queued_and_ends_on_cancel(
+    start_api: Callable[..., Any], fenv: dict[str, str], fauth: dict[str, str]
+) -> None:
+    """Runs first in this module: no worker consumes this Redis yet, so the job stays queued
+    and the stream is silent but for comment heartbeats until the job is cancelled."""
+    api = start_api("api.planning_app:create_app", env={**fenv, "CAPSTAN_SSE_HEARTBEAT_S": "0.3"})
+    with httpx.Client(base_url=api.url, timeout=10) as c:
+        plan = c.post("/v1/plans", json=scene("force", time_limit_s=5), headers=fauth).json()
+        lines: list[str] = []
+        t0 = time.monotonic()
+        with c.stream("GET", f"/v1/plans/{plan['id']}/events", headers=fauth) as r:
+            for line in r.iter_lines():
+                lines.append(line)
+                if lines.count(": heartbeat") == 2 and len(lines) < 1000:
+                    assert time.monotonic() - t0 < 3
+                    c.post(f"/v1/plans/{plan['id']}/cancel", headers=fauth)
+        data = [json.loads(x[6:]) for x in lines if x.startswith("data: ")]
+        assert [d["status"] for d in data] == ["queued", "cancelled"]
+        assert data[-1]["final"] is True
+    api.stop()
+
+
 def test_kill_9_of_the_planning_process_redelivers_once(
     fapi: Any,
     fauth: dict[str, str],
