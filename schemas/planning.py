@@ -267,6 +267,8 @@ class Solution(_Model):
     cost: Cost
     profile: ForceProfile | None
     clearance_per_structure: list[StructureClearance]
+    nearest_structure: str | None = None
+    """The obstacle (structure or sphere) closest to the needle, exemptions applied."""
     entry_point_mm: Vec3
     insertion_direction: Vec3
     insertion_angle_deg: float | None

@@ -96,6 +96,9 @@ def test_plan_leaves_the_airway_within_the_exemption_and_keeps_clear_of_the_vess
         assert names["vessel"].min_clearance_after_exemption_mm == names["vessel"].min_clearance_mm
         assert names["pleura"].role == "boundary" and names["pleura"].min_clearance_mm > 0.0
         assert sol.insertion_angle_deg is not None and sol.insertion_angle_deg <= 30.0 + 1e-9
+        others = [c for c in sol.clearance_per_structure if c.role != "boundary"]
+        nearest = min(others, key=lambda c: c.min_clearance_after_exemption_mm)
+        assert sol.nearest_structure == nearest.structure
 
 
 def test_without_exemption_the_wall_start_is_refused_clearly(anatomy: Anatomy, tmp_path: Path) -> None:

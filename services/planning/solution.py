@@ -77,6 +77,12 @@ def build_solution(
         )
         for c in [*others, *spheres]
     ]
+    candidates = [
+        (c.min_clearance_after_exemption_mm, c.structure)
+        for c in cert.clearances
+        if c.role != "boundary" and math.isfinite(c.min_clearance_after_exemption_mm)
+    ]
+    nearest = min(candidates)[1] if candidates else None
     return Solution(
         index=index,
         found_at_s=found_at_s,
@@ -93,6 +99,7 @@ def build_solution(
         ),
         profile=profile,
         clearance_per_structure=clearances,
+        nearest_structure=nearest,
         entry_point_mm=_vec(segments[0].start_mm),
         insertion_direction=_vec(segments[0].tangent),
         insertion_angle_deg=cert.insertion_angle_deg,
