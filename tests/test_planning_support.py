@@ -95,6 +95,28 @@ def _refine(segs: list[Any], at: tuple[int, float], c: np.ndarray, h: float) -> 
     return best
 
 
+def _check_bevel(sol: Solution) -> list[str]:
+    """Replaying the bevel commands from the reference direction reproduces every bend."""
+    bevel = np.array(sol.reference_bevel_direction)
+    t0 = np.array(sol.segments[0].start_tangent)
+    if abs(np.linalg.norm(bevel) - 1.0) > 1e-9 or abs(float(np.dot(bevel, t0))) > 1e-9:
+        return ["reference bevel direction not a unit normal of the insertion direction"]
+    for i, seg in enumerate(sol.segments):
+        t = np.array(seg.start_tangent)
+        bevel = bevel - float(np.dot(bevel, t)) * t
+        bevel /= np.linalg.norm(bevel)
+        bevel = _rotate(bevel, t, seg.commands.bevel_angle_change_rad)
+        if seg.curvature_per_mm > 0.0:
+            if np.linalg.norm(bevel - np.array(seg.bend_direction)) > 1e-6:
+                return [f"bevel commands do not reproduce the bend of segment {i}"]
+            # the bevel turns with the curve: rotate about the binormal by k L
+            b = np.cross(t, bevel)
+            bevel = _rotate(bevel, b, seg.curvature_per_mm * seg.length_mm)
+        elif seg.commands.bevel_angle_change_rad != 0.0:
+            return [f"straight segment {i} rotates the bevel"]
+    return []
+
+
 def check_solution(
     sol: Solution, problem: PlanningProblem, *, sample_mm: float = 0.05
 ) -> list[str]:
@@ -141,6 +163,7 @@ def check_solution(
             where.append((i, seg.length_mm * j / m))
         p, t = arc_state(sp, st, n, k, seg.length_mm)
         total += seg.length_mm
+    bad.extend(_check_bevel(sol))
     target = np.array(problem.target.position_mm)
     if np.linalg.norm(p - target) > problem.target.position_tolerance_mm + 1e-6:
         bad.append(f"tip misses target by {np.linalg.norm(p - target)}")
