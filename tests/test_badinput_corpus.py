@@ -71,7 +71,7 @@ class Corpus:
             return [self.fill(v) for v in value]
         return value
 
-    def snapshot(self) -> dict[bytes, tuple[bytes, int]]:
+    def snapshot(self) -> dict[bytes, tuple[Any, int]]:
         return keyspace_snapshot(self.redis_url, IGNORE)
 
 

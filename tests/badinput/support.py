@@ -57,30 +57,51 @@ def assert_problem(
     return body
 
 
-def keyspace_snapshot(url: str, ignore: Iterable[str] = ()) -> dict[bytes, tuple[bytes, int]]:
-    """Every key -> (DUMP serialisation, has-TTL flag), except glob patterns in ``ignore``.
+def keyspace_snapshot(
+    url: str, ignore: Iterable[str] = (), *, logical: bool = False
+) -> dict[bytes, tuple[Any, int]]:
+    """Every key -> (value, has-TTL flag), except glob patterns in ``ignore``.
 
-    DUMP is Redis's own byte-exact serialisation of a value (type, content, stream IDs), so
-    equal snapshots mean no stored data changed.
+    By default the value is DUMP, Redis's own byte-exact serialisation (type, content,
+    stream IDs): equal snapshots mean no stored data changed. ``logical=True`` compares the
+    content instead (hash fields, list items, stream entries with their IDs...), which is
+    what must survive a restart: a reload may pick another internal encoding, changing DUMP.
     """
     patterns = [p.encode() for p in ignore]
     client = redis.Redis.from_url(url)
-    out: dict[bytes, tuple[bytes, int]] = {}
+    out: dict[bytes, tuple[Any, int]] = {}
     try:
         for key in client.scan_iter(count=1000):
             if any(fnmatch.fnmatchcase(key, p) for p in patterns):
                 continue
-            dumped = client.dump(key)
-            if dumped is None:  # expired between SCAN and DUMP
+            value = _logical(client, key) if logical else client.dump(key)
+            if value is None:  # expired between SCAN and read
                 continue
-            out[key] = (dumped, 1 if client.pttl(key) >= 0 else 0)
+            out[key] = (value, 1 if client.pttl(key) >= 0 else 0)
     finally:
         client.close()
     return out
 
 
+def _logical(client: redis.Redis, key: bytes) -> Any:
+    kind = client.type(key)
+    if kind == b"string":
+        return client.get(key)
+    if kind == b"hash":
+        return sorted(client.hgetall(key).items())
+    if kind == b"list":
+        return client.lrange(key, 0, -1)
+    if kind == b"set":
+        return sorted(client.smembers(key))
+    if kind == b"zset":
+        return client.zrange(key, 0, -1, withscores=True)
+    if kind == b"stream":
+        return client.xrange(key)
+    return None if kind == b"none" else (kind, client.dump(key))
+
+
 def diff_snapshots(
-    before: dict[bytes, tuple[bytes, int]], after: dict[bytes, tuple[bytes, int]]
+    before: dict[bytes, tuple[Any, int]], after: dict[bytes, tuple[Any, int]]
 ) -> list[str]:
     added = sorted(set(after) - set(before))
     removed = sorted(set(before) - set(after))
