@@ -91,6 +91,11 @@ TRANSBRONCHIAL_TOLERANCE_DEG = 10.0
 """Insertion-direction tolerance of a transbronchial scene: the needle leaves the
 bronchoscope's working channel close to the channel's axis."""
 
+_GROWTH_SUBDIV = 4
+_PLANE_ROTATIONS_DEG = (0.0, 25.0, -25.0, 50.0, -50.0, 80.0, -80.0, 110.0, -110.0, 140.0, -140.0)
+_GROWTH_PRIORITY = {"airways": 1.8, "arteries": 1.4, "veins": 1.0}
+"""Weights on a branch's territory share when trees compete for room: the airways are the
+scaffold (and the bronchoscope's route), the arteries run with them, the veins fill in."""
 _GAP_TREE_PLEURA_MM = 1.0
 _GAP_SAME_TREE_MM = 0.5
 _GAP_OTHER_TREE_MM = 1.0
@@ -383,7 +388,14 @@ class _Branch:
 
     @property
     def circumradius(self) -> float:
+        """Radius of the mesh's ring vertices (the polygon contains the nominal circle)."""
         return self.radius / math.cos(math.pi / self.sides)
+
+    @property
+    def collision_radius(self) -> float:
+        """Radius used while growing: the circumradius of the coarsest (6-sided) tube, so the
+        grown tree is the same at every ``detail`` and contains every tessellation."""
+        return self.radius / math.cos(math.pi / 6)
 
 
 @dataclass
@@ -608,6 +620,8 @@ class _TreeBuilder:
         self.branches: list[_Branch] = []
         self.junctions: dict[int, _Junction] = {}
         self.stats: Counter[str] = Counter()
+        self.continuations: dict[int, int] = {}
+        """Branch id -> how many undivided continuations precede it."""
         self.pleura_obj: object | None = None
         """fcl object of the pleura the current growth stays in (exact hull checks)."""
 
@@ -657,7 +671,7 @@ class _TreeBuilder:
         pleura: _SurfaceDistance | None,
         inside: Callable[[FloatArray], NDArray[np.bool_]] | None,
     ) -> bool:
-        r = b.circumradius
+        r = b.collision_radius
         if not self.index.clear_of(b.start, b.end, r, self.gap_for, exclude, 2.0):
             self.stats["capsule_collision"] += 1
             return False
@@ -681,7 +695,7 @@ class _TreeBuilder:
         self.branches.append(b)
         if b.parent >= 0:
             self.branches[b.parent].children.append(bid)
-        self.index.add(b.start, b.end, b.circumradius, (self.name, bid), self.name)
+        self.index.add(b.start, b.end, b.collision_radius, (self.name, bid), self.name)
         return bid
 
     def _exclusions(self, b: _Branch) -> set[tuple[str, int]]:
@@ -702,7 +716,7 @@ class _TreeBuilder:
         parent = self.branches[pid]
         joint = parent.end
         normals = [-parent.direction] + [c.direction for c in children]
-        radii = [parent.circumradius] + [c.circumradius for c in children]
+        radii = [parent.collision_radius] + [c.collision_radius for c in children]
         ends = [parent.start] + [c.end for c in children]
         offs = _ring_offsets(joint, normals, radii, ends)
         if offs is None:
@@ -720,11 +734,14 @@ class _TreeBuilder:
                 return None
         # Every hull point is a convex combination of ring points, so it lies within the
         # largest ring radius of the triangle (or segment) of ring centres.
+        # The exact check uses 12-gons around discs of the collision radius: they contain
+        # the rings of any tessellation, so the outcome does not depend on ``detail``.
         cs = [joint + o * nrm for nrm, o in zip(normals, offs, strict=True)]
-        r_max = max(radii)
+        widen = 1.0 / math.cos(math.pi / 12)
+        r_max = max(radii) * widen
         ring_pts = np.concatenate(
             [
-                _ring_points(c, br.direction, rad, br.sides)
+                _ring_points(c, br.direction, rad * widen, 12)
                 for c, rad, br in zip(cs, radii, [parent, *children], strict=True)
             ]
         )
@@ -813,7 +830,7 @@ class _TreeBuilder:
             return self.add_branch_from(bid, joint + length * direction, radii[i], region)
 
         best_single: tuple[int, _Branch] | None = None
-        for psi_deg in (0.0, 25.0, -25.0, 50.0, -50.0, 80.0, -80.0):
+        for psi_deg in _PLANE_ROTATIONS_DEG:
             psi = math.radians(psi_deg)
             for shrink in (1.0, 0.7, 0.5):
                 cands = [child(i, psi, shrink) if viable[i] else None for i in range(2)]
@@ -836,6 +853,28 @@ class _TreeBuilder:
             i, c = best_single
             if self._try_commit(bid, [c], pleura):
                 return [(self.branches[bid].children[0], sets[i])]
+        # Blocked where it would divide: a wide branch first bends toward its territory and
+        # tries again further on (at most twice in a row), rather than giving it up whole.
+        if self.continuations.get(bid, 0) < 2 and parent.radius >= 2.0 * self.min_radius_mm:
+            to_c = q.mean(axis=0) - joint
+            reach = float(np.linalg.norm(to_c))
+            if reach > 1e-6:
+                direction = _unit(0.5 * d + 0.5 * _unit(to_c))
+                for shrink in (1.0, 0.6):
+                    length = float(np.clip(0.4 * reach, 3.0 * parent.radius, 8.0 * parent.radius))
+                    ext = self.add_branch_from(
+                        bid, joint + shrink * length * direction, parent.radius * 0.995, region
+                    )
+                    ex = {(self.name, bid), (self.name + "/J", bid)}
+                    if parent.parent >= 0:
+                        ex.add((self.name + "/J", parent.parent))
+                    if self._capsule_ok(ext, ex, pleura, inside) and self._try_commit(
+                        bid, [ext], pleura
+                    ):
+                        cid = self.branches[bid].children[0]
+                        self.continuations[cid] = self.continuations.get(bid, 0) + 1
+                        self.stats["continuation"] += 1
+                        return [(cid, owned)]
         return []
 
     def _try_commit(
@@ -873,7 +912,7 @@ class _TreeBuilder:
             ids.append(len(self.branches))
             self.branches.append(c)
             parent.children.append(ids[-1])
-            self.index.add(c.start, c.end, c.circumradius, (self.name, ids[-1]), self.name)
+            self.index.add(c.start, c.end, c.collision_radius, (self.name, ids[-1]), self.name)
         self._make_junction(bid, ids)
         return True
 
@@ -985,8 +1024,7 @@ def _grow_together(jobs: list[_GrowthJob], rng: np.random.Generator) -> None:
     lung_n = {job.region: 0 for job in jobs}
     for job in jobs:
         lung_n[job.region] = max(lung_n[job.region], len(job.points))
-    # the airways are the scaffold the vessels follow: they choose first at equal share
-    weight = [1.25 if job.builder.name == "airways" else 1.0 for job in jobs]
+    weight = [_GROWTH_PRIORITY.get(job.builder.name, 1.0) for job in jobs]
     for j, job in enumerate(jobs):
         share = weight[j] * len(job.points) / lung_n[job.region]
         heapq.heappush(heap, (-share, seq, j, job.root, np.arange(len(job.points))))
@@ -1505,13 +1543,21 @@ def generate_lung_phantom(
     lung_mesh: dict[Side, trimesh.Trimesh] = {}
     inside: dict[Side, Callable[[FloatArray], NDArray[np.bool_]]] = {}
     pleura_dist: dict[Side, _SurfaceDistance] = {}
+    # Growth and placement use one fixed resolution so that ``detail`` changes only the
+    # exported tessellation, never the anatomy.
+    lung_grow: dict[Side, trimesh.Trimesh] = {}
     for side, lung in lungs.items():
-        lung_mesh[side], _ = _star_mesh(lung.f, lung.centre, subdiv, 400.0)
+        lung_grow[side], _ = _star_mesh(lung.f, lung.centre, _GROWTH_SUBDIV, 400.0)
+        lung_mesh[side] = (
+            lung_grow[side]
+            if subdiv == _GROWTH_SUBDIV
+            else _star_mesh(lung.f, lung.centre, subdiv, 400.0)[0]
+        )
         inside[side] = _RadialGrid(lung.f, lung.centre, 300.0).inside
-        pleura_dist[side] = _SurfaceDistance(lung_mesh[side])
+        pleura_dist[side] = _SurfaceDistance(lung_grow[side])
 
     # -- skin: inflate until the chest wall is thick enough everywhere
-    both = np.concatenate([m.vertices for m in lung_mesh.values()])
+    both = np.concatenate([m.vertices for m in lung_grow.values()])
     y0 = 0.5 * (both[:, 1].max() + both[:, 1].min())
     grow = 26.0 + float(rng.uniform(0.0, 8.0))
     for _ in range(10):
@@ -1523,11 +1569,11 @@ def generate_lung_phantom(
             z_mid=float(0.5 * (both[:, 2].max() + both[:, 2].min())) - 20.0,
             half_height=float(0.5 * (both[:, 2].max() - both[:, 2].min())) + 60.0,
         )
-        skin_mesh, _ = _star_mesh(torso.f, torso.centre, subdiv, 600.0)
-        skin_sd = _SurfaceDistance(skin_mesh, spacing_mm=3.0)
+        skin_grow, _ = _star_mesh(torso.f, torso.centre, _GROWTH_SUBDIV, 600.0)
+        skin_sd = _SurfaceDistance(skin_grow, spacing_mm=3.0)
         wall = min(
             float(skin_sd.lower_bound(m.vertices, MIN_CHEST_WALL_MM + 3.0).min())
-            for m in lung_mesh.values()
+            for m in lung_grow.values()
         )
         if wall >= MIN_CHEST_WALL_MM + 1.0:
             break
@@ -1535,6 +1581,11 @@ def generate_lung_phantom(
     else:
         raise RuntimeError("could not fit the chest wall")
 
+    skin_mesh = (
+        skin_grow
+        if subdiv == _GROWTH_SUBDIV
+        else _star_mesh(torso.f, torso.centre, subdiv, 600.0)[0]
+    )
     skin_shell = _skin_layer(skin_mesh, SKIN_THICKNESS_MM)
 
     # -- mediastinal roots and hilum
@@ -1606,7 +1657,7 @@ def generate_lung_phantom(
         raise RuntimeError("pulmonary trunk bifurcation failed")
     for side, bid in zip(sides, kids, strict=True):
         s = lungs[side].lateral_sign
-        tip = hilum[side] + np.array([s * 40.0, -24.0, -10.0]) + jit(1.5)
+        tip = hilum[side] + np.array([s * 38.0, -10.0, 10.0]) + jit(1.5)
         b = arteries.add_branch_from(bid, tip, arteries.branches[bid].radius * 0.999, "hilum")
         nid = arteries._commit(b, check=True)
         if nid < 0 or not arteries._make_junction(bid, [nid]):
@@ -1642,12 +1693,13 @@ def generate_lung_phantom(
         raise RuntimeError("no deep tumour location")
     tc = cand[np.nonzero(ok)[0][0]]
     tumour_depth = _fcl_segment_distance(_fcl_object(lung_mesh[tside]), tc, tc, 1e-6)
+    # (depth reported on the exported pleura; placement used the growth mesh)
     index.add(tc, tc, tumour_r, ("tumour", 0), "tumour")
 
     # -- intrapulmonary growth
     jobs: list[_GrowthJob] = []
     for side in sides:
-        pl_obj = _fcl_object(lung_mesh[side])
+        pl_obj = _fcl_object(lung_grow[side])
 
         def keep(p: FloatArray, sd: _SurfaceDistance = pleura_dist[side]) -> NDArray[np.bool_]:
             far: NDArray[np.bool_] = sd.lower_bound(p, 3.0) > 2.5
