@@ -216,6 +216,7 @@ def test_no_patient_data_in_any_log(
     trail = json.dumps(client.xrange(get_keys().audit()))
     client.close()
     assert not _leaks(trail) and anatomy_id in trail
+    assert f'"action": "parameter_set.create", "resource": "{pset_id}"' in trail  # by the worker
 
     # structured: the API's lines are JSON objects carrying the client's request id
     lines = [json.loads(ln) for ln in outputs["planning API"].splitlines() if ln.startswith("{")]

@@ -15,6 +15,7 @@ from celery import signals
 from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from services.settings import get_settings
+from services.stores import audit
 from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
 from services.stores.parameter_sets import ParameterSetRegistry
@@ -67,7 +68,22 @@ def run_fit(tenant: str, job_id: str) -> str:
     if outcome == HANDED_BACK:
         # warm shutdown (SIGTERM): the message goes back to the queue for another worker
         raise Reject("worker shutting down; fit handed back", requeue=True)
+    if outcome == "succeeded":
+        _audit_created_parameter_set(jobs, tenant, job_id)
     return outcome
+
+
+def _audit_created_parameter_set(jobs: FitJobStore, tenant: str, job_id: str) -> None:
+    """The version a fit creates is a write too: audited under the key that started the fit
+    (at least once: a redelivery after success may record it again)."""
+    try:
+        job = jobs.get(tenant, job_id)
+        if job.parameter_set_id:
+            audit.record(
+                jobs.r, job.created_by, tenant, "parameter_set.create", job.parameter_set_id
+            )
+    except Exception as exc:  # the fit is done; a lost audit line must not fail it
+        log.warning("audit of the fitted parameter set failed: %s", type(exc).__name__)
 
 
 def enqueue_fit(tenant: str, job_id: str, time_limit_s: float) -> None:
