@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -100,6 +101,15 @@ async def client_main(
     )
 
 
+def _tree_cpu_s(proc: Any) -> float:
+    """User+system CPU seconds of a process and its children (uvicorn --workers)."""
+    total = 0.0
+    for p in [proc, *proc.children(recursive=True)]:
+        t = p.cpu_times()
+        total += t.user + t.system
+    return total
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -110,6 +120,7 @@ def main() -> int:
     )
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--planners", type=int, default=2)
+    ap.add_argument("--api-processes", type=int, default=1, help="uvicorn worker processes")
     ap.add_argument(
         "--client", nargs=4, metavar=("API", "TOKEN", "IDS", "OUT"), help=argparse.SUPPRESS
     )
@@ -133,7 +144,14 @@ def main() -> int:
         os.environ.pop("REDIS_URL", None)
         os.environ["CAPSTAN_RATE_LIMIT_PER_MINUTE"] = "0"  # measure the API, not the limiter
         settings = Settings(data_dir=Path(tmp), redis_url=None)
-        stack = Stack(settings, 0, 0, worker_concurrency=args.planners, quiet=True)
+        stack = Stack(
+            settings,
+            0,
+            0,
+            worker_concurrency=max(1, args.planners),
+            quiet=True,
+            api_processes=args.api_processes,
+        )
         try:
             stack.start()
             rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
@@ -159,7 +177,7 @@ def main() -> int:
                 time.sleep(0.1)
             out = Path(tmp) / "poll.json"
             api_proc = psutil.Process(next(c.proc.pid for c in stack.children if c.name == "api"))
-            cpu0, load0 = api_proc.cpu_times(), os.getloadavg()[0]
+            cpu0, load0 = _tree_cpu_s(api_proc), os.getloadavg()[0]
             t_run = time.monotonic()
             subprocess.run(
                 [
@@ -179,8 +197,7 @@ def main() -> int:
                 ],
                 check=True,
             )
-            cpu1, t_run = api_proc.cpu_times(), time.monotonic() - t_run
-            api_cpu = (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / t_run
+            api_cpu = (_tree_cpu_s(api_proc) - cpu0) / (time.monotonic() - t_run)
             res = json.loads(out.read_text())
             still = [
                 httpx.get(f"{stack.api_url}/v1/plans/{i}", headers=h).json()["status"] for i in ids
@@ -208,8 +225,9 @@ def main() -> int:
         f"errors {n_err} {res['errors'] or ''}"
     )
     print(
-        f"API process CPU {100 * api_cpu:.0f}% of one core; machine load average "
-        f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
+        f"API ({args.api_processes} process(es)) CPU {100 * api_cpu:.0f}% of one core; "
+        f"machine load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end "
+        f"({os.cpu_count()} CPUs)"
     )
     ok = n_err == 0 and percentile(lat, 99) <= 25.0
     print(f"target p99 <= 25 ms and no errors: {'met' if ok else 'NOT met'}")

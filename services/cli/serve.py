@@ -79,6 +79,7 @@ class Stack:
     api_port: int
     fitting_port: int
     worker_concurrency: int = 1
+    api_processes: int = 1
     quiet: bool = False
     redis_url: str = ""
     children: list[Child] = field(default_factory=list)
@@ -130,6 +131,7 @@ class Stack:
                     "warning" if self.quiet else self.settings.log_level,
                     "--timeout-graceful-shutdown",
                     "5",
+                    *(["--workers", str(self.api_processes)] if self.api_processes > 1 else []),
                 ],
                 pass_fds=(sock.fileno(),),
             )
