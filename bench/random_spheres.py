@@ -221,6 +221,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-step", type=float, default=None, help="PlannerOptions.max_step_mm")
     ap.add_argument("--goal-bias", type=float, default=None)
     ap.add_argument("--objectives", default="force,length")
+    ap.add_argument(
+        "--paper-alg",
+        action="store_true",
+        help="plain RG-RRT as in the paper: no choose-parent, no incumbent-guided or informed "
+        "sampling (tree reuse per --no-reuse)",
+    )
+    ap.add_argument(
+        "--length-from",
+        default=None,
+        help="with --summarize: take the length-planner rows from this other results file",
+    )
     ap.add_argument("--out", default=None, help="JSON-lines results file (appended)")
     ap.add_argument("--summarize", default=None, help="only summarise an existing results file")
     args = ap.parse_args(argv)
@@ -228,6 +239,12 @@ def main(argv: list[str] | None = None) -> None:
     print("command:", " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]), flush=True)
     if args.summarize:
         saved = [json.loads(line) for line in Path(args.summarize).read_text().splitlines() if line]
+        if args.length_from:
+            other = Path(args.length_from).read_text().splitlines()
+            lengths = [json.loads(line) for line in other if line]
+            envs = {r["env"] for r in lengths}
+            saved = [r for r in saved if r["objective"] == "force" and r["env"] in envs]
+            saved += [r for r in lengths if r["objective"] == "length"]
         print(summarize(saved, checkpoints))
         return
     opts: dict[str, Any] = {"algorithm": args.algorithm, "reuse_tree": not args.no_reuse}
@@ -235,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
         opts["max_step_mm"] = args.max_step
     if args.goal_bias is not None:
         opts["goal_bias"] = args.goal_bias
+    if args.paper_alg:
+        opts.update(parent_radius_mm=0.0, guide_bias=0.0, informed_sampling=False)
     objectives = [o for o in args.objectives.split(",") if o]
     tasks = [
         (i, obj, args.budget, opts)

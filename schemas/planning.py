@@ -148,6 +148,9 @@ class PlannerOptions(_Model):
     """Once a solution bounds the cost, a new node takes as parent the cheapest node within
     this radius that reaches it by one admissible arc (RRT*-style choose-parent, no rewiring);
     0 = plain RG-RRT (nearest reachable node) throughout."""
+    informed_sampling: bool = True
+    """Length objective: once a plan of length c exists, sample tip positions in the
+    ellipsoid |x - target| + |x - entry| <= c (no shorter plan leaves it)."""
     guide_bias: float = Field(default=0.3, ge=0.0, le=1.0)
     """Once a solution exists, this fraction of the sampled tip positions is drawn near it
     (gaussian, 4 mm) so the search refines around the incumbent; 0 = uniform sampling."""

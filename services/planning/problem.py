@@ -165,7 +165,8 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
         prm[rgrrt.P_COS_MAX] = math.cos(math.radians(ins.max_angle_deg))
     prm[rgrrt.P_ROOT_FREE] = 1.0 if approach is None else 0.0
     prm[rgrrt.P_GOAL_RADIUS] = GOAL_RADIUS_MM
-    prm[rgrrt.P_INFORMED] = 1.0 if problem.objective == "length" else 0.0
+    informed = problem.objective == "length" and problem.options.informed_sampling
+    prm[rgrrt.P_INFORMED] = 1.0 if informed else 0.0
     prm[rgrrt.P_MIN_EDGE] = MIN_EDGE_MM
     prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0
     prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM

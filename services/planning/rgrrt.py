@@ -641,7 +641,7 @@ def _choose_parent(
     max_len = prm[P_MAX_LEN]
     r = prm[P_PARENT_RADIUS]
     r2 = r * r
-    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH
+    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH and prm[P_INFORMED] != 0.0  # completion bound
     m = MAX_PARENT_CANDIDATES
     cj = np.full(m, -1, dtype=np.int64)
     ck = np.full(m, math.inf)
@@ -784,7 +784,7 @@ def grow(
     max_step = prm[P_MAX_STEP]
     min_edge = prm[P_MIN_EDGE]
     root_free = prm[P_ROOT_FREE] != 0.0
-    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH
+    is_length = prm[P_OBJECTIVE] == OBJ_LENGTH and prm[P_INFORMED] != 0.0  # completion bound
     root = np.empty(3)
     root[0] = F[PX, 0]
     root[1] = F[PY, 0]

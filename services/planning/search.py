@@ -108,7 +108,7 @@ class RgRrtSearch:
                 np.linalg.norm(pos[:, None, :] - self.prep.entries[None, :, :], axis=2), axis=1
             )
         max_len = float(self.prep.prm[rgrrt.P_MAX_LEN])
-        is_length = self.prep.objective == "length"
+        is_length = self.prep.objective == "length" and self.prep.prm[rgrrt.P_INFORMED] != 0.0
         self.n = int(rgrrt.prune(self.F, self.parent, self.n, c_max, max_len, lb, is_length))
         self._rebuild_grid()
 
