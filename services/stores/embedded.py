@@ -16,6 +16,8 @@ from pathlib import Path
 from types import TracebackType
 
 import redis
+from redis.backoff import NoBackoff
+from redis.retry import Retry
 
 
 def redis_server_executable() -> str:
@@ -109,7 +111,9 @@ class EmbeddedRedis:
 
     def _wait_ready(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
-        client = redis.Redis(host=self.host, port=self.port, socket_connect_timeout=0.5)
+        client = redis.Redis(
+            host=self.host, port=self.port, socket_connect_timeout=0.5, retry=Retry(NoBackoff(), 0)
+        )
         try:
             while time.monotonic() < deadline:
                 if self.proc is None or self.proc.poll() is not None:
@@ -133,7 +137,13 @@ class EmbeddedRedis:
         if self.proc is None:
             return
         if self.proc.poll() is None:
-            client = redis.Redis(host=self.host, port=self.port, socket_connect_timeout=1)
+            # No retries: the server closing the connection *is* the success case.
+            client = redis.Redis(
+                host=self.host,
+                port=self.port,
+                socket_connect_timeout=1,
+                retry=Retry(NoBackoff(), 0),
+            )
             with contextlib.suppress(redis.RedisError):
                 client.shutdown(nosave=False)
             client.close()
