@@ -120,12 +120,13 @@ def _best_at(sols: list[list[float]], t: float) -> tuple[float, float] | None:
     return best
 
 
-def _q(values: list[float]) -> str:
+def _q(values: list[float], digits: int = 4) -> str:
     if not values:
         return "n/a"
     a = np.asarray(values)
     q1, med, q3 = np.percentile(a, [25, 50, 75])
-    return f"median {med:.4g} (quartiles {q1:.4g}-{q3:.4g}, n={len(a)}, mean {a.mean():.4g})"
+    g = f".{digits}g"
+    return f"median {med:{g}} (quartiles {q1:{g}}-{q3:{g}}, n={len(a)}, mean {a.mean():{g}})"
 
 
 def summarize(rows: list[dict[str, Any]], time_limit: float) -> str:
@@ -165,7 +166,7 @@ def summarize(rows: list[dict[str, Any]], time_limit: float) -> str:
                     fr.append(l_best[0] / f_best[0])
                 lr.append(f_best[1] / l_best[1])
             lines.append(f"  t = {t:g} s: force ratio (length/force planner) {_q(fr)}")
-            lines.append(f"  t = {t:g} s: length ratio (force/length planner) {_q(lr)}")
+            lines.append(f"  t = {t:g} s: length ratio (force/length planner) {_q(lr, 6)}")
     fr_p, lr_p = PAPER["force_ratio"], PAPER["length_ratio"]
     lines.append(
         f"paper (100 runs x 100 s, CT lung): force ratio {fr_p[0]} (quartiles {fr_p[1]}-{fr_p[2]}),"

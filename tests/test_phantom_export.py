@@ -56,6 +56,17 @@ def test_different_seed_gives_a_different_tree(cheap: LungPhantom) -> None:
     assert not np.allclose(cheap.tumour.centre_mm, other.tumour.centre_mm)
 
 
+def test_detail_changes_the_tessellation_not_the_anatomy(cheap: LungPhantom) -> None:
+    finer = generate_lung_phantom(SEED, detail=0.8, min_radius_mm=CHEAP["min_radius_mm"])
+    assert finer.triangle_count > 1.3 * cheap.triangle_count
+    for name in ("airways", "arteries", "veins"):
+        a, b = cheap.trees[name], finer.trees[name]
+        assert len(a) == len(b)
+        assert np.array_equal(a.start_mm, b.start_mm) and np.array_equal(a.radius_mm, b.radius_mm)
+        assert (b.sides >= a.sides).all() and (b.sides > a.sides).any()
+    assert np.array_equal(cheap.tumour.centre_mm, finer.tumour.centre_mm)
+
+
 def test_binary_stl_per_structure_reloads_through_ingest(
     cheap: LungPhantom, tmp_path: Path
 ) -> None:
