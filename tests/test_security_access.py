@@ -25,6 +25,7 @@ import trimesh
 from schemas.fitting import DatasetIn, run_from_domain
 from services.fitting.synthetic import SynthConfig, simulate_dataset
 from services.forcemodel.presets import get_preset
+from services.settings import get_settings
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import get_keys
 from tests.badinput.support import assert_problem, bearer, make_key, sphere_scene, wait_for
@@ -572,6 +573,12 @@ def test_keys_cli_creates_hashed_keys_and_revokes_them(stack: Stack) -> None:
     assert_problem(_call(stack, "fitting", "GET", "/v1/parameter-sets", h), 401, "unauthorized")
     # mistakes: one line on stderr, non-zero exit, nothing created
     n_keys = len(redis.Redis.from_url(stack.redis_url).zrange(get_keys().api_key_index(), 0, -1))
+    # (in-process: the same command code, without paying an interpreter start per case)
+    from typer.testing import CliRunner
+
+    from services.cli.main import app
+
+    runner = CliRunner()
     for args, code in [
         (["create", "--tenant", "hospital-c", "--scopes", "plans:read,root"], 2),
         (["create", "--tenant", "Hospital C!", "--scopes", "plans:read"], 2),
@@ -579,11 +586,10 @@ def test_keys_cli_creates_hashed_keys_and_revokes_them(stack: Stack) -> None:
         (["revoke", "key_" + "0" * 24], 1),
         (["revoke", "not-a-key"], 2),
     ]:
-        out = subprocess.run(
-            [*cmd, *args], env=env, cwd=REPO, capture_output=True, text=True, timeout=60
-        )
-        assert out.returncode == code, (args, out)
-        assert out.stdout == "" and len(out.stderr.strip().splitlines()) == 1, (args, out)
+        res = runner.invoke(app, ["keys", *args], env={"REDIS_URL": stack.redis_url})
+        assert res.exit_code == code, (args, res.output)
+        assert res.stdout == "" and len(res.stderr.strip().splitlines()) == 1, (args, res.output)
+    get_settings.cache_clear()  # the command read this test's REDIS_URL into the cache
     no_redis = {k: v for k, v in env.items() if k not in ("REDIS_URL", "CAPSTAN_REDIS_URL")}
     out = subprocess.run(
         [*cmd, "create", "--tenant", "x", "--scopes", "admin"],
