@@ -67,6 +67,16 @@ def test_detail_changes_the_tessellation_not_the_anatomy(cheap: LungPhantom) -> 
     assert np.array_equal(cheap.tumour.centre_mm, finer.tumour.centre_mm)
 
 
+def test_left_lung_target(tmp_path: Path) -> None:
+    ph = generate_lung_phantom(4, detail=0.2, min_radius_mm=3.0, target_side="left")
+    assert ph.tumour.side == "left" and ph.tumour.centre_mm[0] > 0  # LPS: +x is patient left
+    assert all(s.skin_point_mm[0] > 0 for s in ph.percutaneous_sites)
+    out = export_phantom(ph, tmp_path)
+    for rel in out.scene_files.values():
+        scene = PlanningScene.model_validate_json((tmp_path / rel).read_text())
+        assert [m.structure for m in scene.meshes if m.role == "boundary"] == ["pleura_left"]
+
+
 def test_binary_stl_per_structure_reloads_through_ingest(
     cheap: LungPhantom, tmp_path: Path
 ) -> None:

@@ -33,7 +33,10 @@ def phantom_command(
     out: Annotated[Path, typer.Option("--out", help="output directory (created if missing)")],
     seed: Annotated[int, typer.Option("--seed", help="phantom seed (same seed, same files)")] = 0,
     detail: Annotated[
-        float, typer.Option("--detail", help="tessellation scale (1 ~ 75k triangles; 0.2-8)")
+        float,
+        typer.Option(
+            "--detail", help="tessellation scale, same anatomy (1: ~70k triangles, 4: ~260k; 0.2-8)"
+        ),
     ] = 1.0,
     min_radius: Annotated[
         float, typer.Option("--min-radius", help="smallest branch radius grown, mm (0.5-5)")
