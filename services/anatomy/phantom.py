@@ -15,15 +15,20 @@ Anatomy model (deliberately simple, but physically consistent):
   diaphragm dome, a mediastinal plane and the heart), meshed by ray casting from an interior
   centre, so each pleura is a closed genus-0 surface by construction.
 * Skin: rounded superelliptic torso, inflated until the chest wall is at least
-  ``MIN_CHEST_WALL_MM`` thick everywhere; ribs are elliptical tubes in the chest wall.
+  ``MIN_CHEST_WALL_MM`` thick everywhere, exported as a closed 2.5 mm layer (an obstacle the
+  percutaneous needle crosses inside its entry exemption); ribs are elliptical tubes in the
+  chest wall.
 * Trees: trachea / pulmonary trunk / pulmonary veins start in the mediastinum and enter the
   lungs at the hilum; inside a lung each branch owns a set of points sampled in the lung and
   splits it in two along its widest cross direction (a Kitaoka-style volume-division model).
   Radii follow Murray's law (r^3 proportional to the volume served, so
-  r_parent^3 = r_1^3 + r_2^3 exactly) and branching angles Murray's optimum
-  cos(theta_1) = (r0^4 + r1^4 - r2^4) / (2 r0^2 r1^2). A branch is grown only where it
-  stays inside the pleura and clear of every tree already grown (vessels never touch
-  airways), and not below ``min_radius_mm``.
+  r_parent^3 = r_1^3 + r_2^3 exactly); a child starts at Murray's optimal angle
+  cos(theta_1) = (r0^4 + r1^4 - r2^4) / (2 r0^2 r1^2) and leans toward the centre of the
+  territory it supplies (never more than 85 degrees off its parent). The three trees grow
+  together, widest territories first; a branch is placed only where it stays inside the
+  pleura and clear of every branch placed so far (vessels never touch airways), and not
+  below ``min_radius_mm``. All growth checks use a fixed resolution, so ``detail`` changes
+  the tessellation and never the anatomy.
 * Tube meshes are watertight without Boolean operations: every branch is a polygonal tube
   whose rings *circumscribe* the nominal circle (the mesh contains the nominal tube), and
   each bifurcation is the convex hull of its three rings with the ring caps removed — the
@@ -1523,15 +1528,21 @@ def generate_lung_phantom(
 ) -> LungPhantom:
     """Build a thorax phantom; the same arguments always give the same phantom.
 
-    ``detail`` scales the tessellation (tube sides, surface resolution, rib sweep) and hence
-    the triangle count roughly linearly; ``min_radius_mm`` is the smallest branch radius
+    ``detail`` scales the tessellation only (tube sides, surface resolution, rib sweep; the
+    anatomy is the same at every detail); ``min_radius_mm`` is the smallest branch radius
     grown (~1 mm, what a CT segmentation resolves); larger values give small, fast phantoms
-    for tests.
+    for tests. ``points_per_lung`` is the volume sampling the trees divide among
+    themselves. Raises ``ValueError`` for out-of-range arguments and ``RuntimeError`` if a
+    seed yields no valid anatomy (not observed; reported rather than patched silently).
     """
     if not 0.2 <= detail <= 8.0:
         raise ValueError("detail must lie in [0.2, 8]")
     if not 0.5 <= min_radius_mm <= 5.0:
         raise ValueError("min_radius_mm must lie in [0.5, 5]")
+    if target_side not in ("right", "left"):
+        raise ValueError("target_side must be 'right' or 'left'")
+    if not 500 <= points_per_lung <= 100_000:
+        raise ValueError("points_per_lung must lie in [500, 100000]")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x4C554E47]))
     subdiv = 3 if detail < 0.7 else (4 if detail < 2.5 else 5)
 
