@@ -8,6 +8,8 @@ text), and ``/healthz`` + ``/readyz``.
 
 from __future__ import annotations
 
+import gc
+import importlib
 import json
 import logging
 import sys
@@ -353,6 +355,7 @@ def create_service_app(
     ready_queues: Sequence[str],
     settings: Settings | None = None,
     openapi_tags: list[dict[str, str]] | None = None,
+    startup_imports: Sequence[str] = (),
 ) -> FastAPI:
     """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix."""
     s = settings or get_settings()
@@ -361,6 +364,13 @@ def create_service_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.aredis = make_async_redis(s)
+        # Import what requests will need now, then move every object alive at startup out of
+        # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of
+        # numpy/numba/pydantic and stalls every in-flight request for 100+ ms.
+        for module in startup_imports:
+            importlib.import_module(module)
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:

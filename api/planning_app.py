@@ -28,4 +28,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         routers=_routers(),
         ready_queues=("planning",),
         settings=settings,
+        startup_imports=(
+            "services.planning.problem",
+            "services.forcemodel.evaluate",
+            "services.anatomy.ingest",
+            "services.stores.parameter_sets",
+            "worker.tasks_planning",
+        ),
     )

@@ -122,6 +122,13 @@ def main() -> int:
     ap.add_argument("--planners", type=int, default=2)
     ap.add_argument("--api-processes", type=int, default=1, help="uvicorn worker processes")
     ap.add_argument(
+        "--renice",
+        type=int,
+        default=0,
+        help="niceness for Redis, API and load generator (e.g. -5 as root: shields the "
+        "measurement from unrelated CPU-bound processes on a shared machine)",
+    )
+    ap.add_argument(
         "--client", nargs=4, metavar=("API", "TOKEN", "IDS", "OUT"), help=argparse.SUPPRESS
     )
     args = ap.parse_args()
@@ -177,6 +184,11 @@ def main() -> int:
                 time.sleep(0.1)
             out = Path(tmp) / "poll.json"
             api_proc = psutil.Process(next(c.proc.pid for c in stack.children if c.name == "api"))
+            if args.renice:
+                redis_pid = stack.embedded.proc.pid
+                for p in [api_proc, *api_proc.children(recursive=True), psutil.Process(redis_pid)]:
+                    p.nice(args.renice)
+                os.nice(args.renice - os.nice(0))  # the load generator inherits it
             cpu0, load0 = _tree_cpu_s(api_proc), os.getloadavg()[0]
             t_run = time.monotonic()
             subprocess.run(
@@ -226,7 +238,8 @@ def main() -> int:
     )
     print(
         f"API ({args.api_processes} process(es)) CPU {100 * api_cpu:.0f}% of one core; "
-        f"machine load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end "
+        f"renice {args.renice}; machine load average {load0:.1f} at start, "
+        f"{os.getloadavg()[0]:.1f} at end "
         f"({os.cpu_count()} CPUs)"
     )
     ok = n_err == 0 and percentile(lat, 99) <= 25.0

@@ -51,6 +51,13 @@ class Settings(BaseSettings):
     fitting_port: int = Field(default=8001, ge=0, le=65535)
     max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     sse_heartbeat_s: float = Field(default=15.0, gt=0)
+    status_cache_s: float = Field(
+        default=0.0,
+        ge=0,
+        le=1.0,
+        description="GET /v1/plans/{id} micro-cache per API process (0 = off: a GET after the "
+        "final SSE event always shows the final status)",
+    )
     page_limit_default: int = Field(default=50, ge=1)
     page_limit_max: int = Field(default=500, ge=1)
     log_level: Literal["debug", "info", "warning", "error"] = "info"

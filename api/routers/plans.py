@@ -30,6 +30,8 @@ router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
 _STREAM_ID_RE = re.compile(r"^\d{1,20}-\d{1,20}$")
 _BLOCK_MS = 1000
+_status_cache: dict[str, tuple[float, bytes]] = {}
+"""Redis key of a plan -> (monotonic expiry, serialised PlanOut); see get_plan."""
 log = logging.getLogger("capstan.api.plans")
 
 
@@ -340,9 +342,22 @@ async def list_plans(
 async def get_plan(
     request: Request, plan_id: str, principal: Principal = Depends(require("plans:read"))
 ) -> Response:
-    # The polling hot path: serialise once (FastAPI would re-validate a returned model).
+    # The polling hot path. Many clients poll the same job: within CAPSTAN_STATUS_CACHE_S they
+    # share one Redis read and one serialisation (the key is the tenant-scoped Redis key, so
+    # tenants never share entries). Serialised once: FastAPI would re-validate a model.
+    ttl = settings_of(request).status_cache_s
+    key = keys_of(request).plan(principal.tenant, plan_id) if is_valid_id(plan_id, "plan") else ""
+    now = time.monotonic()
+    hit = _status_cache.get(key) if ttl > 0 and key else None
+    if hit is not None and hit[0] > now:
+        return Response(hit[1], media_type="application/json")
     rec = await _load(request, principal.tenant, plan_id)
-    return Response(plan_out(rec).model_dump_json(), media_type="application/json")
+    body = plan_out(rec).model_dump_json().encode()
+    if ttl > 0:
+        if len(_status_cache) > 10_000:
+            _status_cache.clear()
+        _status_cache[key] = (now + ttl, body)
+    return Response(body, media_type="application/json")
 
 
 def _json_page(items: list[str], next_cursor: str | None) -> Response:
@@ -419,6 +434,7 @@ async def cancel_plan(
 ) -> PlanOut:
     rec = await _load(request, principal.tenant, plan_id)
     outcome, status = await in_thread(plan_store(request).cancel, principal.tenant, rec)
+    _status_cache.pop(keys_of(request).plan(principal.tenant, plan_id), None)
     if outcome == "missing":
         raise _not_found(plan_id)
     if outcome == "terminal" and status != "cancelled":
