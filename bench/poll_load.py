@@ -26,7 +26,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.sse_latency import SCENE, percentile  # noqa: E402
+from bench.sse_latency import SCENE, cpu_pressure, percentile  # noqa: E402
 
 
 class _Conn:
@@ -240,7 +240,7 @@ def main() -> int:
         f"API ({args.api_processes} process(es)) CPU {100 * api_cpu:.0f}% of one core; "
         f"renice {args.renice}; machine load average {load0:.1f} at start, "
         f"{os.getloadavg()[0]:.1f} at end "
-        f"({os.cpu_count()} CPUs)"
+        f"({os.cpu_count()} CPUs); CPU pressure (some, 60 s) {cpu_pressure()}"
     )
     ok = n_err == 0 and percentile(lat, 99) <= 25.0
     print(f"target p99 <= 25 ms and no errors: {'met' if ok else 'NOT met'}")

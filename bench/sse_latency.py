@@ -43,6 +43,16 @@ SCENE: dict[str, Any] = {
 }
 
 
+def cpu_pressure() -> str:
+    """Share of time some runnable task waited for a CPU (Linux PSI, last 60 s): context for
+    tail latencies on a shared machine."""
+    try:
+        line = Path("/proc/pressure/cpu").read_text().splitlines()[0]
+    except OSError:
+        return "n/a"
+    return line.split("avg60=")[1].split()[0] + "%"
+
+
 def percentile(values: list[float], q: float) -> float:
     xs = sorted(values)
     if not xs:
@@ -183,6 +193,10 @@ def main() -> int:
         f"latency found-in-worker -> SSE client: p50 {percentile(lat_ms, 50):.2f} ms, "
         f"p90 {percentile(lat_ms, 90):.2f} ms, p99 {percentile(lat_ms, 99):.2f} ms, "
         f"max {max(lat_ms):.2f} ms"
+    )
+    print(
+        f"machine: load average {os.getloadavg()[0]:.1f}, CPU pressure (some, 60 s) "
+        f"{cpu_pressure()}, {os.cpu_count()} CPUs"
     )
     ok = n >= args.solutions and percentile(lat_ms, 99) <= 50.0
     print(f"target p99 <= 50 ms: {'met' if ok else 'NOT met'}")
