@@ -179,12 +179,12 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--runs", type=int, default=100, help="runs per planner and phantom (100)")
     ap.add_argument("--time-limit", type=float, default=100.0, help="seconds per plan (100)")
-    ap.add_argument("--phantoms", default="0", help="comma-separated phantom seeds (0)")
+    ap.add_argument("--phantoms", default="5", help="comma-separated phantom seeds (5)")
     ap.add_argument(
         "--detail",
         type=float,
         default=0.8,
-        help="phantom tessellation (0.8: seed 0 is then the bundled examples/lung)",
+        help="phantom tessellation (0.8: seed 5 is then the bundled examples/lung)",
     )
     ap.add_argument(
         "--scene",

@@ -68,7 +68,7 @@ def test_detail_changes_the_tessellation_not_the_anatomy(cheap: LungPhantom) -> 
 
 
 def test_left_lung_target(tmp_path: Path) -> None:
-    ph = generate_lung_phantom(4, detail=0.2, min_radius_mm=3.0, target_side="left")
+    ph = generate_lung_phantom(4, detail=0.2, min_radius_mm=5.0, target_side="left")
     assert ph.tumour.side == "left" and ph.tumour.centre_mm[0] > 0  # LPS: +x is patient left
     assert all(s.skin_point_mm[0] > 0 for s in ph.percutaneous_sites)
     out = export_phantom(ph, tmp_path)

@@ -1510,6 +1510,13 @@ def _fcl_object(mesh: trimesh.Trimesh) -> object:
     return fcl.CollisionObject(bvh, fcl.Transform())
 
 
+def _fcl_mesh_distance(a: object, b: object) -> float:
+    """Exact distance between two mesh surfaces (<= 0 if they touch)."""
+    import fcl
+
+    return float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
+
+
 def _fcl_segment_distance(obj: object, a: FloatArray, b: FloatArray, radius: float) -> float:
     """Exact distance from a capsule (segment a-b, radius) to a mesh surface (<= 0 if touching)."""
     import fcl
@@ -1581,11 +1588,8 @@ def generate_lung_phantom(
             half_height=float(0.5 * (both[:, 2].max() - both[:, 2].min())) + 60.0,
         )
         skin_grow, _ = _star_mesh(torso.f, torso.centre, _GROWTH_SUBDIV, 600.0)
-        skin_sd = _SurfaceDistance(skin_grow, spacing_mm=3.0)
-        wall = min(
-            float(skin_sd.lower_bound(m.vertices, MIN_CHEST_WALL_MM + 3.0).min())
-            for m in lung_grow.values()
-        )
+        skin_obj = _fcl_object(skin_grow)
+        wall = min(_fcl_mesh_distance(_fcl_object(m), skin_obj) for m in lung_grow.values())
         if wall >= MIN_CHEST_WALL_MM + 1.0:
             break
         grow += MIN_CHEST_WALL_MM + 2.0 - wall
@@ -1694,15 +1698,23 @@ def generate_lung_phantom(
     tl = lungs[tside]
     tumour_r = float(rng.uniform(7.0, 11.0))
     cand = _sample_inside(tl, inside[tside], 3000, rng, lambda p: np.ones(len(p), dtype=bool))
-    depth = pleura_dist[tside].lower_bound(cand, 36.0)
     far_hilum = np.linalg.norm(cand - hilum[tside], axis=1)
-    ok = (
-        (depth >= 30.0 + tumour_r * 0.5) & (far_hilum >= 70.0) & (cand[:, 2] > tl.dome_top_z + 25.0)
-    )
+    ok = (far_hilum >= 70.0) & (cand[:, 2] > tl.dome_top_z + 25.0)
     ok &= np.abs(cand[:, 0] - hilum[tside][0]) >= 35.0
-    if not ok.any():
+    grow_obj = _fcl_object(lung_grow[tside])
+    need_depth = 30.0 + tumour_r * 0.5
+    # first admissible sample, by exact distance to the pleura
+    pick: int | None = next(
+        (
+            int(i)
+            for i in np.nonzero(ok)[0]
+            if _fcl_segment_distance(grow_obj, cand[i], cand[i], 1e-6) >= need_depth
+        ),
+        None,
+    )
+    if pick is None:
         raise RuntimeError("no deep tumour location")
-    tc = cand[np.nonzero(ok)[0][0]]
+    tc = cand[pick]
     tumour_depth = _fcl_segment_distance(_fcl_object(lung_mesh[tside]), tc, tc, 1e-6)
     # (depth reported on the exported pleura; placement used the growth mesh)
     index.add(tc, tc, tumour_r, ("tumour", 0), "tumour")
