@@ -84,6 +84,26 @@ def make_celery() -> Celery:
 celery_app = make_celery()
 app = celery_app  # `celery -A worker.celery_app` finds `app` / `celery`
 
+
+def ensure_broker() -> None:
+    """Follow the current settings' REDIS_URL before sending a task.
+
+    The app reads its broker URL at import; a process whose settings change afterwards (the
+    test-suite, a CLI that sets REDIS_URL late) would otherwise publish to the old broker.
+    Call before ``apply_async`` from API code; cheap when nothing changed.
+    """
+    url = get_settings().redis_url or _UNSET_BROKER
+    if celery_app.conf.broker_url == url:
+        return
+    celery_app.conf.broker_url = url
+    pool = celery_app._pool
+    if pool is not None:
+        with contextlib.suppress(Exception):
+            pool.force_close_all()
+        celery_app._pool = None
+    celery_app.amqp._producer_pool = None
+
+
 # --- worker lifecycle ----------------------------------------------------------------------------
 
 _warm = False

@@ -24,7 +24,7 @@ from services.settings import get_settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
 from services.stores.plans import PlanStore
-from worker.celery_app import celery_app, worker_id, worker_redis
+from worker.celery_app import celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.planning")
 
@@ -299,6 +299,7 @@ def run_plan(self: Task, tenant: str, plan_id: str) -> str:
 def enqueue_plan(tenant: str, plan_id: str, time_limit_s: float) -> None:
     """Send the job to the planning queue with backstop limits derived from its time limit."""
     s = get_settings()
+    ensure_broker()
     run_plan.apply_async(
         args=(tenant, plan_id),
         task_id=plan_id,
@@ -309,6 +310,7 @@ def enqueue_plan(tenant: str, plan_id: str, time_limit_s: float) -> None:
 
 
 def enqueue_prepare_anatomy(tenant: str, anatomy_id: str) -> None:
+    ensure_broker()
     prepare_anatomy.apply_async(args=(tenant, anatomy_id), queue="planning")
 
 
