@@ -19,7 +19,7 @@ from services.stores import audit
 from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
 from services.stores.parameter_sets import ParameterSetRegistry
-from worker.celery_app import FITTING_QUEUE, celery_app, worker_id, worker_redis
+from worker.celery_app import FITTING_QUEUE, celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.fitting")
 
@@ -90,6 +90,7 @@ def enqueue_fit(tenant: str, job_id: str, time_limit_s: float) -> None:
     """Send the job to the ``fitting`` queue with backstop limits above its own deadline."""
     s = get_settings()
     limit = min(time_limit_s, s.fitting_max_time_s)
+    ensure_broker()
     run_fit.apply_async(
         args=(tenant, job_id),
         queue=FITTING_QUEUE,
