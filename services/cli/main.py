@@ -62,15 +62,16 @@ def _root() -> None:
     """Capstan: force-aware steerable-needle planning."""
 
 
-from services.cli import evaluate as _evaluate  # noqa: E402
+# Subcommands live in their own modules; each module is imported only here.
+from services.cli import evaluate, fit, keys, phantom, plan, serve, synth  # noqa: E402
 
-app.command(name="evaluate")(_evaluate.evaluate_command)
-app.command(name="plan")(__import__("services.cli.plan", fromlist=["plan_command"]).plan_command)
-__import__("services.cli.serve", fromlist=["register"]).register(app)  # serve, demo
-__import__("services.cli.keys", fromlist=["register"]).register(app)  # keys create/revoke/list
-app.command(name="synth")(__import__("services.cli.synth").cli.synth.synth_command)
-app.command(name="fit")(__import__("services.cli.fit").cli.fit.fit_command)
-app.command(name="phantom")(__import__("services.cli.phantom").cli.phantom.phantom_command)
+app.command(name="evaluate")(evaluate.evaluate_command)
+app.command(name="plan")(plan.plan_command)
+serve.register(app)  # serve, demo
+keys.register(app)  # keys create/revoke/list
+app.command(name="synth")(synth.synth_command)
+app.command(name="fit")(fit.fit_command)
+app.command(name="phantom")(phantom.phantom_command)
 
 if __name__ == "__main__":
     app()
