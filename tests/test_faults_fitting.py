@@ -17,6 +17,7 @@ from typing import Any
 import httpx
 import psutil
 import pytest
+import redis
 
 from schemas.fitting import DatasetIn, run_from_domain
 from services.fitting.synthetic import SynthConfig, simulate_dataset
@@ -169,3 +170,72 @@ def test_sigterm_mid_fit_hands_it_to_another_worker(
     assert done["attempts"] == 2, done
     assert len(_versions(fit_stack, "handed-back")) == 1
     other.stop()
+
+
+# Short leases so the reaper, not the broker's 1 h visibility timeout, brings a fit back.
+LEASE_ENV = {"CAPSTAN_JOB_LEASE_S": "2", "CAPSTAN_WORKER_HEARTBEAT_S": "0.5"}
+
+
+def test_kill_9_of_the_whole_fit_worker_is_reaped_and_finished_once(
+    fit_stack: FitStack, start_worker: Callable[..., Any]
+) -> None:
+    """Main process and pool child die together: no prefork parent requeues the message, so
+    the surviving worker's reaper must re-send the fit once its lease lapses."""
+    env = {**fit_stack.env, **LEASE_ENV}
+    doomed = start_worker(queues=("fitting",), env=env)
+    fit_id = _start_fit(fit_stack, "whole-worker-killed", repeats=40)
+    wait_for(lambda: _running(fit_stack, fit_id, 1), 30, "attempt 1 running")
+    survivor = start_worker(queues=("fitting",), env=env)
+    assert _running(fit_stack, fit_id, 1), "the fit finished before the fault was injected"
+    tree = [psutil.Process(doomed.pid), *psutil.Process(doomed.pid).children(recursive=True)]
+    assert len(tree) >= 2, tree
+    t0 = time.monotonic()
+    doomed.signal(signal.SIGKILL)  # the whole process group at once
+    _, alive = psutil.wait_procs(tree, timeout=10)
+    assert not alive, alive
+    done = _final(fit_stack, fit_id, 90)
+    recovered_s = time.monotonic() - t0
+    assert done["status"] == "succeeded" and done["attempts"] == 2, done
+    assert recovered_s < 120, f"took {recovered_s:.0f} s: the visibility timeout, not the reaper"
+    versions = _versions(fit_stack, "whole-worker-killed")
+    assert len(versions) == 1, versions
+    assert versions[0]["id"] == done["parameter_set_id"]
+    assert versions[0]["lineage"]["fit_job_id"] == fit_id
+    client = redis.Redis.from_url(fit_stack.env["REDIS_URL"], decode_responses=True)
+    assert not client.keys("*:fits:running") and not client.keys(f"*{fit_id}:lease")
+    client.close()
+    survivor.stop()
+
+
+def test_fit_lease_reaping_is_claimed_once_and_attempts_stay_bounded(fit_stack: FitStack) -> None:
+    """Store level: a lapsed lease is reported to exactly one reaper, a held one never, and
+    re-sends still end the job `failed` after max attempts."""
+    from schemas.fitting import FitRequest
+    from services.stores.datasets import FitJobStore, reap_fit_orphans
+    from services.stores.keys import RedisKeys
+
+    client = redis.Redis.from_url(fit_stack.env["REDIS_URL"], decode_responses=True)
+    keys = RedisKeys("leasetest")
+    jobs = FitJobStore(client, keys)
+    req = FitRequest.model_validate(
+        {"dataset_id": fit_stack.dataset_id, "method": "force-double", "parameter_set_name": "x"}
+    )
+    job = jobs.create("t1", req, created_by="test")
+    for attempt in (1, 2):
+        assert jobs.start_attempt("t1", job.id, 2, lease_s=0.2) == ("OK", str(attempt))
+        assert reap_fit_orphans(client, keys, lock_s=0.1) == []  # lease held
+        assert jobs.renew_lease("t1", job.id, str(attempt), 0.2)
+        time.sleep(0.3)
+        assert reap_fit_orphans(client, keys, lock_s=5) == [("t1", job.id)]
+        assert reap_fit_orphans(client, keys, lock_s=5) == []  # claimed by the first reaper
+        client.delete(keys.fit_reap_claim("t1", job.id))
+    assert not jobs.renew_lease("t1", job.id, "1", 0.2)  # a superseded attempt cannot renew
+    state, value = jobs.start_attempt("t1", job.id, 2, lease_s=0.2)
+    assert state == "EXHAUSTED"
+    assert jobs.fail("t1", job.id, value, "worker-lost", "giving up") == "OK"
+    assert jobs.get("t1", job.id).status == "failed"
+    assert client.scard(keys.running_fits()) == 0 and not client.exists(
+        keys.fit_lease("t1", job.id)
+    )
+    assert reap_fit_orphans(client, keys, lock_s=5) == []
+    client.close()

@@ -204,8 +204,7 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
         while not _heartbeat_stop.is_set():
             try:
                 worker_store.beat(client, keys, hostname, queues, s.worker_heartbeat_ttl_s)
-                if PLANNING_QUEUE in queues:
-                    _reap(client, keys, s.worker_heartbeat_ttl_s)
+                _reap(client, keys, s.worker_heartbeat_ttl_s, queues)
             except Exception as exc:  # Redis restarting: keep trying, readiness follows
                 log.warning("heartbeat failed: %s", type(exc).__name__)
             _heartbeat_stop.wait(s.worker_heartbeat_s)
@@ -218,8 +217,13 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     log.info("worker ready: %s queues=%s", hostname, ",".join(queues))
 
 
-def _reap(client: Any, keys: Any, ttl_s: float) -> None:
-    """Re-send jobs whose lease lapsed or whose message never reached the broker."""
+def _reap(client: Any, keys: Any, ttl_s: float, queues: list[str]) -> None:
+    """Re-send jobs (of the queues this worker serves) whose lease lapsed or whose message
+    never reached the broker."""
+    if FITTING_QUEUE in queues:
+        _reap_fits(client, keys, ttl_s)
+    if PLANNING_QUEUE not in queues:
+        return
     from services.stores.plans import reap_orphans, reap_unenqueued
     from worker.tasks_planning import enqueue_plan
 
@@ -233,6 +237,21 @@ def _reap(client: Any, keys: Any, ttl_s: float) -> None:
             limit = client.hget(keys.plan(tenant, plan_id), "time_limit_s")
             log.warning("re-enqueueing %s: %s", plan_id, why)
             enqueue_plan(tenant, plan_id, float(limit or 0.0))
+
+
+def _reap_fits(client: Any, keys: Any, ttl_s: float) -> None:
+    from services.stores.datasets import FitJobStore, StoreNotFoundError, reap_fit_orphans
+    from worker.tasks_fitting import enqueue_fit
+
+    jobs = FitJobStore(client, keys)
+    for tenant, job_id in reap_fit_orphans(client, keys, lock_s=3 * ttl_s):
+        try:
+            limit_s = jobs.get(tenant, job_id).request.time_limit_s
+        except StoreNotFoundError:
+            continue
+        log.warning("re-enqueueing %s: its lease lapsed (worker or task died)", job_id)
+        # the next delivery counts an attempt: bounded, ends `failed` (worker-lost)
+        enqueue_fit(tenant, job_id, limit_s)
 
 
 @signals.worker_shutting_down.connect

@@ -9,6 +9,7 @@ deadline is the job's ``time_limit_s``; Celery's soft/hard limits are backstops.
 from __future__ import annotations
 
 import logging
+import threading
 from typing import Any
 
 from celery import signals
@@ -45,6 +46,7 @@ def run_fit(tenant: str, job_id: str) -> str:
     from services.fitting.jobs import HANDED_BACK, execute_fit_job
 
     drain_key = keys.worker_draining(worker_id())
+    lease = _LeaseKeeper(jobs, tenant, job_id, s.job_lease_s)
     try:
         outcome = execute_fit_job(
             tenant,
@@ -55,6 +57,8 @@ def run_fit(tenant: str, job_id: str) -> str:
             max_attempts=s.max_job_attempts,
             max_time_limit_s=s.fitting_max_time_s,
             should_drain=lambda: bool(client.exists(drain_key)),
+            lease_s=s.job_lease_s,
+            on_started=lease.start,
         )
     except SoftTimeLimitExceeded:
         job = jobs.get(tenant, job_id)
@@ -65,12 +69,45 @@ def run_fit(tenant: str, job_id: str) -> str:
         job = jobs.get(tenant, job_id)
         jobs.fail(tenant, job_id, str(job.attempts), "internal-error", type(exc).__name__)
         return "failed"
+    finally:
+        lease.stop()
     if outcome == HANDED_BACK:
         # warm shutdown (SIGTERM): the message goes back to the queue for another worker
         raise Reject("worker shutting down; fit handed back", requeue=True)
     if outcome == "succeeded":
         _audit_created_parameter_set(jobs, tenant, job_id)
     return outcome
+
+
+class _LeaseKeeper:
+    """Renews the running attempt's lease from a thread of the process doing the fit, so the
+    lease lapses exactly when that process (or its whole worker) dies; the reaper in
+    worker/celery_app.py then re-sends the job."""
+
+    def __init__(self, jobs: FitJobStore, tenant: str, job_id: str, lease_s: float) -> None:
+        self.jobs = jobs
+        self.tenant = tenant
+        self.job_id = job_id
+        self.lease_s = lease_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, attempt: str) -> None:
+        def loop() -> None:
+            while not self._stop.wait(min(1.0, self.lease_s / 4)):
+                try:
+                    if not self.jobs.renew_lease(self.tenant, self.job_id, attempt, self.lease_s):
+                        return  # finished or superseded: nothing left to hold
+                except Exception as exc:  # Redis restarting: keep trying while the fit runs
+                    log.warning("fit lease renewal failed: %s", type(exc).__name__)
+
+        self._thread = threading.Thread(target=loop, name="capstan-fit-lease", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
 
 
 def _audit_created_parameter_set(jobs: FitJobStore, tenant: str, job_id: str) -> None:

@@ -44,13 +44,17 @@ def execute_fit_job(
     max_attempts: int,
     max_time_limit_s: float,
     should_drain: Callable[[], bool] | None = None,
+    lease_s: float = 10.0,
+    on_started: Callable[[str], None] | None = None,
 ) -> str:
     """Run the job once; returns its status afterwards (or 'missing').
 
     ``should_drain`` (polled like cancellation) says the worker is shutting down warm: the
     fit stops and the job is handed back (``HANDED_BACK``) for another worker to redo.
+    A started attempt holds a lease of ``lease_s``; ``on_started(attempt)`` is where the
+    caller begins renewing it (the fit's own callbacks are too irregular to rely on).
     """
-    state, value = jobs.start_attempt(tenant, job_id, max_attempts)
+    state, value = jobs.start_attempt(tenant, job_id, max_attempts, lease_s)
     if state == "MISSING":
         return "missing"
     if state == "TERMINAL":
@@ -66,6 +70,8 @@ def execute_fit_job(
         )
         return "failed"
     attempt = value
+    if on_started is not None:
+        on_started(attempt)
     job = jobs.get(tenant, job_id)
     req = job.request
     if jobs.cancel_requested(tenant, job_id):

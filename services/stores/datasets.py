@@ -30,6 +30,7 @@ from schemas.fitting import (
 )
 from services.fitting.runs import RunData
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, new_id
+from services.stores.leases import LeasedKind, reap_lapsed
 from services.stores.pagination import index_member, page_ids
 
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -140,8 +141,10 @@ class DatasetStore:
 
 # ------------------------------------------------------------------------------ fit jobs
 
-# KEYS: 1 job hash. ARGV: 1 max attempts, 2 now
+# KEYS: 1 job hash, 2 lease, 3 running set. ARGV: 1 max attempts, 2 now, 3 lease ms, 4 member
 # -> {'TERMINAL', status} | {'EXHAUSTED', attempts} | {'OK', attempt}
+# The lease (renewed by the running worker) lets the reaper re-send a fit whose whole worker
+# died (services/stores/leases.py) instead of waiting for the broker's visibility timeout.
 _START_LUA = """
 local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return {'MISSING', ''} end
@@ -151,20 +154,25 @@ local a = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
 local handed = tonumber(redis.call('HGET', KEYS[1], 'handbacks') or '0')
 if a - handed > tonumber(ARGV[1]) then return {'EXHAUSTED', tostring(a)} end
 redis.call('HSET', KEYS[1], 'status', 'running', 'started_at', ARGV[2])
+redis.call('SET', KEYS[2], tostring(a), 'PX', tonumber(ARGV[3]))
+redis.call('SADD', KEYS[3], ARGV[4])
 return {'OK', tostring(a)}
 """
 
-# KEYS: 1 job hash. ARGV: 1 attempt -> 'OK' | 'FENCED' | 'NOT_RUNNING'
+# KEYS: 1 job hash, 2 lease, 3 running set. ARGV: 1 attempt, 2 member
+# -> 'OK' | 'FENCED' | 'NOT_RUNNING'
 _HAND_BACK_LUA = """
 if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 'FENCED' end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 'NOT_RUNNING' end
 redis.call('HSET', KEYS[1], 'status', 'queued')
 redis.call('HINCRBY', KEYS[1], 'handbacks', 1)
+redis.call('DEL', KEYS[2])
+redis.call('SREM', KEYS[3], ARGV[2])
 return 'OK'
 """
 
-# KEYS: 1 job hash. ARGV: 1 attempt ('queued': only a job nobody started), 2 status, 3 now,
-# then field/value pairs
+# KEYS: 1 job hash, 2 lease, 3 running set. ARGV: 1 attempt ('queued': only a job nobody
+# started), 2 status, 3 now, 4 running-set member, then field/value pairs
 _FINISH_LUA = """
 local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return 'MISSING' end
@@ -175,8 +183,18 @@ elseif redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then
   return 'FENCED'
 end
 redis.call('HSET', KEYS[1], 'status', ARGV[2], 'finished_at', ARGV[3])
-for i = 4, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+for i = 5, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('DEL', KEYS[2])
+redis.call('SREM', KEYS[3], ARGV[4])
 return 'OK'
+"""
+
+# KEYS: 1 job hash, 2 lease. ARGV: 1 attempt, 2 lease ms -> 1 renewed | 0 not ours any more
+_RENEW_LUA = """
+if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 0 end
+redis.call('SET', KEYS[2], ARGV[1], 'PX', tonumber(ARGV[2]))
+return 1
 """
 
 # KEYS: 1 job hash. ARGV: 1 attempt, 2 progress json
@@ -196,6 +214,11 @@ class FitJobStore:
         self._finish = client.register_script(_FINISH_LUA)
         self._progress = client.register_script(_PROGRESS_LUA)
         self._hand_back = client.register_script(_HAND_BACK_LUA)
+        self._renew = client.register_script(_RENEW_LUA)
+
+    def _lease_keys(self, tenant: str, job_id: str) -> list[str]:
+        k = self.k
+        return [k.fit_job(tenant, job_id), k.fit_lease(tenant, job_id), k.running_fits()]
 
     def create(self, tenant: str, request: FitRequest, *, created_by: str) -> FitJobOut:
         job_id = new_id("fit")
@@ -258,18 +281,28 @@ class FitJobStore:
                 continue
         return out, nxt
 
-    def start_attempt(self, tenant: str, job_id: str, max_attempts: int) -> tuple[str, str]:
-        """('OK', attempt) | ('TERMINAL', status) | ('EXHAUSTED', attempts) | ('MISSING', '')."""
+    def start_attempt(
+        self, tenant: str, job_id: str, max_attempts: int, lease_s: float = 10.0
+    ) -> tuple[str, str]:
+        """('OK', attempt) | ('TERMINAL', status) | ('EXHAUSTED', attempts) | ('MISSING', '').
+
+        A started attempt holds a lease of ``lease_s``; keep it with :meth:`renew_lease`."""
         status, value = self._start(
-            keys=[self.k.fit_job(tenant, job_id)], args=[max_attempts, f"{time.time():.6f}"]
+            keys=self._lease_keys(tenant, job_id),
+            args=[max_attempts, f"{time.time():.6f}", int(lease_s * 1000), f"{tenant} {job_id}"],
         )
         return str(status), str(value)
 
+    def renew_lease(self, tenant: str, job_id: str, attempt: str, lease_s: float) -> bool:
+        """Extend the running attempt's lease; False once the attempt is finished or fenced."""
+        keys = self._lease_keys(tenant, job_id)[:2]
+        return bool(self._renew(keys=keys, args=[attempt, int(lease_s * 1000)]))
+
     def finish(self, tenant: str, job_id: str, attempt: str, status: str, **fields: str) -> str:
-        args: list[str] = [attempt, status, f"{time.time():.6f}"]
+        args: list[str] = [attempt, status, f"{time.time():.6f}", f"{tenant} {job_id}"]
         for name, value in fields.items():
             args += [name, value]
-        return str(self._finish(keys=[self.k.fit_job(tenant, job_id)], args=args))
+        return str(self._finish(keys=self._lease_keys(tenant, job_id), args=args))
 
     def fail(self, tenant: str, job_id: str, attempt: str, kind: str, message: str) -> str:
         err = FitErrorOut(kind=kind, message=message).model_dump_json()
@@ -278,7 +311,8 @@ class FitJobStore:
     def hand_back(self, tenant: str, job_id: str, attempt: str) -> str:
         """A worker shutting down warm returns its running attempt: the job is ``queued``
         again (for the redelivered message) and this delivery does not count as lost."""
-        return str(self._hand_back(keys=[self.k.fit_job(tenant, job_id)], args=[attempt]))
+        keys = self._lease_keys(tenant, job_id)
+        return str(self._hand_back(keys=keys, args=[attempt, f"{tenant} {job_id}"]))
 
     def set_progress(
         self, tenant: str, job_id: str, attempt: str, progress: FitProgressOut
@@ -306,3 +340,9 @@ class FitJobStore:
 
     def cancel_requested(self, tenant: str, job_id: str) -> bool:
         return bool(self.r.exists(self.k.fit_cancel(tenant, job_id)))
+
+
+def reap_fit_orphans(client: redis.Redis, keys: RedisKeys, lock_s: float) -> list[tuple[str, str]]:
+    """Running fits whose lease lapsed (whole worker died): (tenant, job_id) to send again."""
+    kind = LeasedKind(keys.running_fits(), keys.fit_job, keys.fit_lease, keys.fit_reap_claim)
+    return reap_lapsed(client, kind, lock_s)

@@ -159,6 +159,15 @@ class RedisKeys:
         """String flag set by POST cancel, polled by the fitting worker."""
         return f"{self.fit_job(tenant, job_id)}:cancel"
 
+    def fit_lease(self, tenant: str, job_id: str) -> str:
+        """String (attempt, with TTL) renewed by the worker running the fit; when it lapses
+        the orphan reaper re-sends the job (see services/stores/leases.py)."""
+        return f"{self.fit_job(tenant, job_id)}:lease"
+
+    def fit_reap_claim(self, tenant: str, job_id: str) -> str:
+        """Short-lived claim so one reaper re-enqueues an orphaned fit once."""
+        return f"{self.fit_job(tenant, job_id)}:reaped"
+
     def dataset(self, tenant: str, dataset_id: str) -> str:
         """Hash: metadata JSON and the canonical runs JSON (immutable once written)."""
         return f"{self._t(tenant)}:dataset:{_rid(dataset_id)}"
@@ -227,6 +236,10 @@ class RedisKeys:
     def running_jobs(self) -> str:
         """Set of ``"{tenant} {plan_id}"`` currently running (the orphan reaper scans it)."""
         return f"{self.p}:plans:running"
+
+    def running_fits(self) -> str:
+        """Set of ``"{tenant} {fit_id}"`` currently running (the orphan reaper scans it)."""
+        return f"{self.p}:fits:running"
 
     def unenqueued_plans(self) -> str:
         """Sorted set ``"{tenant} {plan_id}"`` by submit time, removed once the broker has the

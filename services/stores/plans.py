@@ -24,6 +24,7 @@ from typing import Any
 import redis
 
 from services.stores.keys import RedisKeys, get_keys, is_valid_id
+from services.stores.leases import LeasedKind, reap_lapsed
 from services.stores.pagination import index_member
 
 TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
@@ -575,31 +576,15 @@ class PlanStore:
 
 
 def reap_orphans(client: redis.Redis, keys: RedisKeys, lock_s: float) -> list[tuple[str, str]]:
-    """Running jobs whose lease lapsed: (tenant, plan_id) to send again.
+    """Running plans whose lease lapsed: (tenant, plan_id) to send again.
 
     The lease lapses when the worker died outright (machine loss, kill -9 of the whole
     group: its message stays unacknowledged until the broker's visibility timeout) or when
     the task ended without recording a final state (e.g. Redis was unreachable at that
-    moment). Each orphan is claimed once (SET NX); the fencing token makes a late second
-    delivery harmless.
+    moment). The scan is shared with fit jobs (services/stores/leases.py).
     """
-    out = []
-    members: set[str] = client.smembers(keys.running_jobs())  # type: ignore[assignment]
-    for member in members:
-        tenant, _, plan_id = member.partition(" ")
-        try:
-            key = keys.plan(tenant, plan_id)
-        except ValueError:
-            client.srem(keys.running_jobs(), member)
-            continue
-        if client.hget(key, "status") != "running":
-            client.srem(keys.running_jobs(), member)
-            continue
-        if client.exists(keys.plan_lease(tenant, plan_id)):
-            continue
-        if client.set(keys.reap_claim(tenant, plan_id), "1", nx=True, ex=max(1, int(lock_s))):
-            out.append((tenant, plan_id))
-    return out
+    kind = LeasedKind(keys.running_jobs(), keys.plan, keys.plan_lease, keys.reap_claim)
+    return reap_lapsed(client, kind, lock_s)
 
 
 def reap_unenqueued(

@@ -1,0 +1,53 @@
+"""Job leases: the one orphan-reaper scan shared by planning and fitting jobs.
+
+A running job holds a lease key (its attempt number, with a TTL) renewed by the worker that
+runs it, and its ``"{tenant} {job_id}"`` member sits in a global running set. When a worker
+dies outright (kill -9 of the whole process tree, machine loss) no prefork parent requeues the
+message and the broker only redelivers after its visibility timeout; the lease lapses within
+seconds instead, and a live worker's reaper re-sends the job. Fencing by attempt number makes
+a late second delivery harmless.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import redis
+
+KeyFn = Callable[[str, str], str]
+
+
+@dataclass(frozen=True)
+class LeasedKind:
+    """Where one kind of job keeps its state, lease and reap claim."""
+
+    running_set: str
+    job_key: KeyFn
+    lease_key: KeyFn
+    claim_key: KeyFn
+
+
+def reap_lapsed(client: redis.Redis, kind: LeasedKind, lock_s: float) -> list[tuple[str, str]]:
+    """Running jobs whose lease lapsed, as (tenant, job_id) to send again.
+
+    Members that are no longer running (finished, handed back) or malformed are dropped from
+    the running set; each orphan is claimed once (SET NX) so concurrent reapers send it once.
+    """
+    out = []
+    members: set[str] = client.smembers(kind.running_set)  # type: ignore[assignment]
+    for member in members:
+        tenant, _, job_id = member.partition(" ")
+        try:
+            key = kind.job_key(tenant, job_id)
+        except ValueError:
+            client.srem(kind.running_set, member)
+            continue
+        if client.hget(key, "status") != "running":
+            client.srem(kind.running_set, member)
+            continue
+        if client.exists(kind.lease_key(tenant, job_id)):
+            continue
+        if client.set(kind.claim_key(tenant, job_id), "1", nx=True, ex=max(1, int(lock_s))):
+            out.append((tenant, job_id))
+    return out
