@@ -19,9 +19,17 @@ from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from api.auth import Principal, audit_write, require
-from api.deps import in_thread, keys_of, plan_store, resolve_parameter_set, settings_of
+from api.deps import (
+    anatomy_store,
+    in_thread,
+    keys_of,
+    plan_store,
+    resolve_parameter_set,
+    settings_of,
+)
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from schemas.planning import PlanningProblem, Progress, Solution
+from services.anatomy.containment import ContainmentCache, ContainmentIndex
 from services.stores.keys import is_valid_id, new_id
 from services.stores.pagination import InvalidCursorError, page_ids
 from services.stores.plans import STATUS_FIELDS, TERMINAL, PlanRecord, record_from_fields
@@ -156,14 +164,59 @@ def _canonical_sha256(body: PlanRequest) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _precheck(problem: PlanningProblem) -> None:
-    """Semantic checks the schema cannot do (target inside a sphere...), before queueing."""
+def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> ContainmentIndex | None:
+    """The stored anatomy's closed parts, parsed once per content hash in this process; None
+    when it is unknown or not ready (the submit script refuses those with their own error)."""
+    from services.anatomy.ingest import Anatomy, load_mesh
+
+    store = anatomy_store(request)
+    rec = store.get(tenant, anatomy_id)
+    if rec is None or rec.status != "ready":
+        return None
+    max_triangles = settings_of(request).max_triangles_per_anatomy
+
+    def parse() -> Anatomy:
+        return Anatomy.from_structures(
+            load_mesh(
+                u.data,
+                u.filename,
+                role=u.role,  # type: ignore[arg-type]
+                structure=u.structure,
+                max_triangles=max_triangles,
+            )
+            for u in store.mesh_uploads(tenant, anatomy_id)
+        )
+
+    cache = getattr(request.app.state, "containment_cache", None)
+    if cache is None:
+        cache = request.app.state.containment_cache = ContainmentCache()
+    return cache.get(rec.content_hash, parse)
+
+
+def _precheck(problem: PlanningProblem, anatomy: ContainmentIndex | None) -> None:
+    """Semantic checks the schema cannot do, before anything is stored: target inside a
+    sphere or a closed mesh obstacle, outside the boundary mesh, every insertion point inside
+    a non-entry obstacle."""
     from services.planning.problem import InvalidProblemError, prepare
 
     try:
         prepare(problem)
     except InvalidProblemError as exc:
         raise ProblemError("invalid-problem", exc.message) from None
+    if anatomy is None:
+        return
+    msg = anatomy.target_problem(problem.target.position_mm)
+    where = "body.target.position_mm"
+    if msg is None:
+        ins = problem.insertion
+        msg, where = (
+            anatomy.entries_problem(ins.entry_points_mm(), ins.entry_structure),
+            "body.insertion",
+        )
+    if msg is not None:
+        raise ProblemError(
+            "invalid-problem", msg, errors=[{"field": where, "message": msg, "code": "geometry"}]
+        )
 
 
 @router.post(
@@ -221,7 +274,10 @@ async def submit_plan(
         raise ProblemError(
             "validation-error", f"{errs[0]['field']}: {errs[0]['message']}", errors=errs
         ) from None
-    await in_thread(_precheck, problem)
+    anatomy = None
+    if body.anatomy_id is not None:
+        anatomy = await in_thread(_anatomy_index, request, tenant, body.anatomy_id)
+    await in_thread(_precheck, problem, anatomy)
 
     plan_id = new_id("plan")
     result = await in_thread(
