@@ -607,6 +607,88 @@ def try_connect(
 
 
 MAX_PARENT_CANDIDATES = 8
+PARENT_SCAN_CAP = 48
+"""Large trees: choose-parent looks at (about) the nearest this-many reachable nodes."""
+
+
+@njit(cache=True, nogil=True)
+def _near_reachable(
+    F: np.ndarray,
+    n: int,
+    qx: float,
+    qy: float,
+    qz: float,
+    radius: float,
+    kmax: float,
+    root_free: bool,
+    prm: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
+    buf: np.ndarray,
+) -> int:
+    """Nodes within ``radius`` of q that reach it with one arc (k <= kmax, phi < pi/2).
+
+    Small trees: all of them, in index order. Large trees: cell shells outward from q until
+    ``buf`` is full (then the current shell is finished only as far as it fits), so dense
+    trees cost a bounded number of evaluations, nearest first (k-nearest choose-parent)."""
+    r2 = radius * radius
+    k2 = kmax * kmax
+    count = 0
+    cap = buf.shape[0]
+    if n < GRID_MIN_NODES:
+        for j in range(n):
+            dx = qx - F[PX, j]
+            dy = qy - F[PY, j]
+            dz = qz - F[PZ, j]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > r2 or d2 == 0.0:
+                continue
+            if not (root_free and j == 0):
+                along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
+                if along <= 0.0 or 4.0 * (d2 - along * along) > k2 * d2 * d2:
+                    continue
+            buf[count] = j
+            count += 1
+        return count
+    c = prm[P_CELL]
+    nx = dims[0]
+    ny = dims[1]
+    nz = dims[2]
+    ix, iy, iz = _cell_of(prm, dims, qx, qy, qz)
+    span = math.ceil(radius / c)
+    for rr in range(span + 1):
+        for di in range(-rr, rr + 1):
+            cx = ix + di
+            if cx < 0 or cx >= nx:
+                continue
+            for dj in range(-rr, rr + 1):
+                cy = iy + dj
+                if cy < 0 or cy >= ny:
+                    continue
+                full = rr == 0 or abs(di) == rr or abs(dj) == rr
+                dk = -rr
+                while dk <= rr:
+                    cz = iz + dk
+                    if 0 <= cz < nz:
+                        j = head[(cx * ny + cy) * nz + cz]
+                        while j >= 0:
+                            dx = qx - F[PX, j]
+                            dy = qy - F[PY, j]
+                            dz = qz - F[PZ, j]
+                            d2 = dx * dx + dy * dy + dz * dz
+                            ok = d2 <= r2 and d2 > 0.0
+                            if ok and not (root_free and j == 0):
+                                along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
+                                ok = along > 0.0 and 4.0 * (d2 - along * along) <= k2 * d2 * d2
+                            if ok:
+                                buf[count] = j
+                                count += 1
+                                if count >= cap:
+                                    return count
+                            j = nxt[j]
+                    dk += 1 if full else 2 * rr
+    return count
 
 
 @njit(cache=True, nogil=True)
@@ -628,6 +710,7 @@ def _choose_parent(
     dims: np.ndarray,
     head: np.ndarray,
     nxt: np.ndarray,
+    pbuf: np.ndarray,
 ) -> int:
     """Among nodes within the parent radius that reach q with one admissible arc, the one
     giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
@@ -640,59 +723,16 @@ def _choose_parent(
     cmax = prm[P_CMAX]
     max_len = prm[P_MAX_LEN]
     r = prm[P_PARENT_RADIUS]
-    r2 = r * r
     is_length = prm[P_OBJECTIVE] == OBJ_LENGTH and prm[P_INFORMED] != 0.0  # completion bound
     m = MAX_PARENT_CANDIDATES
     cj = np.full(m, -1, dtype=np.int64)
     ck = np.full(m, math.inf)
     ck2 = np.full(m, math.inf)
     count = 0
-    use_grid = n >= GRID_MIN_NODES
-    if use_grid:
-        c = prm[P_CELL]
-        gx, gy, gz = _cell_of(prm, dims, qx, qy, qz)
-        span = math.ceil(r / c)
-        x0 = max(0, gx - span)
-        x1 = min(dims[0] - 1, gx + span)
-        y0 = max(0, gy - span)
-        y1 = min(dims[1] - 1, gy + span)
-        z0 = max(0, gz - span)
-        z1 = min(dims[2] - 1, gz + span)
-        cx = x0
-        cy = y0
-        cz = z0
-        i = head[(cx * dims[1] + cy) * dims[2] + cz]
-    else:
-        i = 0
-    while True:
-        # next candidate: index order (linear) or cell by cell (grid)
-        if use_grid:
-            while i < 0:
-                cz += 1
-                if cz > z1:
-                    cz = z0
-                    cy += 1
-                    if cy > y1:
-                        cy = y0
-                        cx += 1
-                if cx > x1:
-                    break
-                i = head[(cx * dims[1] + cy) * dims[2] + cz]
-            if i < 0:
-                break
-            cur = i
-            i = nxt[i]
-        else:
-            if i >= n:
-                break
-            cur = i
-            i += 1
-        dx = qx - F[PX, cur]
-        dy = qy - F[PY, cur]
-        dz = qz - F[PZ, cur]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 > r2 or d2 == 0.0:
-            continue
+    buf = pbuf if n < GRID_MIN_NODES else pbuf[:PARENT_SCAN_CAP]
+    found = _near_reachable(F, n, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
+    for b in range(found):
+        cur = buf[b]
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, cur, qx, qy, qz, root_free)
         if not k <= kmax or length < prm[P_MIN_EDGE]:
             continue
@@ -791,6 +831,7 @@ def grow(
     root[2] = F[PZ, 0]
     x = np.empty(3)
     cp = np.empty(14)
+    pbuf = np.empty(max(GRID_MIN_NODES, PARENT_SCAN_CAP), dtype=np.int64)
     use_cp = prm[P_PARENT_RADIUS] > 0.0 and math.isfinite(cmax)
     n = n_nodes
     it = 0
@@ -847,7 +888,7 @@ def grow(
             work += n if n < big else 600
             j = _choose_parent(
                 F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
-                dims, head, nxt,
+                dims, head, nxt, pbuf,
             )  # fmt: skip
             if j < 0:
                 continue
