@@ -39,7 +39,11 @@ def anatomy() -> Anatomy:
         max_triangles=100_000,
     )  # fmt: skip
     return Anatomy.from_structures(
-        [_cylinder(AIRWAY_R, AIRWAY_AXIS, "airway"), _cylinder(VESSEL_R, VESSEL_AXIS, "vessel"), boundary]
+        [
+            _cylinder(AIRWAY_R, AIRWAY_AXIS, "airway"),
+            _cylinder(VESSEL_R, VESSEL_AXIS, "vessel"),
+            boundary,
+        ]
     )
 
 
@@ -101,7 +105,9 @@ def test_plan_leaves_the_airway_within_the_exemption_and_keeps_clear_of_the_vess
         assert sol.nearest_structure == nearest.structure
 
 
-def test_without_exemption_the_wall_start_is_refused_clearly(anatomy: Anatomy, tmp_path: Path) -> None:
+def test_without_exemption_the_wall_start_is_refused_clearly(
+    anatomy: Anatomy, tmp_path: Path
+) -> None:
     with pytest.raises(InvalidProblemError) as exc:
         run_anytime(_problem(0.0), anatomy, grid_cache_dir=str(tmp_path))
     assert "insertion point" in exc.value.message and "airway" in exc.value.message
