@@ -5,13 +5,14 @@ from __future__ import annotations
 import itertools
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import httpx
 import pytest
 
 from api.problems import PROBLEM_BASE
+from tests.badinput.support import sse
 
 pytestmark = pytest.mark.slow
 
@@ -36,24 +37,6 @@ def scene(objective: str = "force", time_limit_s: float = 2.0, **extra: Any) -> 
         body["parameter_set"] = "default"
     body.update(extra)
     return body
-
-
-def sse_events(client: httpx.Client, url: str, headers: dict[str, str]) -> Iterator[dict[str, str]]:
-    """Minimal SSE parser yielding {'id','event','data'} per event (comments skipped)."""
-    with client.stream("GET", url, headers=headers, timeout=30) as r:
-        assert r.status_code == 200, r.read()
-        assert r.headers["content-type"].startswith("text/event-stream")
-        ev: dict[str, str] = {}
-        for line in r.iter_lines():
-            if line == "":
-                if "data" in ev:
-                    yield ev
-                ev = {}
-            elif line.startswith(":"):
-                continue
-            else:
-                name, _, value = line.partition(": ")
-                ev[name] = value
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +72,7 @@ def test_plan_sse_to_final(svc: Any, auth: dict[str, str], objective: str) -> No
         if objective == "force":
             ps = plan["parameter_set"]
             assert ps["ref"] == "shear-double/1" and ps["requested"] == "default"
-        events = list(sse_events(c, f"/v1/plans/{plan['id']}/events", auth))
+        events = list(sse(c, f"/v1/plans/{plan['id']}/events", auth))
         elapsed = time.monotonic() - t0
         kinds = [e["event"] for e in events]
         assert kinds[0] == "status" and kinds[-1] == "status"
@@ -130,15 +113,13 @@ def test_plan_sse_to_final(svc: Any, auth: dict[str, str], objective: str) -> No
         # resume from the middle with Last-Event-ID: exactly the tail, no gap, no duplicate
         mid = len(events) // 2
         tail = list(
-            sse_events(
-                c, f"/v1/plans/{plan['id']}/events", {**auth, "Last-Event-ID": events[mid]["id"]}
-            )
+            sse(c, f"/v1/plans/{plan['id']}/events", {**auth, "Last-Event-ID": events[mid]["id"]})
         )
         assert [e["id"] for e in tail] == [e["id"] for e in events[mid + 1 :]]
         # resuming after the final event ends at once
         assert (
             list(
-                sse_events(
+                sse(
                     c, f"/v1/plans/{plan['id']}/events", {**auth, "Last-Event-ID": events[-1]["id"]}
                 )
             )
