@@ -20,7 +20,8 @@ import redis
 
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import get_keys
-from tests.test_service_plans import scene, sse_events
+from tests.badinput.support import sse
+from tests.test_service_plans import scene
 
 pytestmark = pytest.mark.slow
 
@@ -236,13 +237,13 @@ def test_api_restart_while_following_sse_resumes_without_gap_or_duplicate(
         ).json()
         url = f"/v1/plans/{plan['id']}/events"
         seen: list[dict[str, str]] = []
-        for ev in sse_events(c, api.url + url, fauth):
+        for ev in sse(c, api.url + url, fauth):
             seen.append(ev)
             if len(seen) >= 5:
                 api.signal(signal.SIGKILL)  # the API dies under the client
                 break
         api2 = start_api("api.planning_app:create_app", env=fenv)
-        rest = list(sse_events(c, api2.url + url, {**fauth, "Last-Event-ID": seen[-1]["id"]}))
+        rest = list(sse(c, api2.url + url, {**fauth, "Last-Event-ID": seen[-1]["id"]}))
         ids = [e["id"] for e in seen + rest]
         client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
         stored = [eid for eid, _ in client.xrange(get_keys().plan_events(TENANT, plan["id"]))]  # type: ignore[union-attr]
