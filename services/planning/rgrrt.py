@@ -40,6 +40,8 @@ EL = 14  # its length
 ENX, ENY, ENZ = 15, 16, 17  # its forward bend direction at the node (zero if straight)
 N_ROWS = 18
 
+WS_TOL_MM = 1e-9
+
 # ---- problem scalars (prm)
 P_KMAX = 0
 P_MAX_LEN = 1
@@ -144,7 +146,15 @@ def arc_free(
             qx = px + ux * a + nx * b
             qy = py + uy * a + ny * b
             qz = pz + uz * a + nz * b
-            if qx < lo0 or qy < lo1 or qz < lo2 or qx > hi0 or qy > hi1 or qz > hi2:
+            # rounding tolerance: an insertion point on the workspace boundary is inside
+            if (
+                qx < lo0 - WS_TOL_MM
+                or qy < lo1 - WS_TOL_MM
+                or qz < lo2 - WS_TOL_MM
+                or qx > hi0 + WS_TOL_MM
+                or qy > hi1 + WS_TOL_MM
+                or qz > hi2 + WS_TOL_MM
+            ):
                 return False
     # spheres
     for i in range(spheres.shape[0]):
@@ -788,6 +798,63 @@ def _choose_parent(
     return -1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def write_node(
+    F: np.ndarray,
+    n: int,
+    qx: float,
+    qy: float,
+    qz: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    nbx: float,
+    nby: float,
+    nbz: float,
+    k: float,
+    length: float,
+    plen: float,
+    cost: float,
+    nr: float,
+    nn: float,
+    fsr: float,
+    fsn: float,
+    pk: float,
+) -> None:
+    """Store node n at q, reached by the backward arc (u, nb, k, length) from its parent, with
+    its path length, cost and force-chain state (arrival tangent and forward bend derived)."""
+    th = k * length
+    c = math.cos(th)
+    s = math.sin(th)
+    vx = ux * c + nbx * s
+    vy = uy * c + nby * s
+    vz = uz * c + nbz * s
+    inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+    F[PX, n] = qx
+    F[PY, n] = qy
+    F[PZ, n] = qz
+    F[UX, n] = vx * inv
+    F[UY, n] = vy * inv
+    F[UZ, n] = vz * inv
+    F[PLEN, n] = plen
+    F[COST, n] = cost
+    F[CH_NROT, n] = nr
+    F[CH_NNOROT, n] = nn
+    F[CH_SROT, n] = fsr
+    F[CH_SNOROT, n] = fsn
+    F[CH_PEAK, n] = pk
+    F[EK, n] = k
+    F[EL, n] = length
+    if k > 0.0:
+        F[ENX, n] = nbx * c - ux * s
+        F[ENY, n] = nby * c - uy * s
+        F[ENZ, n] = nbz * c - uz * s
+    else:
+        F[ENX, n] = 0.0
+        F[ENY, n] = 0.0
+        F[ENZ, n] = 0.0
+
+
 @njit(cache=True, nogil=True)
 def grow(
     F: np.ndarray,
@@ -873,7 +940,6 @@ def grow(
         nr, nn, fsr, fsn, pk, cost = _chain_cost(F, j, k, length, fparams, prm)
         if cost > cmax:
             continue
-        th = k * length
         a, b = _offsets(k, length)
         qx = F[PX, j] + ux * a + nbx * b
         qy = F[PY, j] + uy * a + nby * b
@@ -896,42 +962,16 @@ def grow(
             ux, uy, uz, nbx, nby, nbz = cp[2], cp[3], cp[4], cp[5], cp[6], cp[7]
             nr, nn, fsr, fsn, pk, cost = cp[8], cp[9], cp[10], cp[11], cp[12], cp[13]
             plen = F[PLEN, j] + length
-            th = k * length
         elif not arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k, length, qx, qy, qz,
             # arc length from the entry is unknown during growth: never inside an exemption
             math.inf, spheres, gmeta, gorigin, gvals, prm,
         ):  # fmt: skip
             continue
-        c = math.cos(th)
-        s = math.sin(th)
-        vx = ux * c + nbx * s
-        vy = uy * c + nby * s
-        vz = uz * c + nbz * s
-        inv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-        F[PX, n] = qx
-        F[PY, n] = qy
-        F[PZ, n] = qz
-        F[UX, n] = vx * inv
-        F[UY, n] = vy * inv
-        F[UZ, n] = vz * inv
-        F[PLEN, n] = plen
-        F[COST, n] = cost
-        F[CH_NROT, n] = nr
-        F[CH_NNOROT, n] = nn
-        F[CH_SROT, n] = fsr
-        F[CH_SNOROT, n] = fsn
-        F[CH_PEAK, n] = pk
-        F[EK, n] = k
-        F[EL, n] = length
-        if k > 0.0:
-            F[ENX, n] = nbx * c - ux * s
-            F[ENY, n] = nby * c - uy * s
-            F[ENZ, n] = nbz * c - uz * s
-        else:
-            F[ENX, n] = 0.0
-            F[ENY, n] = 0.0
-            F[ENZ, n] = 0.0
+        write_node(
+            F, n, qx, qy, qz, ux, uy, uz, nbx, nby, nbz, k, length, plen, cost, nr, nn, fsr,
+            fsn, pk,
+        )  # fmt: skip
         parent[n] = j
         grid_insert(F, n, prm, dims, head, nxt)
         n += 1
