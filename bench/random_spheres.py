@@ -222,6 +222,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--goal-bias", type=float, default=None)
     ap.add_argument("--objectives", default="force,length")
     ap.add_argument(
+        "--polish-moves", type=int, default=None, help="PlannerOptions.polish_moves (0 = off)"
+    )
+    ap.add_argument(
         "--paper-alg",
         action="store_true",
         help="plain RG-RRT as in the paper: no choose-parent, no incumbent-guided or informed "
@@ -252,6 +255,8 @@ def main(argv: list[str] | None = None) -> None:
         opts["max_step_mm"] = args.max_step
     if args.goal_bias is not None:
         opts["goal_bias"] = args.goal_bias
+    if args.polish_moves is not None:
+        opts["polish_moves"] = args.polish_moves
     if args.paper_alg:
         opts.update(parent_radius_mm=0.0, guide_bias=0.0, informed_sampling=False)
     objectives = [o for o in args.objectives.split(",") if o]

@@ -154,6 +154,11 @@ class PlannerOptions(_Model):
     guide_bias: float = Field(default=0.3, ge=0.0, le=1.0)
     """Once a solution exists, this fraction of the sampled tip positions is drawn near it
     (gaussian, 4 mm) so the search refines around the incumbent; 0 = uniform sampling."""
+    polish_moves: int = Field(default=400, ge=0, le=1_000_000)
+    """Random local moves (shift or delete one waypoint) tried on each found plan before it is
+    reported, more for plans that took long to find (up to 8x); a move is kept only if every
+    planning rule still holds and the plan improves (force: lower peak force, or equal peak
+    force and shorter; length: shorter). 0 = report plans exactly as RG-RRT found them."""
 
 
 class PlanningProblem(_Model):

@@ -48,6 +48,9 @@ def warmup() -> float:
         )
         run_anytime(problem)
         search = RgRrtSearch(prepare(problem), 0)
+        found = search.try_root() or search.step(2000)
+        if found is not None:
+            search.polish(found, 20, 2.0)
         search.step(200)
         search.drop(max(1, search.n - 1)) if search.n > 1 else None
         rgrrt.prune(search.F, search.parent, search.n, 1e9, 1e9, search.F[0, : search.n], False)

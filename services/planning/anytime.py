@@ -36,6 +36,8 @@ PROGRESS_INTERVAL_S = 0.2
 BATCH_TARGET_S = 0.01
 MIN_BATCH = 32
 MAX_BATCH = 1 << 20
+POLISH_SIGMA_MM = 2.0
+POLISH_MAX_FACTOR = 8
 
 
 class Alg(Protocol):
@@ -128,6 +130,8 @@ class _Runner:
         self.restart_limit = float(opts.restart_iterations)
         self.since = 0
         self.cert_reserve_s = 0.0
+        self.last_found_iteration = 0
+        self.polish_s = 0.0
 
     # ------------------------------------------------------------------ helpers
     def elapsed(self) -> float:
@@ -151,6 +155,40 @@ class _Runner:
         )
 
     def handle(self, found: FoundPlan) -> None:
+        """A plan below the bound: polish it locally, then certify and report it.
+
+        The first plan is reported as RG-RRT found it (so both objectives share it for a given
+        seed) and its polished version follows if that is strictly better."""
+        t_start = time.monotonic()
+        first = not self.solutions
+        iterations_since = self.alg.iterations - self.last_found_iteration
+        self.last_found_iteration = self.alg.iterations
+        polished = self.polished(found, iterations_since)
+        if not first and polished is not None and self.report(polished):
+            self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_start))
+            return
+        # (after reporting, which pruned the tree, the polished chain's node index may be stale;
+        # the polished plan must meet Algorithm 1's new bound like any other)
+        if self.report(found) and first and polished is not None and polished.cost <= self.c_max():
+            self.report(polished, drop_on_failure=False)
+        # the search stops early enough that a last plan can still be polished and certified
+        self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_start))
+
+    def polished(self, found: FoundPlan, iterations_since: int) -> FoundPlan | None:
+        """Local waypoint moves (:mod:`services.planning.polish`); their number grows with the
+        search effort the plan cost, so late, hard-won plans get polished hardest."""
+        moves = self.problem.options.polish_moves
+        polish = getattr(self.alg, "polish", None)
+        if polish is None or moves <= 0:
+            return None
+        n_moves = min(POLISH_MAX_FACTOR * moves, moves + iterations_since // 16)
+        t_start = time.monotonic()
+        out: FoundPlan | None = polish(found, n_moves, POLISH_SIGMA_MM)
+        self.polish_s += time.monotonic() - t_start
+        return out
+
+    def report(self, found: FoundPlan, drop_on_failure: bool = True) -> bool:
+        """Certify and report one plan; False (and dropped from the tree) if it fails."""
         t_cert = time.monotonic()
         cert = certify_plan(
             self.prep, found.segments, claimed_cost=found.cost, cost_bound=self.best_cost
@@ -160,8 +198,9 @@ class _Runner:
         if not cert.ok:
             self.rejected += 1
             log.warning("plan rejected by certification: %s", "; ".join(cert.reasons))
-            self.alg.drop(found.node)
-            return
+            if drop_on_failure:
+                self.alg.drop(found.node)
+            return False
         value = (
             cert.max_normal_force_mN_per_mm if self.prep.objective == "force" else cert.length_mm
         )
@@ -188,6 +227,7 @@ class _Runner:
         self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
         self.since = 0
         self.restart_limit = float(self.restart_base)
+        return True
 
     # ------------------------------------------------------------------ loop
     def run(self) -> PlanOutcome:
@@ -257,6 +297,8 @@ class _Runner:
             f"{n} solution(s) in {progress.elapsed_s:.2f} s, {progress.iterations} iterations, "
             f"{progress.restarts} restart(s)"
         )
+        if self.polish_s > 0.0:
+            summary += f"; {1000 * self.polish_s:.0f} ms polishing plans"
         if self.rejected:
             summary += f"; {self.rejected} plan(s) rejected by certification"
         if optimal:

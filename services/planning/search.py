@@ -16,6 +16,7 @@ import numpy as np
 from services.planning import rgrrt
 from services.planning.arcs import arc_to_point
 from services.planning.geometry import Segment
+from services.planning.polish import polish_chain
 from services.planning.problem import PreparedProblem
 from services.planning.rng import make_state
 
@@ -176,6 +177,53 @@ class RgRrtSearch:
             entry,
         )
         return float(cost)
+
+    # ------------------------------------------------------------------ polishing
+    def polish(self, found: FoundPlan, n_moves: int, sigma_mm: float) -> FoundPlan | None:
+        """A locally improved version of ``found`` (:mod:`services.planning.polish`), its
+        chain adopted into the tree; None if no move improved it."""
+        F = self.F
+        chain: list[int] = []
+        j = found.node
+        while j != 0:
+            chain.append(j)
+            j = int(self.parent[j])
+        if not chain or n_moves <= 0:
+            return None
+        chain.reverse()  # tip outward
+        root = F[:, 0].copy()
+        if self.prep.approach is None:
+            # free tip heading: keep the found plan's (the heading the first edge left along)
+            first = chain[0]
+            k, length = float(F[rgrrt.EK, first]), float(F[rgrrt.EL, first])
+            t = -F[rgrrt.UX : rgrrt.UZ + 1, first]
+            bend = F[rgrrt.ENX : rgrrt.ENZ + 1, first]
+            t_tip = t * math.cos(k * length) + bend * math.sin(k * length)
+            root[rgrrt.UX : rgrrt.UZ + 1] = -t_tip / np.linalg.norm(t_tip)
+        p = self.prep
+        res = polish_chain(
+            root,
+            F[rgrrt.PX : rgrrt.PZ + 1, chain].T,
+            entries=p.entries, spheres=p.spheres_eff, gmeta=p.gmeta, gorigin=p.gorigin,
+            gvals=p.gvals, prm=p.prm, fparams=p.fparams, rng=self.rng, n_moves=n_moves,
+            sigma_mm=sigma_mm, by_force=p.objective == "force",
+        )  # fmt: skip
+        if res is None:
+            return None
+        columns, entry, peak, length_mm = res
+        while self.n + columns.shape[1] > self.F.shape[1]:
+            if not self._grow_capacity():
+                return None
+        F = self.F
+        node = 0
+        for c in range(columns.shape[1]):
+            F[:, self.n] = columns[:, c]
+            self.parent[self.n] = node
+            node = self.n
+            rgrrt.grid_insert(F, node, p.prm, self.dims, self.head, self.nxt)
+            self.n += 1
+        cost = peak if p.objective == "force" else length_mm
+        return self._extract(node, entry, cost)
 
     # ------------------------------------------------------------------ paths
     def _extract(self, node: int, entry: int, cost: float) -> FoundPlan:
