@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from services.anatomy.ingest import Anatomy, Part
 from services.anatomy.kernels import winding_number
+from services.planning.arcs import perpendicular_frame_np
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -100,11 +101,8 @@ def _segment_object(a: FloatArray, b: FloatArray, radius_mm: float) -> fcl.Colli
     if length <= 1e-12:
         return fcl.CollisionObject(fcl.Sphere(radius_mm), fcl.Transform(np.eye(3), centre))
     z = u / length
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    rot = np.column_stack([x, y, z])
+    e2, e3 = perpendicular_frame_np(z)
+    rot = np.column_stack([-e2, -e3, z])  # x = helper x z, y = z x x
     return fcl.CollisionObject(fcl.Capsule(radius_mm, length), fcl.Transform(rot, centre))
 
 

@@ -55,6 +55,8 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, cKDTree
 
+from services.planning.arcs import perpendicular_frame_np
+
 __all__ = [
     "MIN_CHEST_WALL_MM",
     "BranchTable",
@@ -121,11 +123,12 @@ def _unit(v: FloatArray) -> FloatArray:
 
 
 def _perpendicular_frame(d: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Right-handed (u, v) with u x v = d; deterministic for a given d."""
-    helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = _unit(np.cross(helper, d))
-    v = np.cross(d, u)
-    return u, v
+    """Right-handed (u, v) with u x v = d; deterministic for a given d.
+
+    u = unit(h x d), v = d x u with helper axis h = z (x if d is near z).
+    """
+    e2, e3 = perpendicular_frame_np(d, first_axis=2)
+    return -e2, -e3
 
 
 def _rotate(v: FloatArray, axis: FloatArray, angle_rad: float) -> FloatArray:

@@ -31,6 +31,8 @@ __all__ = [
     "end_bend_direction",
     "end_tangent_of_chord",
     "is_reachable",
+    "perpendicular_frame",
+    "perpendicular_frame_np",
     "sample_arc",
 ]
 
@@ -77,6 +79,50 @@ def arc_to_point(
         return 0.0, dist, 0.0, 0.0, 0.0, 0.0, dist
     # x straight behind p: a half circle in any plane; no unique bend direction
     return math.inf, math.inf, math.pi, 0.0, 0.0, 0.0, dist
+
+
+@njit(cache=True, nogil=True, inline="always")
+def perpendicular_frame(
+    ax: float, ay: float, az: float
+) -> tuple[float, float, float, float, float, float]:
+    """Unit e2, e3 with (a, e2, e3) right-handed, for unit a; deterministic in a.
+
+    e2 = a x h normalised, e3 = a x e2, with helper axis h = x, or y when a is within
+    ~26 degrees of x. Callers that must keep a frame built from z first (then x) pass the
+    components relabelled (z, x, y) and read the results back in that order: the same
+    operations on relabelled numbers, so that frame is reproduced bit for bit.
+    """
+    if abs(ax) < 0.9:
+        hx, hy, hz = 1.0, 0.0, 0.0
+    else:
+        hx, hy, hz = 0.0, 1.0, 0.0
+    e2x = ay * hz - az * hy
+    e2y = az * hx - ax * hz
+    e2z = ax * hy - ay * hx
+    inv = 1.0 / math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
+    e2x *= inv
+    e2y *= inv
+    e2z *= inv
+    e3x = ay * e2z - az * e2y
+    e3y = az * e2x - ax * e2z
+    e3z = ax * e2y - ay * e2x
+    return e2x, e2y, e2z, e3x, e3y, e3z
+
+
+def perpendicular_frame_np(a: np.ndarray, first_axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The frame of :func:`perpendicular_frame` for numpy callers: arrays (e2, e3).
+
+    ``first_axis`` is the helper axis tried first, the next one cyclically the fallback
+    (0: x then y, as in the kernel; 2: z then x). Numpy arithmetic (division by the norm),
+    not the kernel's, so the numpy code this replaced keeps its last bits (phantom meshes
+    stay byte-identical).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    h = np.zeros(3)
+    h[first_axis if abs(a[first_axis]) < 0.9 else (first_axis + 1) % 3] = 1.0
+    e2 = np.cross(a, h)
+    e2 = e2 / np.linalg.norm(e2)
+    return e2, np.cross(a, e2)
 
 
 @njit(cache=True, nogil=True)

@@ -80,11 +80,16 @@ def dense_points(
     return np.concatenate(pts, axis=0), np.concatenate(ss)
 
 
+def _perpendicular_part(v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """v with its component along the unit vector t removed, normalised."""
+    w = v - np.dot(v, t) * t
+    return w / np.linalg.norm(w)
+
+
 def _perpendicular(t: np.ndarray) -> np.ndarray:
     """A unit vector perpendicular to t (deterministic)."""
     ref = np.array([0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    v = ref - np.dot(ref, t) * t
-    return v / np.linalg.norm(v)
+    return _perpendicular_part(ref, t)
 
 
 def bevel_commands(segments: list[Segment]) -> tuple[np.ndarray, list[float]]:
@@ -99,18 +104,14 @@ def bevel_commands(segments: list[Segment]) -> tuple[np.ndarray, list[float]]:
     """
     first = next((s for s in segments if s.curvature_per_mm > 0.0), None)
     t0 = segments[0].tangent
-    if first is None:
-        ref = _perpendicular(t0)
-    else:
-        # straight segments before it keep the tangent, so its bend is perpendicular to t0
-        ref = first.bend - np.dot(first.bend, t0) * t0
-        ref = ref / np.linalg.norm(ref)
+    # straight segments before the first curved one keep the tangent, so its bend is
+    # perpendicular to t0
+    ref = _perpendicular(t0) if first is None else _perpendicular_part(first.bend, t0)
     bevel = ref.copy()
     changes: list[float] = []
     for seg in segments:
         t = seg.tangent
-        bevel = bevel - np.dot(bevel, t) * t
-        bevel = bevel / np.linalg.norm(bevel)
+        bevel = _perpendicular_part(bevel, t)
         if seg.curvature_per_mm > 0.0:
             n = seg.bend
             ang = math.atan2(float(np.dot(np.cross(bevel, n), t)), float(np.dot(bevel, n)))

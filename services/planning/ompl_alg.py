@@ -29,7 +29,7 @@ from ompl import util as ou
 
 from services.forcemodel.kernels import extend_chain_state
 from services.planning import rgrrt
-from services.planning.arcs import _offsets
+from services.planning.arcs import _offsets, perpendicular_frame, perpendicular_frame_np
 from services.planning.geometry import Segment
 from services.planning.problem import PreparedProblem
 from services.planning.search import FoundPlan, RgRrtSearch
@@ -66,21 +66,8 @@ def _propagate_kernel(
     ux *= inv
     uy *= inv
     uz *= inv
-    # frame perpendicular to u: a = u x ref, b = u x a
-    if abs(uz) < 0.9:
-        rx, ry, rz = 0.0, 0.0, 1.0
-    else:
-        rx, ry, rz = 1.0, 0.0, 0.0
-    ax = uy * rz - uz * ry
-    ay = uz * rx - ux * rz
-    az = ux * ry - uy * rx
-    inv = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
-    ax *= inv
-    ay *= inv
-    az *= inv
-    bx = uy * az - uz * ay
-    by = uz * ax - ux * az
-    bz = ux * ay - uy * ax
+    # frame perpendicular to u with helper axis z (then x): axes relabelled (z, x, y)
+    az, ax, ay, bz, bx, by = perpendicular_frame(uz, ux, uy)
     c = math.cos(psi)
     s = math.sin(psi)
     nx = ax * c + bx * s
@@ -159,13 +146,6 @@ def warmup_kernels(prep: PreparedProblem) -> None:
                       prep.prm, prep.fparams)  # fmt: skip
     _connect_kernel(v, np.zeros((rgrrt.N_ROWS, 2)), prep.entries, prep.spheres_eff, prep.gmeta,
                     prep.gorigin, prep.gvals, prep.prm, prep.fparams)  # fmt: skip
-
-
-def _frame(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ref = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    a = np.cross(u, ref)
-    a /= np.linalg.norm(a)
-    return a, np.cross(u, a)
 
 
 class OmplRrtSearch:
@@ -340,7 +320,7 @@ class OmplRrtSearch:
                 p, u, _chain, _len = self._unpack(cur)
                 k = float(c[0])
                 psi = float(c[1])
-                a, b = _frame(u)
+                a, b = perpendicular_frame_np(u, first_axis=2)  # as in the kernel
                 n = a * math.cos(psi) + b * math.sin(psi) if k > 0.0 else np.zeros(3)
                 self._propagate(cur, c, STEP_MM, tmp)
                 q, u_new, _c2, _l2 = self._unpack(tmp)
