@@ -29,6 +29,7 @@ def warmup() -> float:
     from services.forcemodel.presets import get_preset
     from services.planning import rgrrt
     from services.planning.anytime import run_anytime
+    from services.planning.polish import polish_chain
     from services.planning.problem import prepare
     from services.planning.search import RgRrtSearch
 
@@ -47,13 +48,30 @@ def warmup() -> float:
             options=PlannerOptions(restart_iterations=200),
         )
         run_anytime(problem)
-        search = RgRrtSearch(prepare(problem), 0)
-        found = search.try_root() or search.step(2000)
-        if found is not None:
-            search.polish(found, 20, 2.0)
+        prep = prepare(problem)
+        search = RgRrtSearch(prep, 0)
         search.step(200)
+        # compile the polishing kernels (the chain need not be valid for that)
+        polish_chain(
+            search.F[:, 0].copy(), 0.5 * (prep.root + prep.entries[0])[None, :],
+            entries=prep.entries, spheres=prep.spheres_eff, gmeta=prep.gmeta,
+            gorigin=prep.gorigin, gvals=prep.gvals, prm=prep.prm, fparams=prep.fparams,
+            rng=search.rng, n_moves=4, sigma_mm=1.0, by_force=objective == "force",
+        )  # fmt: skip
         search.drop(max(1, search.n - 1)) if search.n > 1 else None
         rgrrt.prune(search.F, search.parent, search.n, 1e9, 1e9, search.F[0, : search.n], False)
+    # certification's whole-path force evaluation, as it is called there (SegmentPath arrays
+    # are read-only, so these are other specialisations than the search's)
+    import numpy as np
+
+    from services.forcemodel.evaluate import evaluate
+    from services.forcemodel.path import SegmentPath
+
+    path = SegmentPath(
+        length_mm=np.array([30.0, 20.0, 10.0]), curvature_per_mm=np.array([0.0, 0.015, 0.02])
+    )
+    for preset in ("shear-single", "shear-double"):
+        evaluate(path, get_preset(preset).with_kappa_max(0.02), samples_per_mm=1.0)
     try:  # the optional OMPL ALG's compiled helpers
         from services.planning.ompl_alg import warmup_kernels
     except ImportError:  # pragma: no cover - ompl not installed
