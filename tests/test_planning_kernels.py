@@ -52,9 +52,17 @@ def test_grid_nearest_reachable_equals_brute_force() -> None:
         xs = rng.uniform([-10.0, -10.0, -10.0], [110.0, 90.0, 160.0], (300, 3))
         for x in xs:
             got = rgrrt.nearest_reachable(
-                F, n, x[0], x[1], x[2], 0.02, root_free, prm, dims, head, nxt
+                F, n, x[0], x[1], x[2], 0.02, root_free, prm, dims, head, nxt, np.empty(n)
             )
             want = _brute(F, n, x, 0.02, root_free)
+            # the linear scan grow() switches to for thin trees gives the very same node
+            best, bestd, start = (
+                (0, float(np.sum((x - F[:3, 0]) ** 2)), 1) if root_free else (-1, math.inf, 0)
+            )
+            linear = rgrrt._nearest_linear(
+                F, start, n, x[0], x[1], x[2], 0.02**2, best, bestd, np.empty(n)
+            )
+            assert linear == got
             if want < 0:
                 assert got == -1
                 continue

@@ -68,6 +68,8 @@ P_GUIDE_SIGMA = 27  # their spread (mm, per axis)
 N_PRM = 32
 
 GRID_MIN_NODES = 1500
+LINEAR_SCAN_SHARE = 0.25  # grid queries visiting more than this share of nodes: scan linearly
+GRID_PROBE_EVERY = 32  # while scanning linearly, every this-many-th query re-probes the grid
 """Below this tree size a linear scan beats walking grid cells (same answers either way)."""
 
 OBJ_FORCE = 0.0
@@ -350,67 +352,67 @@ def _reach_test(
 
 
 @njit(cache=True, nogil=True)
-def nearest_reachable(
+def _nearest_linear(
     F: np.ndarray,
+    start: int,
     n: int,
     x: float,
     y: float,
     z: float,
-    kmax: float,
-    root_free: bool,
+    k2: float,
+    best: int,
+    bestd: float,
+    key: np.ndarray,
+) -> int:
+    """Scan of nodes start..n-1: a branch-free pass writes key = d^2 (inf if x is not
+    reachable), then the argmin (first of equals). Twice as fast as testing node by node: the
+    reachability outcomes are random, so every branch on them is mispredicted half the time."""
+    px = F[PX]
+    py = F[PY]
+    pz = F[PZ]
+    ux = F[UX]
+    uy = F[UY]
+    uz = F[UZ]
+    for j in range(start, n):
+        dx = x - px[j]
+        dy = y - py[j]
+        dz = z - pz[j]
+        d2 = dx * dx + dy * dy + dz * dz
+        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
+        ok = (along > 0.0) & (4.0 * (d2 - along * along) <= k2 * d2 * d2)
+        key[j] = d2 if ok else math.inf
+    for j in range(start, n):
+        if key[j] < bestd:
+            bestd = key[j]
+            best = j
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _nearest_grid(
+    F: np.ndarray,
+    start: int,
+    x: float,
+    y: float,
+    z: float,
+    k2: float,
+    best: int,
+    bestd: float,
     prm: np.ndarray,
     dims: np.ndarray,
     head: np.ndarray,
     nxt: np.ndarray,
-) -> int:
-    """Index of the nearest node (Euclidean; ties: lowest index) that reaches x with one arc
-    of curvature <= kmax and phi < pi/2, or -1. Reachability: u.d > 0 and
-    2|d_perp| <= kmax |d|^2. A free-heading root reaches everything (straight).
-
-    Small trees: linear scan. Large trees: cells in shells of growing Chebyshev radius r
-    around x's cell, stopping once ((r - 1) * cell)^2 exceeds the best distance found
-    (every node of shell r is at least (r - 1) * cell away) -- the same answer, far fewer
-    nodes visited when a reachable node is near."""
-    best = -1
-    bestd = math.inf
-    k2 = kmax * kmax
-    start = 0
-    if root_free:
-        dx = x - F[PX, 0]
-        dy = y - F[PY, 0]
-        dz = z - F[PZ, 0]
-        bestd = dx * dx + dy * dy + dz * dz
-        best = 0
-        start = 1
-    if n < GRID_MIN_NODES:
-        px = F[PX]
-        py = F[PY]
-        pz = F[PZ]
-        ux = F[UX]
-        uy = F[UY]
-        uz = F[UZ]
-        for j in range(start, n):
-            dx = x - px[j]
-            dy = y - py[j]
-            dz = z - pz[j]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 >= bestd:
-                continue
-            along = dx * ux[j] + dy * uy[j] + dz * uz[j]
-            if along <= 0.0:
-                continue
-            perp2 = d2 - along * along
-            if 4.0 * perp2 > k2 * d2 * d2:
-                continue
-            bestd = d2
-            best = j
-        return best
+) -> tuple[int, int]:
+    """Cells in shells of growing Chebyshev radius r around x's cell, stopping once
+    ((r - 1) * cell)^2 exceeds the best distance found (every node of shell r is at least
+    (r - 1) * cell away). Returns (best, nodes visited)."""
     c = prm[P_CELL]
     nx = dims[0]
     ny = dims[1]
     nz = dims[2]
     ix, iy, iz = _cell_of(prm, dims, x, y, z)
     rmax = max(nx, max(ny, nz))
+    visited = 0
     for r in range(rmax + 1):
         if r >= 1:
             lim = (r - 1) * c
@@ -433,9 +435,54 @@ def nearest_reachable(
                         while j >= 0:
                             if j >= start:
                                 best, bestd = _reach_test(F, j, x, y, z, k2, best, bestd)
+                                visited += 1
                             j = nxt[j]
                     dk += 1 if full else 2 * r
-    return best
+    return best, visited
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_seed(
+    F: np.ndarray, x: float, y: float, z: float, root_free: bool
+) -> tuple[int, float, int]:
+    """(best, best squared distance, first node to scan): a free-heading root reaches
+    everything (straight), so it is the candidate to beat."""
+    if not root_free:
+        return -1, math.inf, 0
+    dx = x - F[PX, 0]
+    dy = y - F[PY, 0]
+    dz = z - F[PZ, 0]
+    return 0, dx * dx + dy * dy + dz * dz, 1
+
+
+@njit(cache=True, nogil=True)
+def nearest_reachable(
+    F: np.ndarray,
+    n: int,
+    x: float,
+    y: float,
+    z: float,
+    kmax: float,
+    root_free: bool,
+    prm: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
+    key: np.ndarray,
+) -> int:
+    """Index of the nearest node (Euclidean; ties: lowest index) that reaches x with one arc
+    of curvature <= kmax and phi < pi/2, or -1. Reachability: u.d > 0 and
+    2|d_perp| <= kmax |d|^2. A free-heading root reaches everything (straight).
+
+    Small trees: linear scan (``key``: scratch of at least n floats). Large trees: the node
+    grid (:func:`_nearest_grid`) -- the same answer, far fewer nodes visited when a reachable
+    node is near. :func:`grow` also switches to the linear scan for large trees whose grid
+    queries visit most nodes anyway (thin informed trees)."""
+    k2 = kmax * kmax
+    best, bestd, start = _nearest_seed(F, x, y, z, root_free)
+    if n < GRID_MIN_NODES:
+        return _nearest_linear(F, start, n, x, y, z, k2, best, bestd, key)
+    return _nearest_grid(F, start, x, y, z, k2, best, bestd, prm, dims, head, nxt)[0]
 
 
 @njit(cache=True, nogil=True)
@@ -741,8 +788,20 @@ def _choose_parent(
     count = 0
     buf = pbuf if n < GRID_MIN_NODES else pbuf[:PARENT_SCAN_CAP]
     found = _near_reachable(F, n, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
+    by_length = prm[P_OBJECTIVE] == OBJ_LENGTH
     for b in range(found):
         cur = buf[b]
+        # a lower bound on the cost through cur (length: the chord; force: the peak so far)
+        # skips the arc and force-chain evaluation of candidates that cannot make the list
+        if by_length:
+            dx = qx - F[PX, cur]
+            dy = qy - F[PY, cur]
+            dz = qz - F[PZ, cur]
+            low = F[PLEN, cur] + math.sqrt(dx * dx + dy * dy + dz * dz)
+        else:
+            low = F[COST, cur]
+        if low > cmax * (1.0 + 1e-12) or (count == m and low > ck[m - 1] * (1.0 + 1e-12)):
+            continue
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, cur, qx, qy, qz, root_free)
         if not k <= kmax or length < prm[P_MIN_EDGE]:
             continue
@@ -875,6 +934,7 @@ def grow(
     head: np.ndarray,
     nxt: np.ndarray,
     guide: np.ndarray,
+    key: np.ndarray,
 ) -> None:
     """Run up to n_iterations RG-RRT iterations (sampled tip positions) or ``max_work`` work
     units (nodes scanned + a collision-check estimate), whichever comes first: the caller
@@ -906,14 +966,28 @@ def grow(
     work = 0
     check_work = 16 + spheres.shape[0] + 200 * gmeta.shape[0]
     big = GRID_MIN_NODES
+    k2 = kmax * kmax
+    linear = False
+    visited_share = 0.0
     while it < n_iterations and work < max_work:
         if n >= cap:
             out[0] = ST_FULL
             break
         it += 1
-        work += (n if n < big else 600) + 8
         goal_e = _sample(rng, prm, entries, root, x, guide)
-        j = nearest_reachable(F, n, x[0], x[1], x[2], kmax, root_free, prm, dims, head, nxt)
+        best0, bestd0, start0 = _nearest_seed(F, x[0], x[1], x[2], root_free)
+        # the grid pays only if its queries visit a minority of the nodes (spread trees); thin
+        # trees (informed length search) are scanned linearly, re-probing the grid now and then
+        if n >= big and (not linear or it % GRID_PROBE_EVERY == 0):
+            j, visited = _nearest_grid(
+                F, start0, x[0], x[1], x[2], k2, best0, bestd0, prm, dims, head, nxt
+            )
+            visited_share = 0.9 * visited_share + 0.1 * visited / n
+            linear = visited_share > LINEAR_SCAN_SHARE
+            work += visited + 8
+        else:
+            j = _nearest_linear(F, start0, n, x[0], x[1], x[2], k2, best0, bestd0, key)
+            work += n + 8
         if j < 0:
             continue
         if goal_e >= 0:
