@@ -52,6 +52,8 @@ ROTATING_FRACTION = 0.9
 """A segment is rotating if k <= ROTATING_FRACTION * kappa_max."""
 NONROTATING_FRACTION = 0.1
 """A segment is non-rotating if k >= NONROTATING_FRACTION * kappa_max."""
+ROOT_CHAIN_STATE = (0.0, 0.0, False, False, 0.0)
+"""(n_rot, n_norot, started_rot, started_norot, peak) of the empty path, at the tip."""
 
 
 @njit(cache=True, nogil=True)
@@ -134,7 +136,7 @@ def extend_chain_state(
 ) -> tuple[float, float, bool, bool, float]:
     """Add one proximal segment (toward the base) to a path summarised by its chain state.
 
-    Root state (empty path, at the tip): (0.0, 0.0, False, False, 0.0). O(1).
+    Root state (empty path, at the tip): ``ROOT_CHAIN_STATE``. O(1).
     Returns (n_rot, n_norot, started_rot, started_norot, peak) where n_* is the chain's
     axial force at the new segment's proximal end and peak the path's max f_perp so far.
     """
@@ -162,11 +164,7 @@ def peak_normal_force(
     lengths_mm: np.ndarray, curvatures_per_mm: np.ndarray, params: np.ndarray
 ) -> float:
     """Peak f_perp (mN/mm) of one path stored base -> tip."""
-    n_rot = 0.0
-    n_norot = 0.0
-    started_rot = False
-    started_norot = False
-    peak = 0.0
+    n_rot, n_norot, started_rot, started_norot, peak = ROOT_CHAIN_STATE
     for i in range(lengths_mm.shape[0] - 1, -1, -1):
         n_rot, n_norot, started_rot, started_norot, peak = extend_chain_state(
             n_rot,
@@ -192,24 +190,47 @@ def peak_normal_force_batch(
     n_paths = offsets.shape[0] - 1
     out = np.empty(n_paths, dtype=np.float64)
     for p in range(n_paths):
-        n_rot = 0.0
-        n_norot = 0.0
-        started_rot = False
-        started_norot = False
-        peak = 0.0
-        for i in range(offsets[p + 1] - 1, offsets[p] - 1, -1):
-            n_rot, n_norot, started_rot, started_norot, peak = extend_chain_state(
-                n_rot,
-                n_norot,
-                started_rot,
-                started_norot,
-                peak,
-                lengths_mm[i],
-                curvatures_per_mm[i],
-                params,
-            )
-        out[p] = peak
+        a = offsets[p]
+        b = offsets[p + 1]
+        out[p] = peak_normal_force(lengths_mm[a:b], curvatures_per_mm[a:b], params)
     return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _extend_segment(
+    n_rot: float,
+    n_norot: float,
+    started_rot: bool,
+    started_norot: bool,
+    peak: float,
+    length_mm: float,
+    i: int,
+    curvatures_per_mm: np.ndarray,
+    mu_rot: np.ndarray,
+    fc_rot: np.ndarray,
+    mu_norot: np.ndarray,
+    fc_norot: np.ndarray,
+    params: np.ndarray,
+    is_double: bool,
+) -> tuple[float, float, bool, bool, float]:
+    """:func:`_extend` by segment i with per-segment mu and f_c, F_p from params."""
+    return _extend(
+        n_rot,
+        n_norot,
+        started_rot,
+        started_norot,
+        peak,
+        length_mm,
+        curvatures_per_mm[i],
+        params[P_FP_ROT],
+        mu_rot[i],
+        fc_rot[i],
+        params[P_FP_NOROT],
+        mu_norot[i],
+        fc_norot[i],
+        params[P_KAPPA_MAX],
+        is_double,
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -234,31 +255,14 @@ def chain_states(
     active = np.zeros((2, m), dtype=np.bool_)
     seg_peak = np.zeros(m)
     is_double = params[P_IS_DOUBLE] != 0.0
-    n_rot = 0.0
-    n_norot = 0.0
-    started_rot = False
-    started_norot = False
-    peak = 0.0
+    n_rot, n_norot, started_rot, started_norot, peak = ROOT_CHAIN_STATE
     for i in range(m - 1, -1, -1):
         prev_rot = n_rot if started_rot else params[P_FP_ROT]
         prev_norot = n_norot if started_norot else params[P_FP_NOROT]
-        n_rot, n_norot, new_rot, new_norot, seg = _extend(
-            n_rot,
-            n_norot,
-            started_rot,
-            started_norot,
-            0.0,
-            lengths_mm[i],
-            curvatures_per_mm[i],
-            params[P_FP_ROT],
-            mu_rot[i],
-            fc_rot[i],
-            params[P_FP_NOROT],
-            mu_norot[i],
-            fc_norot[i],
-            params[P_KAPPA_MAX],
-            is_double,
-        )
+        n_rot, n_norot, new_rot, new_norot, seg = _extend_segment(
+            n_rot, n_norot, started_rot, started_norot, 0.0, lengths_mm[i], i,
+            curvatures_per_mm, mu_rot, fc_rot, mu_norot, fc_norot, params, is_double,
+        )  # fmt: skip
         if new_rot:
             active[0, i] = True
             n_dist[0, i] = prev_rot
@@ -313,30 +317,13 @@ def truncated_peak(
     (the tip segment then contributes k * F_p).
     """
     is_double = params[P_IS_DOUBLE] != 0.0
-    n_rot = 0.0
-    n_norot = 0.0
-    started_rot = False
-    started_norot = False
-    peak = 0.0
+    n_rot, n_norot, started_rot, started_norot, peak = ROOT_CHAIN_STATE
     for i in range(n_segments - 1, -1, -1):
         length = tip_length_mm if i == n_segments - 1 else lengths_mm[i]
-        n_rot, n_norot, started_rot, started_norot, peak = _extend(
-            n_rot,
-            n_norot,
-            started_rot,
-            started_norot,
-            peak,
-            length,
-            curvatures_per_mm[i],
-            params[P_FP_ROT],
-            mu_rot[i],
-            fc_rot[i],
-            params[P_FP_NOROT],
-            mu_norot[i],
-            fc_norot[i],
-            params[P_KAPPA_MAX],
-            is_double,
-        )
+        n_rot, n_norot, started_rot, started_norot, peak = _extend_segment(
+            n_rot, n_norot, started_rot, started_norot, peak, length, i,
+            curvatures_per_mm, mu_rot, fc_rot, mu_norot, fc_norot, params, is_double,
+        )  # fmt: skip
     return peak
 
 
