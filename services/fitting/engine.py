@@ -124,6 +124,19 @@ class RunBatch:
         )
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _uniform_coefficients(
+    n: int, params: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Per-segment (mu_rot, fc_rot, mu_norot, fc_norot): the fitted model has one value each."""
+    return (
+        np.full(n, params[kernels.P_MU_ROT]),
+        np.full(n, params[kernels.P_FC_ROT]),
+        np.full(n, params[kernels.P_MU_NOROT]),
+        np.full(n, params[kernels.P_FC_NOROT]),
+    )
+
+
 @nb.njit(cache=True, nogil=True)
 def _insertion_force_batch(
     seg_offsets: IntArray,
@@ -146,10 +159,7 @@ def _insertion_force_batch(
         out[s0:s1] = kernels.insertion_force_curve_kernel(
             seg_len[a:b],
             seg_curv[a:b],
-            np.full(n, params[1]),
-            np.full(n, params[2]),
-            np.full(n, params[4]),
-            np.full(n, params[5]),
+            *_uniform_coefficients(n, params),
             seg_spin[a:b],
             params,
             sample_depth[s0:s1],
@@ -173,10 +183,7 @@ def _shear_depth_batch(
         out[r] = kernels.shear_depth_kernel(
             seg_len[a:b],
             seg_curv[a:b],
-            np.full(n, params[1]),
-            np.full(n, params[2]),
-            np.full(n, params[4]),
-            np.full(n, params[5]),
+            *_uniform_coefficients(n, params),
             params,
             f_shear,
             tol_mm,
@@ -213,10 +220,7 @@ def _max_normal_force_batch(
         out[q] = kernels.truncated_peak(
             seg_len[a:b],
             seg_curv[a:b],
-            np.full(n, params[1]),
-            np.full(n, params[2]),
-            np.full(n, params[4]),
-            np.full(n, params[5]),
+            *_uniform_coefficients(n, params),
             params,
             j + 1,
             tip,
