@@ -443,22 +443,20 @@ def _pair_bound(lb_a: float, lb_b: float, length_mm: float) -> float:
 
 
 @njit(cache=True)
-def polyline_min_clearance(
+def _polyline_bound(
     values: Float32Grid,
     origin: FloatArray,
     spacing: float,
     points: FloatArray,
     step_mm: float,
+    stop_below: float,
 ) -> float:
-    """Lower bound of the field over the whole continuous polyline (N, 3).
-
-    Segments are sampled every <= ``step_mm`` (the grid spacing if ``step_mm <= 0``);
-    between samples the Lipschitz bound of the two neighbours applies, so the result holds
-    for every point of the polyline.
-    """
+    """:func:`polyline_min_clearance`, returning early the first bound below ``stop_below``."""
     n = points.shape[0]
     p = np.empty(3)
     prev = grid_lower_bound_mm(values, origin, spacing, points[0])
+    if prev < stop_below:
+        return prev
     best = prev
     for s in range(n - 1):
         a = points[s]
@@ -472,10 +470,29 @@ def polyline_min_clearance(
                 p[d] = a[d] + (b[d] - a[d]) * t
             cur = grid_lower_bound_mm(values, origin, spacing, p)
             bound = _pair_bound(prev, cur, piece)
+            if bound < stop_below:
+                return bound
             if bound < best:
                 best = bound
             prev = cur
     return best
+
+
+@njit(cache=True)
+def polyline_min_clearance(
+    values: Float32Grid,
+    origin: FloatArray,
+    spacing: float,
+    points: FloatArray,
+    step_mm: float,
+) -> float:
+    """Lower bound of the field over the whole continuous polyline (N, 3).
+
+    Segments are sampled every <= ``step_mm`` (the grid spacing if ``step_mm <= 0``);
+    between samples the Lipschitz bound of the two neighbours applies, so the result holds
+    for every point of the polyline.
+    """
+    return _polyline_bound(values, origin, spacing, points, step_mm, -math.inf)
 
 
 @njit(cache=True)
@@ -488,26 +505,40 @@ def polyline_clear(
     step_mm: float,
 ) -> bool:
     """True if the field is certainly >= ``required_mm`` along the polyline (early exit)."""
-    n = points.shape[0]
+    return not _polyline_bound(values, origin, spacing, points, step_mm, required_mm) < required_mm
+
+
+@njit(cache=True)
+def _arc_bound(
+    values: Float32Grid,
+    origin: FloatArray,
+    spacing: float,
+    start: FloatArray,
+    tangent: FloatArray,
+    bend: FloatArray,
+    curvature_per_mm: float,
+    length_mm: float,
+    step_mm: float,
+    stop_below: float,
+) -> float:
+    """:func:`arc_min_clearance`, returning early the first bound below ``stop_below``."""
+    m = max(1, math.ceil(length_mm / (step_mm if step_mm > 0.0 else spacing)))
+    piece = length_mm / m
     p = np.empty(3)
-    prev = grid_lower_bound_mm(values, origin, spacing, points[0])
-    if prev < required_mm:
-        return False
-    for s in range(n - 1):
-        a = points[s]
-        b = points[s + 1]
-        seg = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
-        m = max(1, math.ceil(seg / (step_mm if step_mm > 0.0 else spacing)))
-        piece = seg / m
-        for q in range(1, m + 1):
-            t = q / m
-            for d in range(3):
-                p[d] = a[d] + (b[d] - a[d]) * t
-            cur = grid_lower_bound_mm(values, origin, spacing, p)
-            if _pair_bound(prev, cur, piece) < required_mm:
-                return False
-            prev = cur
-    return True
+    prev = grid_lower_bound_mm(values, origin, spacing, start)
+    if prev < stop_below:
+        return prev
+    best = prev
+    for q in range(1, m + 1):
+        arc_point(start, tangent, bend, curvature_per_mm, q * piece, p)
+        cur = grid_lower_bound_mm(values, origin, spacing, p)
+        bound = _pair_bound(prev, cur, piece)
+        if bound < stop_below:
+            return bound
+        if bound < best:
+            best = bound
+        prev = cur
+    return best
 
 
 @njit(cache=True)
@@ -526,19 +557,10 @@ def arc_min_clearance(
 
     Chord length <= arc length, so the Lipschitz argument uses the arc-length step.
     """
-    m = max(1, math.ceil(length_mm / (step_mm if step_mm > 0.0 else spacing)))
-    piece = length_mm / m
-    p = np.empty(3)
-    prev = grid_lower_bound_mm(values, origin, spacing, start)
-    best = prev
-    for q in range(1, m + 1):
-        arc_point(start, tangent, bend, curvature_per_mm, q * piece, p)
-        cur = grid_lower_bound_mm(values, origin, spacing, p)
-        bound = _pair_bound(prev, cur, piece)
-        if bound < best:
-            best = bound
-        prev = cur
-    return best
+    return _arc_bound(
+        values, origin, spacing, start, tangent, bend, curvature_per_mm, length_mm, step_mm,
+        -math.inf,
+    )  # fmt: skip
 
 
 @njit(cache=True)
@@ -555,19 +577,11 @@ def arc_clear(
     step_mm: float,
 ) -> bool:
     """True if the field is certainly >= ``required_mm`` along the arc (early exit)."""
-    m = max(1, math.ceil(length_mm / (step_mm if step_mm > 0.0 else spacing)))
-    piece = length_mm / m
-    p = np.empty(3)
-    prev = grid_lower_bound_mm(values, origin, spacing, start)
-    if prev < required_mm:
-        return False
-    for q in range(1, m + 1):
-        arc_point(start, tangent, bend, curvature_per_mm, q * piece, p)
-        cur = grid_lower_bound_mm(values, origin, spacing, p)
-        if _pair_bound(prev, cur, piece) < required_mm:
-            return False
-        prev = cur
-    return True
+    bound = _arc_bound(
+        values, origin, spacing, start, tangent, bend, curvature_per_mm, length_mm, step_mm,
+        required_mm,
+    )  # fmt: skip
+    return not bound < required_mm
 
 
 # --------------------------------------------------------------------------------------
