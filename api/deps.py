@@ -29,20 +29,28 @@ def keys_of(request: Request) -> RedisKeys:
     return k
 
 
-def plan_store(request: Request) -> PlanStore:
-    store = getattr(request.app.state, "plan_store", None)
+def app_state_store(request: Request, name: str, make: Callable[[], T]) -> T:
+    """The store kept on app.state under ``name``, made on first use (one per app)."""
+    store = getattr(request.app.state, name, None)
     if store is None:
-        store = request.app.state.plan_store = PlanStore(request.app.state.redis, keys_of(request))
+        store = make()
+        setattr(request.app.state, name, store)
     return store
+
+
+def plan_store(request: Request) -> PlanStore:
+    return app_state_store(
+        request, "plan_store", lambda: PlanStore(request.app.state.redis, keys_of(request))
+    )
 
 
 def anatomy_store(request: Request) -> AnatomyStore:
-    store = getattr(request.app.state, "anatomy_store", None)
-    if store is None:
-        store = request.app.state.anatomy_store = AnatomyStore(
-            request.app.state.redis, request.app.state.redis_bin, keys_of(request)
-        )
-    return store
+    state = request.app.state
+    return app_state_store(
+        request,
+        "anatomy_store",
+        lambda: AnatomyStore(state.redis, state.redis_bin, keys_of(request)),
+    )
 
 
 async def in_thread(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:

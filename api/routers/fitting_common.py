@@ -5,11 +5,10 @@ from __future__ import annotations
 from fastapi import Request
 
 from api.auth import Principal
+from api.deps import app_state_store, keys_of, settings_of
 from api.problems import ProblemError
-from services.settings import Settings
 from services.stores import audit
 from services.stores.datasets import DatasetStore, FitJobStore
-from services.stores.keys import RedisKeys
 from services.stores.parameter_sets import (
     AliasPreconditionFailedError,
     ParameterSetRegistry,
@@ -21,41 +20,24 @@ READ = "models:read"
 WRITE = "models:write"
 
 
-def settings_of(request: Request) -> Settings:
-    s: Settings = request.app.state.settings
-    return s
-
-
-def _keys(request: Request) -> RedisKeys:
-    k: RedisKeys = request.app.state.keys
-    return k
-
-
 def registry(request: Request) -> ParameterSetRegistry:
-    reg = getattr(request.app.state, "pset_registry", None)
-    if reg is None:
-        reg = request.app.state.pset_registry = ParameterSetRegistry(
-            request.app.state.redis, _keys(request)
-        )
-    return reg
+    return app_state_store(
+        request,
+        "pset_registry",
+        lambda: ParameterSetRegistry(request.app.state.redis, keys_of(request)),
+    )
 
 
 def datasets(request: Request) -> DatasetStore:
-    store = getattr(request.app.state, "dataset_store", None)
-    if store is None:
-        store = request.app.state.dataset_store = DatasetStore(
-            request.app.state.redis, _keys(request)
-        )
-    return store
+    return app_state_store(
+        request, "dataset_store", lambda: DatasetStore(request.app.state.redis, keys_of(request))
+    )
 
 
 def fit_jobs(request: Request) -> FitJobStore:
-    store = getattr(request.app.state, "fit_job_store", None)
-    if store is None:
-        store = request.app.state.fit_job_store = FitJobStore(
-            request.app.state.redis, _keys(request)
-        )
-    return store
+    return app_state_store(
+        request, "fit_job_store", lambda: FitJobStore(request.app.state.redis, keys_of(request))
+    )
 
 
 def page_limit(request: Request, limit: int | None) -> int:
@@ -97,5 +79,5 @@ def record_write(request: Request, principal: Principal, action: str, resource: 
         principal.tenant,
         action,
         resource,
-        keys=_keys(request),
+        keys=keys_of(request),
     )
