@@ -29,6 +29,16 @@ def audit_fields(
     }
 
 
+_TRIM: dict[str, Any] = {"maxlen": AUDIT_MAXLEN, "approximate": True}
+
+
+def _entry(
+    actor: str, tenant: str, action: str, resource: str, outcome: str, keys: RedisKeys | None
+) -> tuple[str, Any]:
+    """Stream key and fields of one entry (shared by the sync and async writers)."""
+    return (keys or get_keys()).audit(), audit_fields(actor, tenant, action, resource, outcome)
+
+
 def record(
     client: redis.Redis,
     actor: str,
@@ -38,13 +48,7 @@ def record(
     outcome: str = "ok",
     keys: RedisKeys | None = None,
 ) -> None:
-    k = keys or get_keys()
-    client.xadd(
-        k.audit(),
-        audit_fields(actor, tenant, action, resource, outcome),  # type: ignore[arg-type]
-        maxlen=AUDIT_MAXLEN,
-        approximate=True,
-    )
+    client.xadd(*_entry(actor, tenant, action, resource, outcome, keys), **_TRIM)
 
 
 async def arecord(
@@ -56,13 +60,7 @@ async def arecord(
     outcome: str = "ok",
     keys: RedisKeys | None = None,
 ) -> None:
-    k = keys or get_keys()
-    await client.xadd(
-        k.audit(),
-        audit_fields(actor, tenant, action, resource, outcome),  # type: ignore[arg-type]
-        maxlen=AUDIT_MAXLEN,
-        approximate=True,
-    )
+    await client.xadd(*_entry(actor, tenant, action, resource, outcome, keys), **_TRIM)
 
 
 def read(
