@@ -37,11 +37,11 @@ def _reject_constant(name: str) -> Any:
     raise InputError(f"invalid JSON: {name} is not a valid number (finite values only)")
 
 
-def format_validation_error(exc: ValidationError) -> str:
+def format_validation_error(exc: ValidationError, root: str = "input") -> str:
     """One line for a pydantic error: first problem with its location, plus a count."""
     errors = exc.errors(include_url=False)
     first = errors[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "input"
+    loc = ".".join(str(p) for p in first["loc"]) or root
     msg = first["msg"]
     more = len(errors) - 1
     suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""

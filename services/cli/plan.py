@@ -23,10 +23,17 @@ import sys
 import tempfile
 from pathlib import Path
 from types import FrameType
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
+
+from services.cli.evaluate import (  # the same one-line error plumbing as capstan evaluate
+    InputError,
+    _fail,
+    _reject_constant,
+    format_validation_error,
+)
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -36,28 +43,6 @@ MAX_SCENE_BYTES = 64 * 1024 * 1024
 MAX_MESH_BYTES = 512 * 1024 * 1024
 MAX_TRIANGLES = 2_000_000
 DEFAULT_PARAMETER_SET = "shear-double"
-
-
-class InputError(Exception):
-    """A problem with the user's input, reported as one line."""
-
-
-def _fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
-    typer.echo(f"Error: {' '.join(message.split())}", err=True)
-    raise typer.Exit(code)
-
-
-def _reject_constant(name: str) -> Any:
-    raise InputError(f"invalid JSON: {name} is not a valid number (finite values only)")
-
-
-def _validation_message(exc: ValidationError) -> str:
-    errors = exc.errors(include_url=False)
-    first = errors[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "scene"
-    more = len(errors) - 1
-    suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-    return f"{loc}: {first['msg']}{suffix}"
 
 
 def _read_json(path: Path, what: str, limit: int) -> Any:
@@ -122,7 +107,9 @@ def load_scene(
     try:
         scene = PlanningScene.model_validate(data)
     except ValidationError as exc:
-        raise InputError(f"invalid scene {scene_path}: {_validation_message(exc)}") from None
+        raise InputError(
+            f"invalid scene {scene_path}: {format_validation_error(exc, 'scene')}"
+        ) from None
     anatomy = None
     if scene.meshes:
         from services.anatomy.ingest import Anatomy, MeshValidationError, load_mesh
