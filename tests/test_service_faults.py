@@ -20,8 +20,8 @@ import redis
 
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import get_keys
+from tests.badinput.support import sphere_scene as scene
 from tests.badinput.support import sse
-from tests.test_service_plans import scene
 
 pytestmark = pytest.mark.slow
 

@@ -12,31 +12,14 @@ import httpx
 import pytest
 
 from api.problems import PROBLEM_BASE
-from tests.badinput.support import sse
+from tests.badinput.support import sphere_scene, sse
 
 pytestmark = pytest.mark.slow
 
 PROBLEM_JSON = "application/problem+json"
 
 
-def scene(objective: str = "force", time_limit_s: float = 2.0, **extra: Any) -> dict[str, Any]:
-    """Sphere scene whose straight single arc is blocked, so the planner must bend around."""
-    body: dict[str, Any] = {
-        "workspace": {"min_mm": [0, 0, 0], "max_mm": [60, 60, 100]},
-        "spheres": [
-            {"center_mm": [30, 30, 50], "radius_mm": 6.0},
-            {"center_mm": [42, 22, 30], "radius_mm": 4.0},
-        ],
-        "target": {"position_mm": [30, 30, 92], "approach_direction": [0, 0, 1]},
-        "insertion": {"position_mm": [30, 30, 4], "max_angle_deg": 45},
-        "objective": objective,
-        "time_limit_s": time_limit_s,
-        "seed": 3,
-    }
-    if objective == "force":
-        body["parameter_set"] = "default"
-    body.update(extra)
-    return body
+scene = sphere_scene  # the shared scene of tests/badinput/support.py
 
 
 @pytest.fixture(scope="module")
