@@ -26,7 +26,7 @@ from numba import njit
 
 from services.anatomy.sdf import grid_lower_bound_mm
 from services.forcemodel.kernels import extend_chain_state
-from services.planning.arcs import _offsets, arc_point_distance, arc_to_point
+from services.planning.arcs import _offsets, arc_point_distance, arc_to_point, perpendicular_frame
 from services.planning.rng import normal, uniform
 
 # ---- rows of F
@@ -252,20 +252,7 @@ def _sample(
             e1x = fx / dfoc
             e1y = fy / dfoc
             e1z = fz / dfoc
-            if abs(e1x) < 0.9:
-                tx, ty, tz = 1.0, 0.0, 0.0
-            else:
-                tx, ty, tz = 0.0, 1.0, 0.0
-            e2x = e1y * tz - e1z * ty
-            e2y = e1z * tx - e1x * tz
-            e2z = e1x * ty - e1y * tx
-            inv = 1.0 / math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
-            e2x *= inv
-            e2y *= inv
-            e2z *= inv
-            e3x = e1y * e2z - e1z * e2y
-            e3y = e1z * e2x - e1x * e2z
-            e3z = e1x * e2y - e1y * e2x
+            e2x, e2y, e2z, e3x, e3y, e3z = perpendicular_frame(e1x, e1y, e1z)
             for _ in range(64):
                 bx = 2.0 * uniform(rng) - 1.0
                 by = 2.0 * uniform(rng) - 1.0
@@ -531,21 +518,7 @@ def _root_arc(
     cos_phi = 1.0 - uniform(rng) * (1.0 - math.cos(phi_max))
     sin_phi = math.sqrt(max(0.0, 1.0 - cos_phi * cos_phi))
     psi = 2.0 * math.pi * uniform(rng)
-    # orthonormal e2, e3 perpendicular to a
-    if abs(ax) < 0.9:
-        tx, ty, tz = 1.0, 0.0, 0.0
-    else:
-        tx, ty, tz = 0.0, 1.0, 0.0
-    e2x = ay * tz - az * ty
-    e2y = az * tx - ax * tz
-    e2z = ax * ty - ay * tx
-    inv = 1.0 / math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
-    e2x *= inv
-    e2y *= inv
-    e2z *= inv
-    e3x = ay * e2z - az * e2y
-    e3y = az * e2x - ax * e2z
-    e3z = ax * e2y - ay * e2x
+    e2x, e2y, e2z, e3x, e3y, e3z = perpendicular_frame(ax, ay, az)
     c = math.cos(psi) * sin_phi
     s = math.sin(psi) * sin_phi
     ux = ax * cos_phi + e2x * c + e3x * s
