@@ -172,16 +172,19 @@ class AnatomyStore:
         if grid is not None:
             mapping["grid"] = json.dumps(grid)
         with self.r.pipeline(transaction=True) as pipe:
-            try:
-                pipe.watch(key)
-                if not pipe.exists(key):
-                    return False
-                pipe.multi()
-                pipe.hset(key, mapping=mapping)  # type: ignore[arg-type]
-                pipe.execute()
-                return True
-            except redis.WatchError:
-                return False
+            while True:
+                try:
+                    pipe.watch(key)
+                    if not pipe.exists(key):
+                        return False
+                    pipe.multi()
+                    pipe.hset(key, mapping=mapping)  # type: ignore[arg-type]
+                    pipe.execute()
+                    return True
+                except redis.WatchError:
+                    # written meanwhile (another status update, or a DELETE): look again,
+                    # so only a real DELETE makes this False
+                    continue
 
     def delete(self, tenant: str, anatomy_id: str) -> bool:
         """True if deleted, False if unknown; AnatomyInUseError while a plan uses it."""

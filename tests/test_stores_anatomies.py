@@ -1,0 +1,63 @@
+"""Anatomy status updates lose only to a DELETE, never to a concurrent write (real Redis)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import redis
+
+from services.stores.anatomies import AnatomyStore, MeshUpload
+from services.stores.keys import RedisKeys
+
+
+class _RacingPipeline:
+    """A real pipeline; the first MULTI is preceded by another client's write to the key,
+    so that EXEC fails with a WatchError exactly as it does when a worker races."""
+
+    def __init__(self, inner: Any, other: redis.Redis, key: str, writes: list[int]) -> None:
+        self._inner, self._other, self._key, self._writes = inner, other, key, writes
+
+    def __enter__(self) -> _RacingPipeline:
+        self._inner.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._inner.__exit__(*exc)
+
+    def multi(self) -> None:
+        if not self._writes:
+            self._other.hset(self._key, "status", "ready")  # e.g. the prepare_anatomy task
+            self._writes.append(1)
+        self._inner.multi()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+def test_status_update_retries_after_a_concurrent_write_and_fails_after_delete(
+    redis_client: redis.Redis, tenant: str
+) -> None:
+    keys = RedisKeys(f"capstan-test-{tenant}")
+    store = AnatomyStore(redis_client, redis_client, keys)
+    rec = store.create(
+        tenant, [MeshUpload(b"solid x\nendsolid x\n", "a.stl", "obstacle", "a")], [], "h"
+    )
+    key = keys.anatomy(tenant, rec.id)
+    writes: list[int] = []
+    real_pipeline = redis_client.pipeline
+
+    class Racing(redis.Redis):
+        def pipeline(self, transaction: bool = True, shard_hint: Any = None) -> Any:
+            return _RacingPipeline(
+                real_pipeline(transaction, shard_hint), redis_client, key, writes
+            )
+
+    racing = Racing(connection_pool=redis_client.connection_pool)
+    racing_store = AnatomyStore(racing, racing, keys)
+    assert racing_store.set_status(tenant, rec.id, "failed", error="boom")
+    assert writes == [1]  # the race happened, and the update still landed
+    got = store.get(tenant, rec.id)
+    assert got is not None and got.status == "failed"
+    assert store.delete(tenant, rec.id)
+    assert not store.set_status(tenant, rec.id, "ready")
+    assert redis_client.exists(key) == 0
