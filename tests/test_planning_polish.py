@@ -15,7 +15,7 @@ from schemas.planning import PlannerOptions, PlanningProblem, Solution
 from services.planning import rgrrt
 from services.planning.polish import polish_chain
 from services.planning.problem import PreparedProblem, prepare
-from services.planning.search import FoundPlan, RgRrtSearch
+from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
 from services.planning.verify import certify_plan
 from tests.test_planning_planner import FRICTION, _problem
@@ -31,6 +31,12 @@ def _plain_plan(problem: PlanningProblem) -> tuple[RgRrtSearch, FoundPlan]:
         if found is not None:
             return search, found
     raise AssertionError("no plan found")
+
+
+def _chain(search: RgRrtSearch, found: FoundPlan) -> Chain:
+    chain = search.chain_of(found)
+    assert chain is not None and chain.waypoints_mm.shape[0] == len(found.segments) - 1
+    return chain
 
 
 def _solution(prep: PreparedProblem, found: FoundPlan) -> Solution:
@@ -58,7 +64,7 @@ def test_polished_plan_improves_by_the_objectives_rule_and_breaks_no_rule(
     problem = _problem(objective, seed=seed, options=PlannerOptions(polish_moves=0))
     search, found = _plain_plan(problem)
     length0, force0 = _length_and_force(found, problem)
-    polished = search.polish(found, 4000, 2.0)
+    polished = search.polish(_chain(search, found), 4000, 2.0)
     assert polished is not None
     length1, force1 = _length_and_force(polished, problem)
     if objective == "force":
@@ -82,7 +88,7 @@ def test_polishing_is_deterministic_for_a_seed() -> None:
     plans = []
     for _ in range(2):
         search, found = _plain_plan(problem)
-        polished = search.polish(found, 1500, 2.0)
+        polished = search.polish(_chain(search, found), 1500, 2.0)
         assert polished is not None
         plans.append(polished)
     a, b = plans
@@ -94,7 +100,7 @@ def test_polishing_is_deterministic_for_a_seed() -> None:
 def test_no_moves_or_an_invalid_chain_gives_nothing() -> None:
     problem = _problem("length", seed=3, options=PlannerOptions(polish_moves=0))
     search, found = _plain_plan(problem)
-    assert search.polish(found, 0, 2.0) is None
+    assert search.polish(_chain(search, found), 0, 2.0) is None
     p = search.prep
     root = search.F[:, 0].copy()
     # a waypoint behind the tip: no forward arc of the needle reaches it

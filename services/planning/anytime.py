@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 
 from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
-from services.planning.search import FoundPlan, RgRrtSearch
+from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
 from services.planning.verify import certify_plan
 
@@ -157,37 +157,38 @@ class _Runner:
     def handle(self, found: FoundPlan) -> None:
         """A plan below the bound: polish it locally, then certify and report it.
 
-        The first plan is reported as RG-RRT found it (so both objectives share it for a given
-        seed) and its polished version follows if that is strictly better."""
+        The first plan is reported at once, as RG-RRT found it (so both objectives share it
+        for a given seed), and its polished version follows if that meets the new bound."""
         t_start = time.monotonic()
-        first = not self.solutions
         iterations_since = self.alg.iterations - self.last_found_iteration
         self.last_found_iteration = self.alg.iterations
-        polished = self.polished(found, iterations_since)
-        if not first and polished is not None and self.report(polished):
-            self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_start))
-            return
-        # (after reporting, which pruned the tree, the polished chain's node index may be stale;
-        # the polished plan must meet Algorithm 1's new bound like any other)
-        if self.report(found) and first and polished is not None and polished.cost <= self.c_max():
-            self.report(polished, drop_on_failure=False)
+        chain_of = getattr(self.alg, "chain_of", None)
+        chain = chain_of(found) if chain_of is not None else None
+        if not self.solutions:
+            if self.report(found) and chain is not None:
+                polished = self.polished(chain, iterations_since)
+                if polished is not None and polished.cost <= self.c_max():
+                    self.report(polished)
+        else:
+            polished = self.polished(chain, iterations_since) if chain is not None else None
+            if polished is None or not self.report(polished):
+                self.report(found)
         # the search stops early enough that a last plan can still be polished and certified
         self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_start))
 
-    def polished(self, found: FoundPlan, iterations_since: int) -> FoundPlan | None:
+    def polished(self, chain: Chain, iterations_since: int) -> FoundPlan | None:
         """Local waypoint moves (:mod:`services.planning.polish`); their number grows with the
         search effort the plan cost, so late, hard-won plans get polished hardest."""
         moves = self.problem.options.polish_moves
-        polish = getattr(self.alg, "polish", None)
-        if polish is None or moves <= 0:
+        if moves <= 0:
             return None
         n_moves = min(POLISH_MAX_FACTOR * moves, moves + iterations_since // 16)
         t_start = time.monotonic()
-        out: FoundPlan | None = polish(found, n_moves, POLISH_SIGMA_MM)
+        out: FoundPlan | None = self.alg.polish(chain, n_moves, POLISH_SIGMA_MM)  # type: ignore[attr-defined]
         self.polish_s += time.monotonic() - t_start
         return out
 
-    def report(self, found: FoundPlan, drop_on_failure: bool = True) -> bool:
+    def report(self, found: FoundPlan) -> bool:
         """Certify and report one plan; False (and dropped from the tree) if it fails."""
         t_cert = time.monotonic()
         cert = certify_plan(
@@ -198,8 +199,7 @@ class _Runner:
         if not cert.ok:
             self.rejected += 1
             log.warning("plan rejected by certification: %s", "; ".join(cert.reasons))
-            if drop_on_failure:
-                self.alg.drop(found.node)
+            self.alg.drop(found.node)
             return False
         value = (
             cert.max_normal_force_mN_per_mm if self.prep.objective == "force" else cert.length_mm

@@ -20,11 +20,20 @@ from services.planning.polish import polish_chain
 from services.planning.problem import PreparedProblem
 from services.planning.rng import make_state
 
-__all__ = ["FoundPlan", "RgRrtSearch"]
+__all__ = ["Chain", "FoundPlan", "RgRrtSearch"]
 
 INITIAL_CAPACITY = 4096
 MAX_CAPACITY = 1 << 20
 GRID_CELLS = 4096
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A plan as the tree encodes it: the root column (tip pose) and the waypoints, tip
+    outward; each edge is the one arc from the previous node's pose to the next waypoint."""
+
+    root: np.ndarray
+    waypoints_mm: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -181,31 +190,39 @@ class RgRrtSearch:
         return float(cost)
 
     # ------------------------------------------------------------------ polishing
-    def polish(self, found: FoundPlan, n_moves: int, sigma_mm: float) -> FoundPlan | None:
-        """A locally improved version of ``found`` (:mod:`services.planning.polish`), its
-        chain adopted into the tree; None if no move improved it."""
+    def chain_of(self, found: FoundPlan) -> Chain | None:
+        """The waypoints of a found plan (None for the one-arc plan), copied out of the tree so
+        that they survive pruning."""
         F = self.F
-        chain: list[int] = []
+        nodes: list[int] = []
         j = found.node
         while j != 0:
-            chain.append(j)
+            nodes.append(j)
             j = int(self.parent[j])
-        if not chain or n_moves <= 0:
+        if not nodes:
             return None
-        chain.reverse()  # tip outward
+        nodes.reverse()  # tip outward
         root = F[:, 0].copy()
         if self.prep.approach is None:
             # free tip heading: keep the found plan's (the heading the first edge left along)
-            first = chain[0]
+            first = nodes[0]
             k, length = float(F[rgrrt.EK, first]), float(F[rgrrt.EL, first])
             t = -F[rgrrt.UX : rgrrt.UZ + 1, first]
             bend = F[rgrrt.ENX : rgrrt.ENZ + 1, first]
             t_tip = t * math.cos(k * length) + bend * math.sin(k * length)
             root[rgrrt.UX : rgrrt.UZ + 1] = -t_tip / np.linalg.norm(t_tip)
+        return Chain(root, F[rgrrt.PX : rgrrt.PZ + 1, nodes].T.copy())
+
+    def polish(self, chain: Chain, n_moves: int, sigma_mm: float) -> FoundPlan | None:
+        """A locally improved version of the plan through ``chain``
+        (:mod:`services.planning.polish`), adopted into the tree as new nodes; None if no move
+        improved it."""
+        if n_moves <= 0:
+            return None
         p = self.prep
         res = polish_chain(
-            root,
-            F[rgrrt.PX : rgrrt.PZ + 1, chain].T,
+            chain.root,
+            chain.waypoints_mm,
             entries=p.entries, spheres=p.spheres_eff, gmeta=p.gmeta, gorigin=p.gorigin,
             gvals=p.gvals, prm=p.prm, fparams=p.fparams, rng=self.rng, n_moves=n_moves,
             sigma_mm=sigma_mm, by_force=p.objective == "force",
