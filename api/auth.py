@@ -8,6 +8,7 @@ simply not found (404, never 403). ``/healthz`` is the only unauthenticated rout
 from __future__ import annotations
 
 import hashlib
+import hmac
 import math
 import time
 from collections.abc import Awaitable, Callable
@@ -33,8 +34,10 @@ class Principal:
         return "admin" in self.scopes or scope in self.scopes
 
 
-# (key_id, sha256(secret)) -> (principal, monotonic expiry): a poll does not need a Redis
-# round trip to re-verify its key; revocation takes effect within CAPSTAN_AUTH_CACHE_S.
+# (key_id, sha256(secret)) -> (principal, monotonic expiry): a poll does not need to re-read and
+# re-verify its key. With rate limiting on (the default) each request still makes one round
+# trip, which also re-checks revocation, so a revoked key is refused at once; with the limit
+# off, revocation takes effect within CAPSTAN_AUTH_CACHE_S.
 _verified: dict[tuple[str, str], tuple[Principal, float]] = {}
 _CACHE_MAX = 10_000
 
@@ -79,11 +82,26 @@ async def authenticate(request: Request) -> Principal:
         async with r.pipeline(transaction=False) as pipe:
             if principal is None:
                 pipe.hgetall(k.api_key(key_id))
+            else:
+                # the rate limit costs a round trip anyway: re-check revocation in it for free
+                pipe.hmget(k.api_key(key_id), ["sha256", "revoked_at"])
             if limit:
                 pipe.incr(k.rate_window(key_id, window))
                 pipe.expire(k.rate_window(key_id, window), 120)
             results = await pipe.execute()
-        if principal is None:
+        if principal is not None:
+            stored_sha, revoked_at = results[0]
+            if (
+                stored_sha is None
+                or revoked_at is not None
+                or not hmac.compare_digest(stored_sha, digest)
+            ):
+                _verified.pop((key_id, digest), None)
+                raise ProblemError(
+                    "unauthorized", "the API key is unknown or revoked", headers=challenge
+                )
+            results = results[1:]
+        else:
             rec = ApiKeyStore(request.app.state.redis, k).verify_hash(key_id, secret, results[0])
             if rec is None:
                 raise ProblemError(

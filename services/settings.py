@@ -70,7 +70,10 @@ class Settings(BaseSettings):
     default_tenant: str = "default"
     rate_limit_per_minute: int = Field(default=1200, ge=0, description="per API key; 0 = off")
     auth_cache_s: float = Field(
-        default=2.0, ge=0, description="verified keys cached per API process; revocation delay"
+        default=2.0,
+        ge=0,
+        description="verified keys cached per API process; the revocation delay when rate "
+        "limiting is off (with it on, revocation applies at once)",
     )
 
     # --- Limits --------------------------------------------------------------------------------

@@ -178,6 +178,21 @@ def test_revocation_applies_within_the_auth_cache_ttl(
         assert client.post("/v1/echo", json={"time_limit_s": 1}, headers=h).status_code == 401
 
 
+def test_revocation_is_immediate_while_rate_limiting_is_on(
+    service_settings: None, redis_url: str, tenant: str, api_key: Callable[..., str]
+) -> None:
+    """The cached key is re-checked in the rate limiter's round trip: no revocation delay."""
+    with _demo_app(Settings(auth_cache_s=60.0, rate_limit_per_minute=10_000)) as client:
+        token = api_key(tenant, "plans:write")
+        h = {"Authorization": "Bearer " + token}
+        for _ in range(3):  # the key is verified once, then served from the cache
+            assert client.post("/v1/echo", json={"time_limit_s": 1}, headers=h).status_code == 200
+        store = ApiKeyStore(redis.Redis.from_url(redis_url, decode_responses=True))
+        assert store.revoke("_".join(token.split("_")[1:3]))
+        r = client.post("/v1/echo", json={"time_limit_s": 1}, headers=h)
+        assert r.status_code == 401 and r.json()["type"].endswith("unauthorized")
+
+
 def test_rate_limit_429(service_settings: None, tenant: str, api_key: Callable[..., str]) -> None:
     with _demo_app(Settings(rate_limit_per_minute=3)) as client:
         h = {"Authorization": "Bearer " + api_key(tenant, "plans:write")}
