@@ -2,8 +2,9 @@
 
 Runs in a fresh process with an empty numba cache, so every kernel really compiles in
 ``warmup()``; a listener on numba's compile events then records any compilation during two
-real jobs (force and length objectives, a scene whose one-arc plan is blocked, so the search,
-polishing, pruning and certification all run)."""
+real jobs on spheres (force and length objectives, a scene whose one-arc plan is blocked, so
+the search, polishing, pruning and certification all run) and one on the bundled lung phantom
+(mesh parsing, distance grids, containment, certification against meshes)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,16 @@ counts = {}
 for objective in ("force", "length"):
     out = run_anytime(make_problem(3, objective, 0.8, PlannerOptions()))
     counts[objective] = len(out.solutions)
+# a mesh anatomy: parsing, distance grids, containment, certification against meshes
+import tempfile
+from pathlib import Path
+from services.cli.plan import load_scene
+problem, anatomy, _ = load_scene(
+    Path("examples/lung/percutaneous.json"), time_limit_s=1.0, objective=None,
+    parameter_set=None, seed=None,
+)
+with tempfile.TemporaryDirectory() as grids:
+    counts["lung"] = len(run_anytime(problem, anatomy, grid_cache_dir=grids).solutions)
 print(json.dumps({"compiled": compiled, "solutions": counts}))
 """
 
@@ -55,4 +66,5 @@ def test_no_kernel_compiles_inside_a_job_after_warmup(tmp_path: Path) -> None:
     )
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["solutions"]["force"] >= 2 and result["solutions"]["length"] >= 2
+    assert result["solutions"]["lung"] >= 1
     assert result["compiled"] == []

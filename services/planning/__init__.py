@@ -6,6 +6,11 @@ worker start so no job pays numba compilation (kernels are also cached on disk).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from schemas.planning import PlanningProblem
+
 __all__ = ["warmup"]
 
 
@@ -72,6 +77,7 @@ def warmup() -> float:
     )
     for preset in ("shear-single", "shear-double"):
         evaluate(path, get_preset(preset).with_kappa_max(0.02), samples_per_mm=1.0)
+    _warm_mesh_kernels(problem)
     try:  # the optional OMPL ALG's compiled helpers
         from services.planning.ompl_alg import warmup_kernels
     except ImportError:  # pragma: no cover - ompl not installed
@@ -79,3 +85,36 @@ def warmup() -> float:
     else:
         warmup_kernels(prepare(problem))
     return time.monotonic() - t0
+
+
+def _warm_mesh_kernels(problem: PlanningProblem) -> None:
+    """Distance-grid and containment kernels, by preparing a tiny two-structure anatomy (an
+    obstacle sphere inside a boundary box) for ``problem``'s workspace."""
+    import tempfile
+
+    import numpy as np
+    import trimesh
+
+    from services.anatomy.ingest import Anatomy, load_mesh
+    from services.anatomy.kernels import winding_number
+    from services.planning.meshes import MeshFields
+
+    obstacle = trimesh.creation.icosphere(subdivisions=2, radius=3.0)
+    obstacle.apply_translation((20.0, 20.0, 30.0))
+    boundary = trimesh.creation.box(extents=(36.0, 36.0, 56.0))
+    boundary.apply_translation((20.0, 20.0, 29.0))
+
+    def stl(mesh: trimesh.Trimesh) -> bytes:
+        data = mesh.export(file_type="stl")
+        assert isinstance(data, bytes)
+        return data
+
+    structures = [
+        load_mesh(stl(obstacle), "o.stl", role="obstacle", structure="o", max_triangles=10_000),
+        load_mesh(stl(boundary), "b.stl", role="boundary", structure="b", max_triangles=10_000),
+    ]
+    with tempfile.TemporaryDirectory(prefix="capstan-warmup-") as cache_dir:
+        MeshFields.build(Anatomy.from_structures(structures), problem, cache_dir=cache_dir)
+    # containment tests of certification and the API (writable C arrays, unlike the grid's)
+    triangles = np.array(obstacle.triangles, dtype=np.float64)  # a writable copy
+    winding_number(triangles, np.zeros(3))
