@@ -107,23 +107,25 @@ def ensure_broker() -> None:
 # --- worker lifecycle ----------------------------------------------------------------------------
 
 _warm = False
+_warm_meshes = False
 _heartbeat_stop = threading.Event()
 _heartbeat_thread: threading.Thread | None = None
 
 
-def warmup_numerics() -> None:
-    """Compile every numba kernel once per worker process, never inside a job."""
-    global _warm
-    if _warm:
-        return
+def warmup_numerics(*, meshes: bool = True) -> None:
+    """Compile every numba kernel once per worker process, never inside a job.
+
+    ``meshes=False`` in the prefork parent: the anatomy kernels start numba's parallel
+    thread pool, which must not exist before a fork; each pool child warms them itself."""
+    global _warm, _warm_meshes
     import services.planning as planning
 
-    fn = getattr(planning, "warmup", None)
-    if fn is None:
-        log.warning("services.planning.warmup() not available; kernels compile on first job")
-    else:
-        fn()
-    _warm = True
+    if not _warm:
+        planning.warmup(meshes=False)
+        _warm = True
+    if meshes and not _warm_meshes:
+        planning.warmup_meshes()
+        _warm_meshes = True
 
 
 _WORKER_ID_ENV = "CAPSTAN_WORKER_ID"
@@ -173,8 +175,9 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
     os.environ[_WORKER_ID_ENV] = (
         f"{getattr(sender, 'hostname', None) or 'celery@' + socket.gethostname()}:{os.getpid()}"
     )
-    # Before the pool forks: prefork children inherit the compiled kernels.
-    warmup_numerics()
+    # Before the pool forks: prefork children inherit the compiled kernels (all but the
+    # anatomy kernels, which start a thread pool; the children warm those themselves).
+    warmup_numerics(meshes=False)
 
 
 @signals.worker_process_init.connect

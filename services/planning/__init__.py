@@ -6,19 +6,17 @@ worker start so no job pays numba compilation (kernels are also cached on disk).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from schemas.planning import PlanningProblem
-
-__all__ = ["warmup"]
+__all__ = ["warmup", "warmup_meshes"]
 
 
-def warmup() -> float:
+def warmup(*, meshes: bool = True) -> float:
     """Compile (or load from numba's cache) every planner kernel; returns seconds spent.
 
     Runs a tiny sphere problem for both objectives through the whole pipeline (search,
-    pruning, certification), so the first real job starts warm.
+    pruning, certification), so the first real job starts warm. ``meshes=False`` skips the
+    anatomy kernels (:func:`warmup_meshes`): some run numba's parallel thread pool, which a
+    process that forks afterwards (Celery's prefork parent) must not start -- its children
+    would abort in their first parallel kernel.
     """
     import time
 
@@ -77,7 +75,8 @@ def warmup() -> float:
     )
     for preset in ("shear-single", "shear-double"):
         evaluate(path, get_preset(preset).with_kappa_max(0.02), samples_per_mm=1.0)
-    _warm_mesh_kernels(problem)
+    if meshes:
+        warmup_meshes()
     try:  # the optional OMPL ALG's compiled helpers
         from services.planning.ompl_alg import warmup_kernels
     except ImportError:  # pragma: no cover - ompl not installed
@@ -87,18 +86,28 @@ def warmup() -> float:
     return time.monotonic() - t0
 
 
-def _warm_mesh_kernels(problem: PlanningProblem) -> None:
-    """Distance-grid and containment kernels, by preparing a tiny two-structure anatomy (an
-    obstacle sphere inside a boundary box) for ``problem``'s workspace."""
+def warmup_meshes() -> float:
+    """Compile the anatomy kernels (distance grids, containment) by preparing a tiny
+    two-structure anatomy, an obstacle sphere inside a boundary box; returns seconds spent.
+    Runs numba's parallel thread pool: call it in the process that will run the jobs."""
     import tempfile
+    import time
 
     import numpy as np
     import trimesh
 
+    from schemas.planning import InsertionSite, PlanningProblem, Target, Workspace
     from services.anatomy.ingest import Anatomy, load_mesh
     from services.anatomy.kernels import winding_number
     from services.planning.meshes import MeshFields
 
+    t0 = time.monotonic()
+    problem = PlanningProblem(
+        workspace=Workspace(min_mm=(0.0, 0.0, 0.0), max_mm=(40.0, 40.0, 60.0)),
+        target=Target(position_mm=(20.0, 20.0, 50.0)),
+        insertion=InsertionSite(position_mm=(20.0, 20.0, 5.0)),
+        objective="length",
+    )
     obstacle = trimesh.creation.icosphere(subdivisions=2, radius=3.0)
     obstacle.apply_translation((20.0, 20.0, 30.0))
     boundary = trimesh.creation.box(extents=(36.0, 36.0, 56.0))
@@ -118,3 +127,4 @@ def _warm_mesh_kernels(problem: PlanningProblem) -> None:
     # containment tests of certification and the API (writable C arrays, unlike the grid's)
     triangles = np.array(obstacle.triangles, dtype=np.float64)  # a writable copy
     winding_number(triangles, np.zeros(3))
+    return time.monotonic() - t0
