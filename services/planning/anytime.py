@@ -162,8 +162,8 @@ class _Runner:
         t_start = time.monotonic()
         iterations_since = self.alg.iterations - self.last_found_iteration
         self.last_found_iteration = self.alg.iterations
-        chain_of = getattr(self.alg, "chain_of", None)
-        chain = chain_of(found) if chain_of is not None else None
+        # only the native search can polish (the OMPL ALG keeps no tree of its own kind)
+        chain = self.alg.chain_of(found) if isinstance(self.alg, RgRrtSearch) else None
         if not self.solutions:
             if self.report(found) and chain is not None:
                 polished = self.polished(chain, iterations_since)
@@ -182,9 +182,10 @@ class _Runner:
         moves = self.problem.options.polish_moves
         if moves <= 0:
             return None
+        assert isinstance(self.alg, RgRrtSearch)  # chains come only from the native search
         n_moves = min(POLISH_MAX_FACTOR * moves, moves + iterations_since // 16)
         t_start = time.monotonic()
-        out: FoundPlan | None = self.alg.polish(chain, n_moves, POLISH_SIGMA_MM)  # type: ignore[attr-defined]
+        out = self.alg.polish(chain, n_moves, POLISH_SIGMA_MM)
         self.polish_s += time.monotonic() - t_start
         return out
 

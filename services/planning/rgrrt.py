@@ -68,9 +68,9 @@ P_GUIDE_SIGMA = 27  # their spread (mm, per axis)
 N_PRM = 32
 
 GRID_MIN_NODES = 1500
+"""Below this tree size a linear scan beats walking grid cells (same answers either way)."""
 LINEAR_SCAN_SHARE = 0.25  # grid queries visiting more than this share of nodes: scan linearly
 GRID_PROBE_EVERY = 32  # while scanning linearly, every this-many-th query re-probes the grid
-"""Below this tree size a linear scan beats walking grid cells (same answers either way)."""
 
 OBJ_FORCE = 0.0
 OBJ_LENGTH = 1.0

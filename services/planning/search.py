@@ -15,7 +15,7 @@ import numpy as np
 
 from services.planning import rgrrt
 from services.planning.arcs import arc_to_point
-from services.planning.geometry import Segment
+from services.planning.geometry import Segment, segment_end
 from services.planning.polish import polish_chain
 from services.planning.problem import PreparedProblem
 from services.planning.rng import make_state
@@ -204,13 +204,16 @@ class RgRrtSearch:
         nodes.reverse()  # tip outward
         root = F[:, 0].copy()
         if self.prep.approach is None:
-            # free tip heading: keep the found plan's (the heading the first edge left along)
+            # free tip heading: keep the found plan's (the end tangent of its last segment)
             first = nodes[0]
-            k, length = float(F[rgrrt.EK, first]), float(F[rgrrt.EL, first])
-            t = -F[rgrrt.UX : rgrrt.UZ + 1, first]
-            bend = F[rgrrt.ENX : rgrrt.ENZ + 1, first]
-            t_tip = t * math.cos(k * length) + bend * math.sin(k * length)
-            root[rgrrt.UX : rgrrt.UZ + 1] = -t_tip / np.linalg.norm(t_tip)
+            last_segment = Segment(
+                F[rgrrt.PX : rgrrt.PZ + 1, first].copy(),
+                -F[rgrrt.UX : rgrrt.UZ + 1, first],
+                F[rgrrt.ENX : rgrrt.ENZ + 1, first].copy(),
+                float(F[rgrrt.EK, first]),
+                float(F[rgrrt.EL, first]),
+            )
+            root[rgrrt.UX : rgrrt.UZ + 1] = -segment_end(last_segment)[1]
         return Chain(root, F[rgrrt.PX : rgrrt.PZ + 1, nodes].T.copy())
 
     def polish(self, chain: Chain, n_moves: int, sigma_mm: float) -> FoundPlan | None:
