@@ -90,6 +90,22 @@ def test_tiny_curvature_loses_no_precision() -> None:
     np.testing.assert_allclose(q, x, atol=1e-12)
 
 
+def test_a_point_ahead_up_to_rounding_is_reached_straight() -> None:
+    """x = p + s t computed in floating point lies off the tangent line only by rounding; the
+    offset is then noise, and taking it for a bend direction gave a 'bend' nearly parallel to
+    the tangent (a polished plan from a free tip heading failed certification that way)."""
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        p = rng.uniform(-100.0, 100.0, 3)
+        t = rng.normal(size=3)
+        t /= np.linalg.norm(t)
+        s = float(rng.uniform(1.0, 150.0))
+        arc = arc_to_point_py(p, t, p + s * t)
+        assert arc.curvature_per_mm == 0.0
+        assert np.array_equal(arc.bend_direction, np.zeros(3))
+        assert arc.length_mm == pytest.approx(s, rel=1e-12)
+
+
 @pytest.mark.parametrize("k", [0.0, 1e-9, 0.004, 0.02, 0.5])
 def test_point_to_arc_distance_matches_dense_sampling(k: float) -> None:
     rng = np.random.default_rng(int(k * 1e9) + 1)

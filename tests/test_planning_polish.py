@@ -11,8 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from schemas.planning import PlannerOptions, PlanningProblem, Solution
+from schemas.planning import PlannerOptions, PlanningProblem, Solution, Target
 from services.planning import rgrrt
+from services.planning.geometry import segment_end
 from services.planning.polish import polish_chain
 from services.planning.problem import PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
@@ -81,6 +82,21 @@ def test_polished_plan_improves_by_the_objectives_rule_and_breaks_no_rule(
         j = int(search.parent[j])
         hops += 1
     assert hops == len(polished.segments) - 1
+
+
+def test_polishing_from_a_free_tip_heading_keeps_that_heading_and_every_rule() -> None:
+    """No approach direction: the chain keeps the found plan's tip heading (its first
+    waypoint then lies exactly ahead of the tip, the straight-arc case)."""
+    problem = _problem(
+        "force", seed=11, target=Target(position_mm=(60.0, 55.0, 120.0)),
+        options=PlannerOptions(polish_moves=0),
+    )  # fmt: skip
+    search, found = _plain_plan(problem)
+    polished = search.polish(_chain(search, found), 4000, 2.0)
+    assert polished is not None
+    assert check_solution(_solution(search.prep, polished), problem) == []
+    tip_heading = segment_end(found.segments[-1])[1]
+    np.testing.assert_allclose(segment_end(polished.segments[-1])[1], tip_heading, atol=1e-9)
 
 
 def test_polishing_is_deterministic_for_a_seed() -> None:

@@ -37,6 +37,8 @@ __all__ = [
 ]
 
 _TINY = 1e-300
+_STRAIGHT_REL = 1e-12
+"""Offsets from the tangent line below this share of the distance are rounding noise."""
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -54,8 +56,9 @@ def arc_to_point(
     """Arc from (p, t) through x: (k, length, phi, nx, ny, nz, dist).
 
     ``dist`` = |x - p|; phi in [0, pi]; n is the unit bend direction (zero if x lies on the
-    tangent line). For x == p returns k = inf, length 0. Reachability is decided by the
-    caller (:func:`is_reachable`) so the same numbers serve every test.
+    tangent line, to within ``_STRAIGHT_REL * dist``). For x == p returns k = inf, length 0.
+    Reachability is decided by the caller (:func:`is_reachable`) so the same numbers serve
+    every test.
     """
     dx = xx - px
     dy = xy - py
@@ -69,6 +72,10 @@ def arc_to_point(
     oy = dy - along * ty
     oz = dz - along * tz
     perp = math.sqrt(ox * ox + oy * oy + oz * oz)
+    if perp <= _STRAIGHT_REL * dist:
+        # on the tangent line up to rounding: o is then rounding noise, not a bend direction
+        # (seen: a polished chain whose first waypoint lies exactly ahead of a free tip)
+        perp = 0.0
     phi = math.atan2(perp, along)
     k = 2.0 * perp / dist2
     if perp > 0.0:
