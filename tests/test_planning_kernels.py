@@ -72,6 +72,37 @@ def test_grid_nearest_reachable_equals_brute_force() -> None:
             assert math.isclose(dg, dw, rel_tol=1e-12, abs_tol=1e-12)
 
 
+def test_linear_near_set_is_the_k_nearest_reachable_within_the_radius() -> None:
+    """choose-parent's candidates in thin trees: exactly the cap nearest nodes within the
+    radius that reach q (brute force), nearest first; the root counts when its heading is free."""
+    radius, kmax, cap = 60.0, 0.02, 16
+    for n, root_free in ((3000, False), (6000, True)):
+        F = _tree(n, 7 + n)[0]
+        p = F[rgrrt.PX : rgrrt.PZ + 1, :n].T
+        u = F[rgrrt.UX : rgrrt.UZ + 1, :n].T
+        rng = np.random.default_rng(2)
+        sizes = set()
+        for q in rng.uniform([0.0, 0.0, 0.0], [100.0, 80.0, 150.0], (200, 3)):
+            d = q[None, :] - p
+            dist = np.linalg.norm(d, axis=1)
+            cosphi = np.einsum("ij,ij->i", d, u) / dist
+            k = 2.0 * np.sqrt(np.maximum(0.0, 1.0 - cosphi**2)) / dist
+            ok = (cosphi > 0) & (k <= kmax) & (dist <= radius)
+            if root_free:
+                ok[0] = dist[0] <= radius
+            idx = np.flatnonzero(ok)
+            want = idx[np.argsort(dist[idx], kind="stable")][:cap]
+            buf = np.empty(cap, dtype=np.int64)
+            got = rgrrt._near_reachable_linear(
+                F, n, q[0], q[1], q[2], radius, kmax, root_free, np.empty(n), buf
+            )
+            sizes.add(min(len(want), cap))
+            assert got == len(want)
+            np.testing.assert_allclose(dist[buf[:got]], dist[want], rtol=1e-12)
+            assert set(buf[:got].tolist()) == set(want.tolist())
+        assert cap in sizes and min(sizes) < cap  # both the full and the partial list were seen
+
+
 def test_prune_keeps_a_subtree_below_the_bound() -> None:
     n = 2000
     rng = np.random.default_rng(4)

@@ -722,6 +722,66 @@ def _near_reachable(
 
 
 @njit(cache=True, nogil=True)
+def _near_reachable_linear(
+    F: np.ndarray,
+    n: int,
+    qx: float,
+    qy: float,
+    qz: float,
+    radius: float,
+    kmax: float,
+    root_free: bool,
+    key: np.ndarray,
+    buf: np.ndarray,
+) -> int:
+    """The same set as :func:`_near_reachable` for thin trees (where the cell shells visit
+    most nodes anyway): the ``buf.shape[0]`` nearest nodes within ``radius`` that reach q,
+    nearest first. A branch-free pass writes key = d^2 (inf if out of reach), then one pass
+    keeps the nearest in a small sorted list; measured 2x faster than the shell scan on a
+    12,600-node informed tree (the shells chase linked lists through memory)."""
+    r2 = radius * radius
+    k2 = kmax * kmax
+    px = F[PX]
+    py = F[PY]
+    pz = F[PZ]
+    ux = F[UX]
+    uy = F[UY]
+    uz = F[UZ]
+    for j in range(n):
+        dx = qx - px[j]
+        dy = qy - py[j]
+        dz = qz - pz[j]
+        d2 = dx * dx + dy * dy + dz * dz
+        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
+        ok = (along > 0.0) & (d2 <= r2) & (d2 > 0.0) & (4.0 * (d2 - along * along) <= k2 * d2 * d2)
+        key[j] = d2 if ok else math.inf
+    if root_free:
+        dx = qx - px[0]
+        dy = qy - py[0]
+        dz = qz - pz[0]
+        d2 = dx * dx + dy * dy + dz * dz
+        key[0] = d2 if 0.0 < d2 <= r2 else math.inf
+    cap = buf.shape[0]
+    count = 0
+    worst = math.inf  # key of the last kept node once the list is full
+    for j in range(n):
+        kj = key[j]
+        if not kj < worst:
+            continue
+        pos = count if count < cap else cap - 1
+        while pos > 0 and key[buf[pos - 1]] > kj:
+            if pos < cap:
+                buf[pos] = buf[pos - 1]
+            pos -= 1
+        buf[pos] = j
+        if count < cap:
+            count += 1
+        if count == cap:
+            worst = key[buf[cap - 1]]
+    return count
+
+
+@njit(cache=True, nogil=True)
 def _choose_parent(
     F: np.ndarray,
     n: int,
@@ -741,6 +801,8 @@ def _choose_parent(
     head: np.ndarray,
     nxt: np.ndarray,
     pbuf: np.ndarray,
+    linear: bool,
+    key: np.ndarray,
 ) -> int:
     """Among nodes within the parent radius that reach q with one admissible arc, the one
     giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
@@ -748,7 +810,9 @@ def _choose_parent(
     s_norot, peak, cost) into out and returns the parent index, or -1.
 
     Only used once a solution bounds the cost (round 1 stays plain RG-RRT, so both objectives
-    share their first solution for a given seed)."""
+    share their first solution for a given seed). ``linear``: the tree is thin (see
+    :func:`grow`), so large trees find their candidates by a linear scan using ``key``
+    (scratch of at least n floats) instead of the cell shells."""
     kmax = prm[P_KMAX]
     cmax = prm[P_CMAX]
     max_len = prm[P_MAX_LEN]
@@ -760,7 +824,10 @@ def _choose_parent(
     ck2 = np.full(m, math.inf)
     count = 0
     buf = pbuf if n < GRID_MIN_NODES else pbuf[:PARENT_SCAN_CAP]
-    found = _near_reachable(F, n, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
+    if linear and n >= GRID_MIN_NODES:
+        found = _near_reachable_linear(F, n, qx, qy, qz, r, kmax, root_free, key, buf)
+    else:
+        found = _near_reachable(F, n, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
     by_length = prm[P_OBJECTIVE] == OBJ_LENGTH
     for b in range(found):
         cur = buf[b]
@@ -1001,7 +1068,7 @@ def grow(
             work += n if n < big else 600
             j = _choose_parent(
                 F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
-                dims, head, nxt, pbuf,
+                dims, head, nxt, pbuf, linear, key,
             )  # fmt: skip
             if j < 0:
                 continue
