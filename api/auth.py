@@ -7,8 +7,6 @@ simply not found (404, never 403). ``/healthz`` is the only unauthenticated rout
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import math
 import time
 from collections.abc import Awaitable, Callable
@@ -19,7 +17,7 @@ from fastapi import Depends, Request
 from api.problems import ProblemError
 from services.settings import ALL_SCOPES, Settings
 from services.stores import audit
-from services.stores.api_keys import ApiKeyStore, parse_token
+from services.stores.api_keys import ApiKeyStore, is_live_match, parse_token, secret_digest
 
 
 @dataclass(frozen=True)
@@ -74,7 +72,7 @@ async def authenticate(request: Request) -> Principal:
     k = request.app.state.keys
     limit = settings.rate_limit_per_minute
     window = int(time.time() // 60)
-    digest = hashlib.sha256(secret.encode()).hexdigest()
+    digest = secret_digest(secret)
     now = time.monotonic()
     cached_p = _verified.get((key_id, digest))
     principal = cached_p[0] if cached_p is not None and cached_p[1] > now else None
@@ -91,11 +89,7 @@ async def authenticate(request: Request) -> Principal:
             results = await pipe.execute()
         if principal is not None:
             stored_sha, revoked_at = results[0]
-            if (
-                stored_sha is None
-                or revoked_at is not None
-                or not hmac.compare_digest(stored_sha, digest)
-            ):
+            if not is_live_match(stored_sha, revoked_at, digest):
                 _verified.pop((key_id, digest), None)
                 raise ProblemError(
                     "unauthorized", "the API key is unknown or revoked", headers=challenge

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,7 +18,7 @@ from api.app_factory import create_service_app
 from api.auth import Principal, require
 from api.problems import PROBLEM_BASE, ProblemError
 from services.settings import Settings
-from services.stores.api_keys import ApiKeyStore
+from services.stores.api_keys import ApiKeyStore, is_live_match, secret_digest
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import InvalidKeyComponentError, RedisKeys, is_valid_id, new_id
 
@@ -191,6 +192,15 @@ def test_revocation_is_immediate_while_rate_limiting_is_on(
         assert store.revoke("_".join(token.split("_")[1:3]))
         r = client.post("/v1/echo", json={"time_limit_s": 1}, headers=h)
         assert r.status_code == 401 and r.json()["type"].endswith("unauthorized")
+
+
+def test_one_rule_decides_whether_a_stored_key_accepts_a_secret() -> None:
+    d = secret_digest("s3cret")
+    assert d == hashlib.sha256(b"s3cret").hexdigest()
+    assert is_live_match(d, None, d) and is_live_match(d, "", d)  # never revoked
+    assert not is_live_match(d, "1765000000.0", d)  # revoked
+    assert not is_live_match(None, None, d)  # no such key
+    assert not is_live_match(d, None, secret_digest("other"))
 
 
 def test_rate_limit_429(service_settings: None, tenant: str, api_key: Callable[..., str]) -> None:

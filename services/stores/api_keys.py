@@ -32,8 +32,18 @@ class ApiKeyRecord:
     label: str
 
 
-def _digest(secret: str) -> str:
+def secret_digest(secret: str) -> str:
+    """What is stored of a secret: its SHA-256 (hex); the secret itself is never stored."""
     return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def is_live_match(stored_sha256: str | None, revoked_at: str | None, digest: str) -> bool:
+    """A stored key (its ``sha256`` and ``revoked_at`` fields) accepts a secret of this digest:
+    not revoked, and the hashes equal (constant-time compare). The one rule for both the
+    full verification and the API's cached re-check."""
+    if stored_sha256 is None or revoked_at:
+        return False
+    return hmac.compare_digest(stored_sha256, digest)
 
 
 def parse_token(token: str) -> tuple[str, str] | None:
@@ -71,7 +81,7 @@ class ApiKeyStore:
             mapping={
                 "tenant": tenant,
                 "scopes": ",".join(sorted(scopes)),
-                "sha256": _digest(secret),
+                "sha256": secret_digest(secret),
                 "created_at": repr(now),
                 "label": label,
             },
@@ -100,9 +110,7 @@ class ApiKeyStore:
         )
 
     def verify_hash(self, key_id: str, secret: str, h: dict[str, str]) -> ApiKeyRecord | None:
-        if not h or h.get("revoked_at"):
-            return None
-        if not hmac.compare_digest(h.get("sha256", ""), _digest(secret)):
+        if not h or not is_live_match(h.get("sha256"), h.get("revoked_at"), secret_digest(secret)):
             return None
         return self._record(key_id, h)
 
