@@ -73,8 +73,9 @@ def test_grid_nearest_reachable_equals_brute_force() -> None:
 
 
 def test_linear_near_set_is_the_k_nearest_reachable_within_the_radius() -> None:
-    """choose-parent's candidates in thin trees: exactly the cap nearest nodes within the
-    radius that reach q (brute force), nearest first; the root counts when its heading is free."""
+    """choose-parent's candidates in small and thin trees: exactly the cap nearest nodes within
+    the radius that reach q (brute force), nearest first, or all of them if the buffer holds the
+    tree; the root counts when its heading is free."""
     radius, kmax, cap = 60.0, 0.02, 16
     for n, root_free in ((3000, False), (6000, True)):
         F = _tree(n, 7 + n)[0]
@@ -100,6 +101,12 @@ def test_linear_near_set_is_the_k_nearest_reachable_within_the_radius() -> None:
             assert got == len(want)
             np.testing.assert_allclose(dist[buf[:got]], dist[want], rtol=1e-12)
             assert set(buf[:got].tolist()) == set(want.tolist())
+            # a buffer that holds the whole tree (small trees): every such node, in index order
+            every = np.empty(n, dtype=np.int64)
+            got = rgrrt._near_reachable_linear(
+                F, n, q[0], q[1], q[2], radius, kmax, root_free, np.empty(n), every
+            )
+            assert every[:got].tolist() == idx.tolist()
         assert cap in sizes and min(sizes) < cap  # both the full and the partial list were seen
 
 

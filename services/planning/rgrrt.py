@@ -642,9 +642,8 @@ PARENT_SCAN_CAP = 48
 
 
 @njit(cache=True, nogil=True)
-def _near_reachable(
+def _near_reachable_grid(
     F: np.ndarray,
-    n: int,
     qx: float,
     qy: float,
     qz: float,
@@ -657,30 +656,14 @@ def _near_reachable(
     nxt: np.ndarray,
     buf: np.ndarray,
 ) -> int:
-    """Nodes within ``radius`` of q that reach it with one arc (k <= kmax, phi < pi/2).
-
-    Small trees: all of them, in index order. Large trees: cell shells outward from q until
-    ``buf`` is full (then the current shell is finished only as far as it fits), so dense
-    trees cost a bounded number of evaluations, nearest first (k-nearest choose-parent)."""
+    """Large spread trees: nodes within ``radius`` of q that reach it with one arc (k <= kmax,
+    phi < pi/2), by cell shells outward from q until ``buf`` is full (then the current shell is
+    finished only as far as it fits), so dense trees cost a bounded number of evaluations,
+    nearest first (k-nearest choose-parent)."""
     r2 = radius * radius
     k2 = kmax * kmax
     count = 0
     cap = buf.shape[0]
-    if n < GRID_MIN_NODES:
-        for j in range(n):
-            dx = qx - F[PX, j]
-            dy = qy - F[PY, j]
-            dz = qz - F[PZ, j]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 > r2 or d2 == 0.0:
-                continue
-            if not (root_free and j == 0):
-                along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
-                if along <= 0.0 or 4.0 * (d2 - along * along) > k2 * d2 * d2:
-                    continue
-            buf[count] = j
-            count += 1
-        return count
     c = prm[P_CELL]
     nx = dims[0]
     ny = dims[1]
@@ -734,11 +717,13 @@ def _near_reachable_linear(
     key: np.ndarray,
     buf: np.ndarray,
 ) -> int:
-    """The same set as :func:`_near_reachable` for thin trees (where the cell shells visit
-    most nodes anyway): the ``buf.shape[0]`` nearest nodes within ``radius`` that reach q,
-    nearest first. A branch-free pass writes key = d^2 (inf if out of reach), then one pass
-    keeps the nearest in a small sorted list; measured 2x faster than the shell scan on a
-    12,600-node informed tree (the shells chase linked lists through memory)."""
+    """Nodes within ``radius`` of q that reach it with one arc (k <= kmax, phi < pi/2; a
+    free-heading root reaches everything): all of them in index order if ``buf`` holds n,
+    else the ``buf.shape[0]`` nearest, nearest first. For small trees and thin large ones
+    (where the cell shells of :func:`_near_reachable_grid` visit most nodes anyway): a
+    branch-free pass writes key = d^2 (inf if out of reach), then one pass collects; measured
+    2x faster than the shell scan on a 12,600-node informed tree (the shells chase linked
+    lists through memory)."""
     r2 = radius * radius
     k2 = kmax * kmax
     px = F[PX]
@@ -763,6 +748,12 @@ def _near_reachable_linear(
         key[0] = d2 if 0.0 < d2 <= r2 else math.inf
     cap = buf.shape[0]
     count = 0
+    if n <= cap:
+        for j in range(n):
+            if key[j] < math.inf:
+                buf[count] = j
+                count += 1
+        return count
     worst = math.inf  # key of the last kept node once the list is full
     for j in range(n):
         kj = key[j]
@@ -811,8 +802,8 @@ def _choose_parent(
 
     Only used once a solution bounds the cost (round 1 stays plain RG-RRT, so both objectives
     share their first solution for a given seed). ``linear``: the tree is thin (see
-    :func:`grow`), so large trees find their candidates by a linear scan using ``key``
-    (scratch of at least n floats) instead of the cell shells."""
+    :func:`grow`), so large trees too find their candidates by the linear scan (``key``:
+    scratch of at least n floats) instead of the cell shells."""
     kmax = prm[P_KMAX]
     cmax = prm[P_CMAX]
     max_len = prm[P_MAX_LEN]
@@ -824,10 +815,10 @@ def _choose_parent(
     ck2 = np.full(m, math.inf)
     count = 0
     buf = pbuf if n < GRID_MIN_NODES else pbuf[:PARENT_SCAN_CAP]
-    if linear and n >= GRID_MIN_NODES:
+    if linear or n < GRID_MIN_NODES:
         found = _near_reachable_linear(F, n, qx, qy, qz, r, kmax, root_free, key, buf)
     else:
-        found = _near_reachable(F, n, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
+        found = _near_reachable_grid(F, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
     by_length = prm[P_OBJECTIVE] == OBJ_LENGTH
     for b in range(found):
         cur = buf[b]
