@@ -107,6 +107,15 @@ def test_linear_near_set_is_the_k_nearest_reachable_within_the_radius() -> None:
                 F, n, q[0], q[1], q[2], radius, kmax, root_free, np.empty(n), every
             )
             assert every[:got].tolist() == idx.tolist()
+            # grow() reuses the nearest-node scan's keys when the new node lands on the sample
+            key = np.empty(n)
+            start = 1 if root_free else 0
+            rgrrt._nearest_linear(F, start, n, q[0], q[1], q[2], kmax**2, -1, math.inf, key)
+            if root_free:
+                rgrrt._root_key(F, q[0], q[1], q[2], key)
+            again = np.empty(cap, dtype=np.int64)
+            assert rgrrt._collect_near(key, n, radius**2, again) == len(want)
+            assert again[: len(want)].tolist() == buf[: len(want)].tolist()
         assert cap in sizes and min(sizes) < cap  # both the full and the partial list were seen
 
 

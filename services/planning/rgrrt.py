@@ -339,21 +339,13 @@ def _reach_test(
 
 
 @njit(cache=True, nogil=True)
-def _nearest_linear(
-    F: np.ndarray,
-    start: int,
-    n: int,
-    x: float,
-    y: float,
-    z: float,
-    k2: float,
-    best: int,
-    bestd: float,
-    key: np.ndarray,
-) -> int:
-    """Scan of nodes start..n-1: a branch-free pass writes key = d^2 (inf if x is not
-    reachable), then the argmin (first of equals). Twice as fast as testing node by node: the
-    reachability outcomes are random, so every branch on them is mispredicted half the time."""
+def _reach_keys(
+    F: np.ndarray, start: int, n: int, x: float, y: float, z: float, k2: float, key: np.ndarray
+) -> None:
+    """key[j] = |x - p_j|^2 if node j reaches x with one forward arc (u.d > 0 and
+    2|d_perp| <= kmax |d|^2), else inf, for j in start..n-1. Branch-free so that it
+    vectorises: the reachability outcomes are random, so every branch on them is mispredicted
+    half the time (measured 2x slower node by node)."""
     px = F[PX]
     py = F[PY]
     pz = F[PZ]
@@ -368,6 +360,24 @@ def _nearest_linear(
         along = dx * ux[j] + dy * uy[j] + dz * uz[j]
         ok = (along > 0.0) & (4.0 * (d2 - along * along) <= k2 * d2 * d2)
         key[j] = d2 if ok else math.inf
+
+
+@njit(cache=True, nogil=True)
+def _nearest_linear(
+    F: np.ndarray,
+    start: int,
+    n: int,
+    x: float,
+    y: float,
+    z: float,
+    k2: float,
+    best: int,
+    bestd: float,
+    key: np.ndarray,
+) -> int:
+    """Scan of nodes start..n-1: :func:`_reach_keys`, then the argmin (first of equals). Leaves
+    the keys in ``key`` (choose-parent reuses them when the new node lands on the sample)."""
+    _reach_keys(F, start, n, x, y, z, k2, key)
     for j in range(start, n):
         if key[j] < bestd:
             bestd = key[j]
@@ -705,6 +715,37 @@ def _near_reachable_grid(
 
 
 @njit(cache=True, nogil=True)
+def _collect_near(key: np.ndarray, n: int, r2: float, buf: np.ndarray) -> int:
+    """Nodes j < n with 0 < key[j] <= r2 (key: :func:`_reach_keys` of q): all of them in index
+    order if ``buf`` holds n, else the ``buf.shape[0]`` nearest, nearest first."""
+    cap = buf.shape[0]
+    count = 0
+    if n <= cap:
+        for j in range(n):
+            kj = key[j]
+            if 0.0 < kj <= r2:
+                buf[count] = j
+                count += 1
+        return count
+    worst = r2  # key of the last kept node once the list is full
+    for j in range(n):
+        kj = key[j]
+        if not (0.0 < kj <= worst) or (count == cap and kj == worst):
+            continue
+        pos = count if count < cap else cap - 1
+        while pos > 0 and key[buf[pos - 1]] > kj:
+            if pos < cap:
+                buf[pos] = buf[pos - 1]
+            pos -= 1
+        buf[pos] = j
+        if count < cap:
+            count += 1
+        if count == cap:
+            worst = key[buf[cap - 1]]
+    return count
+
+
+@njit(cache=True, nogil=True)
 def _near_reachable_linear(
     F: np.ndarray,
     n: int,
@@ -720,56 +761,23 @@ def _near_reachable_linear(
     """Nodes within ``radius`` of q that reach it with one arc (k <= kmax, phi < pi/2; a
     free-heading root reaches everything): all of them in index order if ``buf`` holds n,
     else the ``buf.shape[0]`` nearest, nearest first. For small trees and thin large ones
-    (where the cell shells of :func:`_near_reachable_grid` visit most nodes anyway): a
-    branch-free pass writes key = d^2 (inf if out of reach), then one pass collects; measured
-    2x faster than the shell scan on a 12,600-node informed tree (the shells chase linked
-    lists through memory)."""
-    r2 = radius * radius
-    k2 = kmax * kmax
-    px = F[PX]
-    py = F[PY]
-    pz = F[PZ]
-    ux = F[UX]
-    uy = F[UY]
-    uz = F[UZ]
-    for j in range(n):
-        dx = qx - px[j]
-        dy = qy - py[j]
-        dz = qz - pz[j]
-        d2 = dx * dx + dy * dy + dz * dz
-        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
-        ok = (along > 0.0) & (d2 <= r2) & (d2 > 0.0) & (4.0 * (d2 - along * along) <= k2 * d2 * d2)
-        key[j] = d2 if ok else math.inf
+    (where the cell shells of :func:`_near_reachable_grid` visit most nodes anyway): the
+    branch-free :func:`_reach_keys` pass, then one collecting pass; measured 2x faster than
+    the shell scan on a 12,600-node informed tree (the shells chase linked lists through
+    memory)."""
+    _reach_keys(F, 0, n, qx, qy, qz, kmax * kmax, key)
     if root_free:
-        dx = qx - px[0]
-        dy = qy - py[0]
-        dz = qz - pz[0]
-        d2 = dx * dx + dy * dy + dz * dz
-        key[0] = d2 if 0.0 < d2 <= r2 else math.inf
-    cap = buf.shape[0]
-    count = 0
-    if n <= cap:
-        for j in range(n):
-            if key[j] < math.inf:
-                buf[count] = j
-                count += 1
-        return count
-    worst = math.inf  # key of the last kept node once the list is full
-    for j in range(n):
-        kj = key[j]
-        if not kj < worst:
-            continue
-        pos = count if count < cap else cap - 1
-        while pos > 0 and key[buf[pos - 1]] > kj:
-            if pos < cap:
-                buf[pos] = buf[pos - 1]
-            pos -= 1
-        buf[pos] = j
-        if count < cap:
-            count += 1
-        if count == cap:
-            worst = key[buf[cap - 1]]
-    return count
+        _root_key(F, qx, qy, qz, key)
+    return _collect_near(key, n, radius * radius, buf)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _root_key(F: np.ndarray, qx: float, qy: float, qz: float, key: np.ndarray) -> None:
+    """A free-heading root reaches every point (straight): its key is its squared distance."""
+    dx = qx - F[PX, 0]
+    dy = qy - F[PY, 0]
+    dz = qz - F[PZ, 0]
+    key[0] = dx * dx + dy * dy + dz * dz
 
 
 @njit(cache=True, nogil=True)
@@ -794,6 +802,7 @@ def _choose_parent(
     pbuf: np.ndarray,
     linear: bool,
     key: np.ndarray,
+    keys_fresh: bool,
 ) -> int:
     """Among nodes within the parent radius that reach q with one admissible arc, the one
     giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
@@ -803,7 +812,8 @@ def _choose_parent(
     Only used once a solution bounds the cost (round 1 stays plain RG-RRT, so both objectives
     share their first solution for a given seed). ``linear``: the tree is thin (see
     :func:`grow`), so large trees too find their candidates by the linear scan (``key``:
-    scratch of at least n floats) instead of the cell shells."""
+    scratch of at least n floats) instead of the cell shells; ``keys_fresh``: ``key`` already
+    holds :func:`_reach_keys` of q for all n nodes (but the root's, if its heading is free)."""
     kmax = prm[P_KMAX]
     cmax = prm[P_CMAX]
     max_len = prm[P_MAX_LEN]
@@ -815,15 +825,22 @@ def _choose_parent(
     ck2 = np.full(m, math.inf)
     count = 0
     buf = pbuf if n < GRID_MIN_NODES else pbuf[:PARENT_SCAN_CAP]
-    if linear or n < GRID_MIN_NODES:
+    if keys_fresh:
+        # the nearest-node scan just wrote the reach keys of this very point
+        if root_free:
+            _root_key(F, qx, qy, qz, key)
+        found = _collect_near(key, n, r * r, buf)
+    elif linear or n < GRID_MIN_NODES:
         found = _near_reachable_linear(F, n, qx, qy, qz, r, kmax, root_free, key, buf)
     else:
         found = _near_reachable_grid(F, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
     by_length = prm[P_OBJECTIVE] == OBJ_LENGTH
+    lb_cost = lb if is_length else 0.0  # informed length search: the rest is at least lb long
     for b in range(found):
         cur = buf[b]
         # a lower bound on the cost through cur (length: the chord; force: the peak so far)
-        # skips the arc and force-chain evaluation of candidates that cannot make the list
+        # skips the arc and force-chain evaluation of candidates that cannot make the list or
+        # cannot stay under the bound (measured: 3 in 4 candidates in small informed trees)
         if by_length:
             dx = qx - F[PX, cur]
             dy = qy - F[PY, cur]
@@ -831,7 +848,7 @@ def _choose_parent(
             low = F[PLEN, cur] + math.sqrt(dx * dx + dy * dy + dz * dz)
         else:
             low = F[COST, cur]
-        if low > cmax * (1.0 + 1e-12) or (count == m and low > ck[m - 1] * (1.0 + 1e-12)):
+        if low + lb_cost > cmax * (1.0 + 1e-12) or (count == m and low > ck[m - 1] * (1.0 + 1e-12)):
             continue
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, cur, qx, qy, qz, root_free)
         if not k <= kmax or length < prm[P_MIN_EDGE]:
@@ -1007,6 +1024,7 @@ def grow(
         it += 1
         goal_e = _sample(rng, prm, entries, root, x, guide)
         best0, bestd0, start0 = _nearest_seed(F, x[0], x[1], x[2], root_free)
+        keys_of_x = False  # key holds _reach_keys of the sample x (a linear scan ran)
         # the grid pays only if its queries visit a minority of the nodes (spread trees); thin
         # trees (informed length search) are scanned linearly, re-probing the grid now and then
         if n >= big and (not linear or it % GRID_PROBE_EVERY == 0):
@@ -1019,6 +1037,7 @@ def grow(
         else:
             j = _nearest_linear(F, start0, n, x[0], x[1], x[2], k2, best0, bestd0, key)
             work += n + 8
+            keys_of_x = True
         if j < 0:
             continue
         if goal_e >= 0:
@@ -1031,12 +1050,14 @@ def grow(
             continue
         if root_free and j == 0 and uniform(rng) < 0.5:
             k, length, ux, uy, uz, nbx, nby, nbz = _root_arc(F, x[0], x[1], x[2], kmax, rng)
+            keys_of_x = False  # the new node is not at the sample
         else:
             k, length, ux, uy, uz, nbx, nby, nbz = _edge(F, j, x[0], x[1], x[2], root_free)
         if not k <= kmax:
             continue
         if max_step > 0.0 and length > max_step:
             length = max_step
+            keys_of_x = False
         if length < min_edge:
             continue
         plen = F[PLEN, j] + length
@@ -1059,7 +1080,7 @@ def grow(
             work += n if n < big else 600
             j = _choose_parent(
                 F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
-                dims, head, nxt, pbuf, linear, key,
+                dims, head, nxt, pbuf, linear, key, keys_of_x,
             )  # fmt: skip
             if j < 0:
                 continue
