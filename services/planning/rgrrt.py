@@ -69,8 +69,11 @@ N_PRM = 32
 
 GRID_MIN_NODES = 1500
 """Below this tree size a linear scan beats walking grid cells (same answers either way)."""
-LINEAR_SCAN_SHARE = 0.25  # grid queries visiting more than this share of nodes: scan linearly
-GRID_PROBE_EVERY = 32  # while scanning linearly, every this-many-th query re-probes the grid
+LINEAR_SCAN_SHARE = 0.1
+"""Grid queries visiting more than this share of the nodes: scan linearly instead. A node
+visited through the cell lists costs ~11 ns, one of the vectorised linear scan ~1.2 ns
+(measured on saved 1,000-10,000-node trees), so the grid pays only below ~1/9."""
+GRID_PROBE_EVERY = 128  # while scanning linearly, every this-many-th query re-probes the grid
 
 OBJ_FORCE = 0.0
 OBJ_LENGTH = 1.0
