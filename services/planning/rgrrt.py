@@ -449,10 +449,16 @@ def _nearest_seed(
     everything (straight), so it is the candidate to beat."""
     if not root_free:
         return -1, math.inf, 0
+    return 0, _root_d2(F, x, y, z), 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _root_d2(F: np.ndarray, x: float, y: float, z: float) -> float:
+    """Squared distance from the root (node 0) to x."""
     dx = x - F[PX, 0]
     dy = y - F[PY, 0]
     dz = z - F[PZ, 0]
-    return 0, dx * dx + dy * dy + dz * dz, 1
+    return dx * dx + dy * dy + dz * dz
 
 
 @njit(cache=True, nogil=True)
@@ -777,10 +783,7 @@ def _near_reachable_linear(
 @njit(cache=True, nogil=True, inline="always")
 def _root_key(F: np.ndarray, qx: float, qy: float, qz: float, key: np.ndarray) -> None:
     """A free-heading root reaches every point (straight): its key is its squared distance."""
-    dx = qx - F[PX, 0]
-    dy = qy - F[PY, 0]
-    dz = qz - F[PZ, 0]
-    key[0] = dx * dx + dy * dy + dz * dz
+    key[0] = _root_d2(F, qx, qy, qz)
 
 
 @njit(cache=True, nogil=True)
