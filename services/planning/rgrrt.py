@@ -326,48 +326,102 @@ def grid_rebuild(
 def _reach_test(
     F: np.ndarray, j: int, x: float, y: float, z: float, k2: float, best: int, bestd: float
 ) -> tuple[int, float]:
+    """(j, its squared distance) if node j reaches x and beats (best, bestd), else the latter."""
+    d2 = _reach_d2(F, j, x, y, z, k2)
+    if d2 < bestd or (d2 == bestd and d2 < math.inf and j < best):
+        return j, d2
+    return best, bestd
+
+
+MIRROR_ROWS = 6
+"""Rows PX..UZ of F, mirrored in float32 (``G``) for the linear scans: half the memory traffic
+of float64 and twice the SIMD lanes (measured 0.40 vs 0.77 ns per node for the reach test on a
+10,000-node informed tree). Distances in float32 carry ~1e-7 relative rounding, so the scans
+find the nearest node up to that rounding; every node a scan returns is re-checked in float64
+(:func:`_reach_d2`), and every edge is computed in float64 before it is used."""
+KEY_INF_BITS = 0x7F800000  # bit pattern of float32 +inf
+
+
+@njit(cache=True, nogil=True)
+def sync_mirror(F: np.ndarray, n: int, G: np.ndarray) -> None:
+    """G[:, :n] = float32(F[PX..UZ, :n]): :func:`grow` calls it on entry, so whatever Python
+    did to the tree in between (prune, polish, drop, reallocation) is reflected; ~2 ns per node,
+    well under 1% of a 10 ms batch."""
+    for r in range(MIRROR_ROWS):
+        for j in range(n):
+            G[r, j] = F[r, j]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _reach_d2(F: np.ndarray, j: int, x: float, y: float, z: float, k2: float) -> float:
+    """|x - p_j|^2 if node j reaches x with one forward arc of curvature <= kmax (u.d > 0 and
+    2|d_perp| <= kmax |d|^2), else inf: the float64 reach test of every scalar query."""
     dx = x - F[PX, j]
     dy = y - F[PY, j]
     dz = z - F[PZ, j]
     d2 = dx * dx + dy * dy + dz * dz
-    if d2 > bestd or (d2 == bestd and j > best):
-        return best, bestd
     along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
-    if along <= 0.0:
-        return best, bestd
-    perp2 = d2 - along * along
-    if 4.0 * perp2 > k2 * d2 * d2:
-        return best, bestd
-    return j, d2
+    if along > 0.0 and 4.0 * (d2 - along * along) <= k2 * d2 * d2:
+        return d2
+    return math.inf
 
 
 @njit(cache=True, nogil=True)
 def _reach_keys(
-    F: np.ndarray, start: int, n: int, x: float, y: float, z: float, k2: float, key: np.ndarray
+    G: np.ndarray, start: int, n: int, x: float, y: float, z: float, k2: float, key: np.ndarray
 ) -> None:
     """key[j] = |x - p_j|^2 if node j reaches x with one forward arc (u.d > 0 and
-    2|d_perp| <= kmax |d|^2), else inf, for j in start..n-1. Branch-free so that it
-    vectorises: the reachability outcomes are random, so every branch on them is mispredicted
-    half the time (measured 2x slower node by node)."""
-    px = F[PX]
-    py = F[PY]
-    pz = F[PZ]
-    ux = F[UX]
-    uy = F[UY]
-    uz = F[UZ]
-    for j in range(start, n):
-        dx = x - px[j]
-        dy = y - py[j]
-        dz = z - pz[j]
+    2|d_perp| <= kmax |d|^2), else inf, for j in start..n-1, in float32 on the mirror ``G``.
+    Branch-free so that it vectorises: the reachability outcomes are random, so every branch on
+    them is mispredicted half the time (measured 2x slower node by node)."""
+    # slices from ``start`` so the loop index runs from 0: with a variable start numba's
+    # negative-index wraparound is not provably dead and LLVM falls back to one-lane loads
+    # (measured 5x slower inside grow())
+    px = G[PX, start:n]
+    py = G[PY, start:n]
+    pz = G[PZ, start:n]
+    ux = G[UX, start:n]
+    uy = G[UY, start:n]
+    uz = G[UZ, start:n]
+    out = key[start:n]
+    xf = np.float32(x)
+    yf = np.float32(y)
+    zf = np.float32(z)
+    k2f = np.float32(k2)
+    zero = np.float32(0.0)
+    four = np.float32(4.0)
+    inf = np.float32(math.inf)
+    for i in range(px.shape[0]):
+        dx = xf - px[i]
+        dy = yf - py[i]
+        dz = zf - pz[i]
         d2 = dx * dx + dy * dy + dz * dz
-        along = dx * ux[j] + dy * uy[j] + dz * uz[j]
-        ok = (along > 0.0) & (4.0 * (d2 - along * along) <= k2 * d2 * d2)
-        key[j] = d2 if ok else math.inf
+        along = dx * ux[i] + dy * uy[i] + dz * uz[i]
+        ok = (along > zero) & (four * (d2 - along * along) <= k2f * d2 * d2)
+        out[i] = d2 if ok else inf
+
+
+@njit(cache=True, nogil=True)
+def _argmin_key(key: np.ndarray, start: int, n: int) -> int:
+    """Index of the smallest key in start..n-1 (first of equals), -1 if all are inf. Non-negative
+    float32 values order like their bit patterns, so (bits << 32 | index) packs key and index
+    into one int64 whose minimum is the answer: an integer reduction, which vectorises (a float
+    argmin with its branch does not; measured 0.2 vs 0.6 ns per node)."""
+    bits = key[start:n].view(np.int32)  # index from 0: see _reach_keys
+    none = np.int64(KEY_INF_BITS) << 32
+    m = none
+    for i in range(bits.shape[0]):
+        v = (np.int64(bits[i]) << 32) | i
+        m = v if v < m else m
+    if m >= none:
+        return -1
+    return start + np.int64(m & 0xFFFFFFFF)
 
 
 @njit(cache=True, nogil=True)
 def _nearest_linear(
     F: np.ndarray,
+    G: np.ndarray,
     start: int,
     n: int,
     x: float,
@@ -378,14 +432,19 @@ def _nearest_linear(
     bestd: float,
     key: np.ndarray,
 ) -> int:
-    """Scan of nodes start..n-1: :func:`_reach_keys`, then the argmin (first of equals). Leaves
-    the keys in ``key`` (choose-parent reuses them when the new node lands on the sample)."""
-    _reach_keys(F, start, n, x, y, z, k2, key)
-    for j in range(start, n):
-        if key[j] < bestd:
-            bestd = key[j]
-            best = j
-    return best
+    """Scan of nodes start..n-1: :func:`_reach_keys`, then the argmin; ``best`` (lower index,
+    squared distance ``bestd``) wins unless a scanned node is strictly nearer. The winner is
+    re-checked in float64 (a float32 rounding at the reach boundary then costs one more argmin,
+    never a wrong node). Leaves the keys in ``key`` (choose-parent reuses them when the new node
+    lands on the sample)."""
+    _reach_keys(G, start, n, x, y, z, k2, key)
+    while True:
+        j = _argmin_key(key, start, n)
+        if j < 0 or not key[j] < bestd:
+            return best
+        if _reach_d2(F, j, x, y, z, k2) < math.inf:
+            return j
+        key[j] = math.inf
 
 
 @njit(cache=True, nogil=True)
@@ -475,19 +534,20 @@ def nearest_reachable(
     head: np.ndarray,
     nxt: np.ndarray,
     key: np.ndarray,
+    G: np.ndarray,
 ) -> int:
     """Index of the nearest node (Euclidean; ties: lowest index) that reaches x with one arc
     of curvature <= kmax and phi < pi/2, or -1. Reachability: u.d > 0 and
     2|d_perp| <= kmax |d|^2. A free-heading root reaches everything (straight).
 
-    Small trees: linear scan (``key``: scratch of at least n floats). Large trees: the node
-    grid (:func:`_nearest_grid`) -- the same answer, far fewer nodes visited when a reachable
-    node is near. :func:`grow` also switches to the linear scan for large trees whose grid
+    Small trees: linear scan on the float32 mirror ``G`` (``key``: float32 scratch of at least
+    n), which finds the nearest up to float32 rounding of the distances. Large trees: the node
+    grid (:func:`_nearest_grid`, float64), far fewer nodes visited when a reachable node is near. :func:`grow` also switches to the linear scan for large trees whose grid
     queries visit most nodes anyway (thin informed trees)."""
     k2 = kmax * kmax
     best, bestd, start = _nearest_seed(F, x, y, z, root_free)
     if n < GRID_MIN_NODES:
-        return _nearest_linear(F, start, n, x, y, z, k2, best, bestd, key)
+        return _nearest_linear(F, G, start, n, x, y, z, k2, best, bestd, key)
     return _nearest_grid(F, start, x, y, z, k2, best, bestd, prm, dims, head, nxt)[0]
 
 
@@ -705,15 +765,11 @@ def _near_reachable_grid(
                     if 0 <= cz < nz:
                         j = head[(cx * ny + cy) * nz + cz]
                         while j >= 0:
-                            dx = qx - F[PX, j]
-                            dy = qy - F[PY, j]
-                            dz = qz - F[PZ, j]
-                            d2 = dx * dx + dy * dy + dz * dz
-                            ok = d2 <= r2 and d2 > 0.0
-                            if ok and not (root_free and j == 0):
-                                along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
-                                ok = along > 0.0 and 4.0 * (d2 - along * along) <= k2 * d2 * d2
-                            if ok:
+                            if root_free and j == 0:
+                                d2 = _root_d2(F, qx, qy, qz)
+                            else:
+                                d2 = _reach_d2(F, j, qx, qy, qz, k2)
+                            if 0.0 < d2 <= r2:
                                 buf[count] = j
                                 count += 1
                                 if count >= cap:
@@ -757,6 +813,7 @@ def _collect_near(key: np.ndarray, n: int, r2: float, buf: np.ndarray) -> int:
 @njit(cache=True, nogil=True)
 def _near_reachable_linear(
     F: np.ndarray,
+    G: np.ndarray,
     n: int,
     qx: float,
     qy: float,
@@ -774,7 +831,7 @@ def _near_reachable_linear(
     branch-free :func:`_reach_keys` pass, then one collecting pass; measured 2x faster than
     the shell scan on a 12,600-node informed tree (the shells chase linked lists through
     memory)."""
-    _reach_keys(F, 0, n, qx, qy, qz, kmax * kmax, key)
+    _reach_keys(G, 0, n, qx, qy, qz, kmax * kmax, key)
     if root_free:
         _root_key(F, qx, qy, qz, key)
     return _collect_near(key, n, radius * radius, buf)
@@ -809,6 +866,7 @@ def _choose_parent(
     linear: bool,
     key: np.ndarray,
     keys_fresh: bool,
+    G: np.ndarray,
 ) -> int:
     """Among nodes within the parent radius that reach q with one admissible arc, the one
     giving q the lowest cost (ties: lower axial force, which keeps later segments cheap),
@@ -837,7 +895,7 @@ def _choose_parent(
             _root_key(F, qx, qy, qz, key)
         found = _collect_near(key, n, r * r, buf)
     elif linear or n < GRID_MIN_NODES:
-        found = _near_reachable_linear(F, n, qx, qy, qz, r, kmax, root_free, key, buf)
+        found = _near_reachable_linear(F, G, n, qx, qy, qz, r, kmax, root_free, key, buf)
     else:
         found = _near_reachable_grid(F, qx, qy, qz, r, kmax, root_free, prm, dims, head, nxt, buf)
     by_length = prm[P_OBJECTIVE] == OBJ_LENGTH
@@ -989,14 +1047,16 @@ def grow(
     nxt: np.ndarray,
     guide: np.ndarray,
     key: np.ndarray,
+    G: np.ndarray,
 ) -> None:
     """Run up to n_iterations RG-RRT iterations (sampled tip positions) or ``max_work`` work
     units (nodes scanned + a collision-check estimate), whichever comes first: the caller
     calibrates work units to wall time, so a batch stays short even as the tree grows.
 
     Writes out = [status, n_nodes, solution node, solution entry, iterations done, work] and
-    stops
-    early on a solution (a node connected to an entry with cost <= c_max) or a full tree.
+    stops early on a solution (a node connected to an entry with cost <= c_max) or a full tree.
+    ``G`` (float32, MIRROR_ROWS x capacity) and ``key`` (float32, capacity) are the linear
+    scans' mirror and scratch; the mirror is rebuilt from F on entry.
     """
     cap = F.shape[1]
     kmax = prm[P_KMAX]
@@ -1023,6 +1083,7 @@ def grow(
     k2 = kmax * kmax
     linear = False
     visited_share = 0.0
+    sync_mirror(F, n, G)
     while it < n_iterations and work < max_work:
         if n >= cap:
             out[0] = ST_FULL
@@ -1041,7 +1102,7 @@ def grow(
             linear = visited_share > LINEAR_SCAN_SHARE
             work += visited + 8
         else:
-            j = _nearest_linear(F, start0, n, x[0], x[1], x[2], k2, best0, bestd0, key)
+            j = _nearest_linear(F, G, start0, n, x[0], x[1], x[2], k2, best0, bestd0, key)
             work += n + 8
             keys_of_x = True
         if j < 0:
@@ -1086,7 +1147,7 @@ def grow(
             work += n if n < big else 600
             j = _choose_parent(
                 F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
-                dims, head, nxt, pbuf, linear, key, keys_of_x,
+                dims, head, nxt, pbuf, linear, key, keys_of_x, G,
             )  # fmt: skip
             if j < 0:
                 continue
@@ -1105,6 +1166,8 @@ def grow(
             fsn, pk,
         )  # fmt: skip
         parent[n] = j
+        for r in range(MIRROR_ROWS):
+            G[r, n] = F[r, n]
         grid_insert(F, n, prm, dims, head, nxt)
         n += 1
         e, _c = try_connect(F, n - 1, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)

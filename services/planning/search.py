@@ -62,7 +62,9 @@ class RgRrtSearch:
         self.dims = np.maximum(1, np.ceil((hi - lo) / cell)).astype(np.int64)
         self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int64)
         self.nxt = np.full(INITIAL_CAPACITY, -1, dtype=np.int64)
-        self.key = np.empty(INITIAL_CAPACITY)  # scratch of the linear nearest-node scan
+        # float32 mirror of positions/directions and scratch keys of the linear scans
+        self.mirror = np.zeros((rgrrt.MIRROR_ROWS, INITIAL_CAPACITY), dtype=np.float32)
+        self.key = np.empty(INITIAL_CAPACITY, dtype=np.float32)
         self.guide = np.zeros((0, 3))
         self.n = 0
         self.out = np.zeros(6, dtype=np.int64)
@@ -104,7 +106,8 @@ class RgRrtSearch:
         self.F = F
         self.parent = parent
         self.nxt = nxt
-        self.key = np.empty(new_cap)
+        self.key = np.empty(new_cap, dtype=np.float32)
+        self.mirror = np.zeros((rgrrt.MIRROR_ROWS, new_cap), dtype=np.float32)  # grow() fills it
         return True
 
     def set_bound(self, c_max: float, reuse: bool) -> None:
@@ -155,7 +158,7 @@ class RgRrtSearch:
             rgrrt.grow(
                 self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
                 p.prm, p.fparams, self.rng, n_iterations, max_work, self.out, self.dims, self.head,
-                self.nxt, self.guide, self.key,
+                self.nxt, self.guide, self.key, self.mirror,
             )  # fmt: skip
             status, n, node, entry, done, work = (int(v) for v in self.out)
             self.n = n
