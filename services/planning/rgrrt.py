@@ -68,11 +68,14 @@ P_GUIDE_SIGMA = 27  # their spread (mm, per axis)
 N_PRM = 32
 
 GRID_MIN_NODES = 1500
-"""Below this tree size a linear scan beats walking grid cells (same answers either way)."""
+"""Below this tree size a linear scan beats walking grid cells (the same node up to float32
+rounding of the distances)."""
 LINEAR_SCAN_SHARE = 0.1
 """Grid queries visiting more than this share of the nodes: scan linearly instead. A node
-visited through the cell lists costs ~11 ns, one of the vectorised linear scan ~1.2 ns
-(measured on saved 1,000-10,000-node trees), so the grid pays only below ~1/9."""
+visited through the cell lists costs ~11 ns, one of the float32 linear scan ~0.6 ns (measured
+inside grow() on saved 10,000-node trees), so node for node the grid pays only below ~1/18;
+end to end 0.05 and 0.1 measured the same (bench/random_spheres.py, 20 environments, 5 s:
+length-planner median per run 220k vs 241k iterations/s), so 0.1 stays."""
 GRID_PROBE_EVERY = 128  # while scanning linearly, every this-many-th query re-probes the grid
 
 OBJ_FORCE = 0.0
@@ -323,6 +326,20 @@ def grid_rebuild(
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _reach_d2(F: np.ndarray, j: int, x: float, y: float, z: float, k2: float) -> float:
+    """|x - p_j|^2 if node j reaches x with one forward arc of curvature <= kmax (u.d > 0 and
+    2|d_perp| <= kmax |d|^2), else inf: the float64 reach test of every scalar query."""
+    dx = x - F[PX, j]
+    dy = y - F[PY, j]
+    dz = z - F[PZ, j]
+    d2 = dx * dx + dy * dy + dz * dz
+    along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
+    if along > 0.0 and 4.0 * (d2 - along * along) <= k2 * d2 * d2:
+        return d2
+    return math.inf
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _reach_test(
     F: np.ndarray, j: int, x: float, y: float, z: float, k2: float, best: int, bestd: float
 ) -> tuple[int, float]:
@@ -350,20 +367,6 @@ def sync_mirror(F: np.ndarray, n: int, G: np.ndarray) -> None:
     for r in range(MIRROR_ROWS):
         for j in range(n):
             G[r, j] = F[r, j]
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _reach_d2(F: np.ndarray, j: int, x: float, y: float, z: float, k2: float) -> float:
-    """|x - p_j|^2 if node j reaches x with one forward arc of curvature <= kmax (u.d > 0 and
-    2|d_perp| <= kmax |d|^2), else inf: the float64 reach test of every scalar query."""
-    dx = x - F[PX, j]
-    dy = y - F[PY, j]
-    dz = z - F[PZ, j]
-    d2 = dx * dx + dy * dy + dz * dz
-    along = dx * F[UX, j] + dy * F[UY, j] + dz * F[UZ, j]
-    if along > 0.0 and 4.0 * (d2 - along * along) <= k2 * d2 * d2:
-        return d2
-    return math.inf
 
 
 @njit(cache=True, nogil=True)
@@ -415,7 +418,7 @@ def _argmin_key(key: np.ndarray, start: int, n: int) -> int:
         m = v if v < m else m
     if m >= none:
         return -1
-    return start + np.int64(m & 0xFFFFFFFF)
+    return start + int(m & 0xFFFFFFFF)
 
 
 @njit(cache=True, nogil=True)
@@ -542,8 +545,9 @@ def nearest_reachable(
 
     Small trees: linear scan on the float32 mirror ``G`` (``key``: float32 scratch of at least
     n), which finds the nearest up to float32 rounding of the distances. Large trees: the node
-    grid (:func:`_nearest_grid`, float64), far fewer nodes visited when a reachable node is near. :func:`grow` also switches to the linear scan for large trees whose grid
-    queries visit most nodes anyway (thin informed trees)."""
+    grid (:func:`_nearest_grid`, float64), far fewer nodes visited when a reachable node is
+    near. :func:`grow` also switches to the linear scan for large trees whose grid queries
+    visit most nodes anyway (thin informed trees)."""
     k2 = kmax * kmax
     best, bestd, start = _nearest_seed(F, x, y, z, root_free)
     if n < GRID_MIN_NODES:
