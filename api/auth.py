@@ -96,7 +96,7 @@ async def authenticate(request: Request) -> Principal:
                 )
             results = results[1:]
         else:
-            rec = ApiKeyStore(request.app.state.redis, k).verify_hash(key_id, secret, results[0])
+            rec = ApiKeyStore.verify_fields(key_id, digest, results[0])
             if rec is None:
                 raise ProblemError(
                     "unauthorized", "the API key is unknown or revoked", headers=challenge

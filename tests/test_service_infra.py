@@ -201,6 +201,13 @@ def test_one_rule_decides_whether_a_stored_key_accepts_a_secret() -> None:
     assert not is_live_match(d, "1765000000.0", d)  # revoked
     assert not is_live_match(None, None, d)  # no such key
     assert not is_live_match(d, None, secret_digest("other"))
+    # the full check on a fetched hash takes the digest the API already computed
+    stored = {"sha256": d, "tenant": "t1", "scopes": "plans:read,plans:write", "created_at": "1"}
+    rec = ApiKeyStore.verify_fields("apikey_0", d, stored)
+    assert rec is not None and rec.tenant == "t1" and rec.scopes == {"plans:read", "plans:write"}
+    assert ApiKeyStore.verify_fields("apikey_0", secret_digest("other"), stored) is None
+    assert ApiKeyStore.verify_fields("apikey_0", d, {**stored, "revoked_at": "2"}) is None
+    assert ApiKeyStore.verify_fields("apikey_0", d, {}) is None
 
 
 def test_rate_limit_429(service_settings: None, tenant: str, api_key: Callable[..., str]) -> None:

@@ -109,10 +109,14 @@ class ApiKeyStore:
             label=h.get("label", ""),
         )
 
-    def verify_hash(self, key_id: str, secret: str, h: dict[str, str]) -> ApiKeyRecord | None:
-        if not h or not is_live_match(h.get("sha256"), h.get("revoked_at"), secret_digest(secret)):
+    @classmethod
+    def verify_fields(cls, key_id: str, digest: str, h: dict[str, str]) -> ApiKeyRecord | None:
+        """The record of a stored key (its Redis hash ``h``, fetched by the caller) if it
+        accepts a secret of this digest (:func:`is_live_match`), else None. Takes the digest,
+        not the secret, so a caller that already hashed the secret does not hash it again."""
+        if not h or not is_live_match(h.get("sha256"), h.get("revoked_at"), digest):
             return None
-        return self._record(key_id, h)
+        return cls._record(key_id, h)
 
     def verify(self, token: str) -> ApiKeyRecord | None:
         parsed = parse_token(token)
@@ -120,7 +124,7 @@ class ApiKeyStore:
             return None
         key_id, secret = parsed
         h: dict[str, str] = self.r.hgetall(self.k.api_key(key_id))  # type: ignore[assignment]
-        return self.verify_hash(key_id, secret, h)
+        return self.verify_fields(key_id, secret_digest(secret), h)
 
     def revoke(self, key_id: str) -> bool:
         if not is_valid_id(key_id, "apikey") or not self.r.exists(self.k.api_key(key_id)):
