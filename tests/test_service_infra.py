@@ -236,3 +236,21 @@ def test_worker_heartbeat_makes_api_ready(
     assert r.status_code == 200, r.text
     assert r.json()["checks"]["redis"] == "ok"
     worker.stop()  # type: ignore[attr-defined]
+
+
+def test_poolless_workers_warm_every_kernel_in_their_main_process() -> None:
+    """solo/threads pools run tasks in the main process (no worker_process_init): it warms the
+    anatomy kernels itself; a prefork parent (or an unknown pool) must not before it forks."""
+    from types import SimpleNamespace
+
+    from celery.concurrency import get_implementation
+
+    from worker.celery_app import tasks_run_in_main_process
+
+    def consumer(pool: str) -> SimpleNamespace:
+        return SimpleNamespace(controller=SimpleNamespace(pool_cls=get_implementation(pool)))
+
+    assert tasks_run_in_main_process(consumer("solo"))
+    assert tasks_run_in_main_process(consumer("threads"))
+    assert not tasks_run_in_main_process(consumer("prefork"))
+    assert not tasks_run_in_main_process(SimpleNamespace())

@@ -190,11 +190,23 @@ def _on_process_init(**_: Any) -> None:
     warmup_numerics()
 
 
+def tasks_run_in_main_process(consumer: Any) -> bool:
+    """True for pools without child processes (solo, threads): their tasks run in the worker's
+    main process, so no ``worker_process_init`` warms the anatomy kernels. Unknown -> False
+    (a prefork parent must not start numba's thread pool before it forks)."""
+    from celery.concurrency.prefork import TaskPool as PreforkPool
+
+    pool_cls = getattr(getattr(consumer, "controller", None), "pool_cls", None)
+    return isinstance(pool_cls, type) and not issubclass(pool_cls, PreforkPool)
+
+
 @signals.worker_ready.connect
 def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     """Heartbeat thread in the worker's main process (stays responsive while a child plans)."""
     s = get_settings()
     consumer = sender
+    if tasks_run_in_main_process(consumer):
+        warmup_numerics()  # before the first heartbeat announces the worker
     try:
         queues = sorted(consumer.app.amqp.queues.consume_from.keys())
     except AttributeError:
