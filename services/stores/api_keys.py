@@ -114,7 +114,7 @@ class ApiKeyStore:
         """The record of a stored key (its Redis hash ``h``, fetched by the caller) if it
         accepts a secret of this digest (:func:`is_live_match`), else None. Takes the digest,
         not the secret, so a caller that already hashed the secret does not hash it again."""
-        if not h or not is_live_match(h.get("sha256"), h.get("revoked_at"), digest):
+        if not is_live_match(h.get("sha256"), h.get("revoked_at"), digest):  # {} -> no sha256
             return None
         return cls._record(key_id, h)
 
