@@ -120,6 +120,7 @@ def _run_one(task: tuple[int, str, float, dict[str, Any]]) -> dict[str, Any]:
         "wall_s": wall,
         "iterations": out.progress.iterations,
         "restarts": out.progress.restarts,
+        "message": out.message,
         "timeline": [
             [s.found_at_s, s.cost.max_normal_force_mN_per_mm, s.cost.length_mm]
             for s in out.solutions
