@@ -94,7 +94,10 @@ def make_problem(
         time_limit_s=budget_s,
         epsilon=1e-4,
         seed=index,
-        options=options,
+        # the detour cap belongs to the force planner; the length planner is the reference
+        options=options
+        if objective == "force"
+        else options.model_copy(update={"max_detour": None}),
     )
 
 
@@ -223,6 +226,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--goal-bias", type=float, default=None)
     ap.add_argument("--objectives", default="force,length")
     ap.add_argument(
+        "--max-detour",
+        type=float,
+        default=None,
+        help="force planner: PlannerOptions.max_detour (e.g. 0.001 = at most 0.1%% longer than "
+        "the shortest plan of a length search run first)",
+    )
+    ap.add_argument(
         "--polish-moves", type=int, default=None, help="PlannerOptions.polish_moves (0 = off)"
     )
     ap.add_argument(
@@ -256,6 +266,8 @@ def main(argv: list[str] | None = None) -> None:
         opts["max_step_mm"] = args.max_step
     if args.goal_bias is not None:
         opts["goal_bias"] = args.goal_bias
+    if args.max_detour is not None:
+        opts["max_detour"] = args.max_detour
     if args.polish_moves is not None:
         opts["polish_moves"] = args.polish_moves
     if args.paper_alg:

@@ -154,6 +154,16 @@ class PlannerOptions(_Model):
     guide_bias: float = Field(default=0.3, ge=0.0, le=1.0)
     """Once a solution exists, this fraction of the sampled tip positions is drawn near it
     (gaussian, 4 mm) so the search refines around the incumbent; 0 = uniform sampling."""
+    max_detour: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Force objective: accept only plans at most (1 + max_detour) times as long as the
+    shortest plan that a length search, run first for ``detour_reference_share`` of the time
+    limit, found (0.001 = 0.1% longer). Trades force reduction where the gentlest route is a
+    detour; the first solution then comes when that search ends. None = no cap (the paper's
+    force planner: the lowest peak force whatever the length)."""
+    detour_reference_share: float = Field(default=0.05, gt=0.0, lt=1.0)
+    """Share of the time limit spent on the length search that sets ``max_detour``'s reference
+    (on the random-sphere benchmark the length planner's plan after 0.2 s is on average 0.024%
+    longer than after 10 s, after 0.05 s 0.1%: 20 environments)."""
     polish_moves: int = Field(default=400, ge=0, le=1_000_000)
     """Random local moves (shift or delete one waypoint) tried on each found plan before it is
     reported, more for plans that took long to find (up to 8x); a move is kept only if every
@@ -182,6 +192,8 @@ class PlanningProblem(_Model):
     def _consistent(self) -> PlanningProblem:
         if self.objective == "force" and self.friction is None:
             raise ValueError("objective 'force' needs friction parameters")
+        if self.objective != "force" and self.options.max_detour is not None:
+            raise ValueError("options.max_detour applies to the force objective only")
         lo, hi = self.workspace.min_mm, self.workspace.max_mm
         for label, p in (
             ("target.position_mm", self.target.position_mm),

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 import time
 
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from bench.random_spheres import make_problem
 from schemas.forcemodel import FrictionParameters
 from schemas.planning import (
     InsertionSite,
@@ -26,7 +28,7 @@ from services.forcemodel.presets import get_preset
 from services.planning import warmup
 from services.planning.anytime import run_anytime
 from services.planning.problem import InvalidProblemError
-from tests.test_planning_support import check_solution
+from tests.test_planning_support import check_solution, improvement_failures
 
 FRICTION = FrictionParameters.from_model(get_preset("shear-double"))
 WS = Workspace(min_mm=(0.0, 0.0, 0.0), max_mm=(100.0, 100.0, 150.0))
@@ -301,3 +303,63 @@ def test_schema_rejects_malformed_problems(bad: dict[str, object]) -> None:
     doc.update(bad)
     with pytest.raises(ValidationError):
         PlanningProblem.model_validate(doc)
+
+
+# ---------------------------------------------------------------- detour cap (max_detour)
+_CAP_RE = re.compile(r"shortest plan ([0-9.]+) mm after [0-9.]+ s .*plans limited to ([0-9.]+) mm")
+
+
+def test_detour_cap_keeps_every_plan_near_the_shortest_plan_found_first() -> None:
+    """Benchmark scene 335: RG-RRT's first plan already takes the gentle route, ~3% longer
+    than the shortest one. Under max_detour = 0.001 every reported plan stays within 0.1% of
+    the reference length search's shortest plan; the plain force planner keeps the detour
+    and, in exchange, a lower peak force."""
+    capped = make_problem(
+        335, "force", 2.0, PlannerOptions(max_detour=0.001, detour_reference_share=0.4)
+    )
+    prog: list[Progress] = []
+    t = time.monotonic()
+    out = run_anytime(capped, on_progress=prog.append)
+    wall = time.monotonic() - t
+    assert wall <= 2.0 + 0.1 and out.progress.elapsed_s <= 2.0 + 0.1
+    m = _CAP_RE.search(out.message)
+    assert m, out.message
+    shortest_mm, cap_mm = float(m[1]), float(m[2])
+    assert cap_mm == pytest.approx(shortest_mm * 1.001, abs=2e-3)
+    assert out.status == "succeeded" and out.solutions
+    assert [s.index for s in out.solutions] == list(range(len(out.solutions)))
+    for s in out.solutions:
+        assert check_solution(s, capped) == [], s.index
+        assert s.objective == "force"
+        assert s.cost.length_mm <= shortest_mm * 1.001 * (1 + 1e-9)
+    assert improvement_failures(out.solutions, "force", capped.epsilon) == []
+    # nothing is reported while the reference search runs (its plans need not lower the force)
+    assert out.solutions[0].found_at_s >= 0.5 * 0.4 * 2.0
+    assert all(p.solution_count == 0 for p in prog if p.elapsed_s < 0.4)
+    assert prog[-1].solution_count == len(out.solutions)
+
+    # the reference is a real length search from the same seed: the first plan of any search
+    # of this scene (shared by both objectives) is the detour, which the cap excludes
+    first = run_anytime(make_problem(335, "length", 0.05, PlannerOptions())).solutions[0]
+    assert shortest_mm <= first.cost.length_mm
+    assert first.cost.length_mm > cap_mm
+    plain = run_anytime(make_problem(335, "force", 2.0, PlannerOptions()))
+    assert plain.solutions[0].segments == first.segments
+    best_plain, best_capped = plain.solutions[-1].cost, out.solutions[-1].cost
+    assert best_plain.length_mm > cap_mm
+    assert best_plain.max_normal_force_mN_per_mm is not None
+    assert best_capped.max_normal_force_mN_per_mm is not None
+    assert best_plain.max_normal_force_mN_per_mm < best_capped.max_normal_force_mN_per_mm
+
+
+def test_detour_cap_is_refused_for_the_length_objective() -> None:
+    with pytest.raises(ValidationError, match="max_detour applies to the force objective"):
+        _problem("length", options=PlannerOptions(max_detour=0.01))
+
+
+def test_detour_cap_cancelled_during_its_reference_search_reports_nothing() -> None:
+    out = run_anytime(
+        _problem("force", 5.0, options=PlannerOptions(max_detour=0.01)), should_cancel=lambda: True
+    )
+    assert out.status == "cancelled" and out.solutions == []
+    assert "reference length search" in out.message

@@ -8,6 +8,7 @@ SPEC's closed-form step with its own two-chain bookkeeping.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -220,3 +221,19 @@ def check_solution(
         if rep is None or abs(f - rep) > 1e-9 * max(1.0, f):
             bad.append(f"force {rep} != recomputed {f}")
     return bad
+
+
+def improvement_failures(solutions: list[Solution], objective: str, eps: float = 0.0) -> list[str]:
+    """Consecutive solutions whose objective value is not lower by the factor 1 + eps (the
+    anytime contract); empty = every solution improves."""
+    values = [
+        float(s.cost.max_normal_force_mN_per_mm or math.inf)
+        if objective == "force"
+        else s.cost.length_mm
+        for s in solutions
+    ]
+    return [
+        f"solution {i}: {b!r} after {a!r}"
+        for i, (a, b) in enumerate(itertools.pairwise(values), start=1)
+        if not (b < a and b <= a / (1.0 + eps) * (1.0 + 1e-12))
+    ]

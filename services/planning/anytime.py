@@ -4,6 +4,10 @@
     while time allows:
         path = ALG(c_max);  c_max = C(path) / (1 + eps);  report path
 
+With ``options.max_detour`` (force objective) a length search runs first and the force
+search then only accepts plans at most (1 + max_detour) times as long as its shortest plan
+(:func:`_run_detour_capped`).
+
 ALG is the native backward RG-RRT (:class:`services.planning.search.RgRrtSearch`) or an OMPL
 planner (:mod:`services.planning.ompl_alg`). Every path is certified independently
 (:func:`services.planning.verify.certify_plan`) before it is reported; one that fails is
@@ -18,6 +22,8 @@ import math
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal, Protocol
+
+import numpy as np
 
 from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
@@ -66,8 +72,6 @@ def _objective_lower_bound(prep: PreparedProblem) -> float:
     """No plan can cost less (used to stop once the optimum is provably reached)."""
     if prep.objective == "force":
         return 0.0
-    import numpy as np
-
     return float(np.min(np.linalg.norm(prep.entries - prep.root[None, :], axis=1)))
 
 
@@ -98,7 +102,136 @@ def run_anytime(
     if mesh_fields is not None:
         # distance grids are built once per anatomy (then cached): not part of the search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
+    if problem.objective == "force" and problem.options.max_detour is not None:
+        return _run_detour_capped(
+            prep, mesh_fields, t0, on_solution, on_progress, should_cancel, initial_cost_bound
+        )
     return _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound).run()
+
+
+def _run_detour_capped(
+    prep: PreparedProblem,
+    mesh_fields: object | None,
+    t0: float,
+    on_solution: Callable[[Solution], None] | None,
+    on_progress: Callable[[Progress], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    initial_cost_bound: float,
+) -> PlanOutcome:
+    """Force objective under a detour cap: a length search (reference) for a share of the
+    time, then the force search with the maximum insertion length lowered to
+    (1 + max_detour) x the shortest plan found.
+
+    Nothing is reported during the reference search (its plans need not respect the cap nor
+    lower the force); when it ends, its gentlest plan within the cap is reported first and
+    the force search must beat it. Without a reference plan the force search runs uncapped.
+    """
+    problem = prep.problem
+    opts = problem.options
+    assert opts.max_detour is not None
+    ref_problem = problem.model_copy(
+        update={
+            "objective": "length",
+            "time_limit_s": opts.detour_reference_share * problem.time_limit_s,
+        }
+    )
+
+    def reference_progress(p: Progress) -> None:
+        assert on_progress is not None  # no plan is reported yet: none is shown
+        on_progress(
+            p.model_copy(
+                update={
+                    "solution_count": 0,
+                    "best_max_normal_force_mN_per_mm": None,
+                    "best_length_mm": None,
+                }
+            )
+        )
+
+    ref = _Runner(
+        prepare(ref_problem, mesh_fields),
+        t0,
+        None,
+        reference_progress if on_progress is not None else None,
+        should_cancel,
+        math.inf,
+    ).run()
+    if ref.status == "cancelled":
+        notes = ["during the detour cap's reference length search", *prep.notes]
+        return _outcome([], ref.progress, True, notes)
+    notes = list(prep.notes)
+    seed: Solution | None = None
+    capped = problem
+    if ref.solutions:
+        shortest_mm = ref.solutions[-1].cost.length_mm
+        cap_mm = min(problem.needle.max_length_mm, shortest_mm * (1.0 + opts.max_detour))
+        within = [s for s in ref.solutions if s.cost.length_mm <= cap_mm]
+        seed = min(within, key=lambda s: float(s.cost.max_normal_force_mN_per_mm or math.inf))
+        needle = problem.needle.model_copy(update={"max_length_mm": cap_mm})
+        capped = problem.model_copy(update={"needle": needle})
+        notes.append(
+            f"detour cap: shortest plan {shortest_mm:.3f} mm after "
+            f"{ref.progress.elapsed_s:.2f} s of length search, plans limited to {cap_mm:.3f} mm "
+            f"(max_detour {opts.max_detour:g})"
+        )
+    else:
+        notes.append("detour cap not applied: the reference length search found no plan")
+    seed_force = (
+        math.inf if seed is None else float(seed.cost.max_normal_force_mN_per_mm or math.inf)
+    )
+    reported: list[Solution] = []
+    if seed is not None and seed_force < initial_cost_bound:
+        first = seed.model_copy(
+            update={"index": 0, "objective": "force", "found_at_s": time.monotonic() - t0}
+        )
+        reported.append(first)
+        if on_solution is not None:
+            on_solution(first)
+    capped_prep = prepare(capped, mesh_fields)
+    t1 = time.monotonic()
+    # the force search gets what is left of the job's time limit (counted from t0)
+    capped_prep.problem = capped.model_copy(
+        update={"time_limit_s": max(1e-3, problem.time_limit_s - (t1 - t0))}
+    )
+    n_head = len(reported)
+
+    def forward(s: Solution) -> None:
+        s = s.model_copy(update={"index": s.index + n_head, "found_at_s": s.found_at_s + t1 - t0})
+        reported.append(s)
+        if on_solution is not None:
+            on_solution(s)
+
+    def forward_progress(p: Progress) -> None:
+        assert on_progress is not None
+        on_progress(_merged_progress(p, ref.progress, t1 - t0, len(reported)))
+
+    runner = _Runner(
+        capped_prep,
+        t1,
+        forward,
+        forward_progress if on_progress is not None else None,
+        should_cancel,
+        min(initial_cost_bound, seed_force),
+    )
+    set_guide = getattr(runner.alg, "set_guide", None)
+    if seed is not None and set_guide is not None:
+        set_guide(np.asarray(seed.points_mm)[::4])  # refine around it (~2 mm apart)
+    out = runner.run()
+    progress = _merged_progress(out.progress, ref.progress, t1 - t0, len(reported))
+    notes += [n for n in runner.notes if n not in notes]
+    return _outcome(reported, progress, out.status == "cancelled", notes)
+
+
+def _merged_progress(p: Progress, ref: Progress, offset_s: float, solutions: int) -> Progress:
+    """Progress of the capped force search counted from the start of the whole job."""
+    return p.model_copy(
+        update={
+            "elapsed_s": p.elapsed_s + offset_s,
+            "iterations": p.iterations + ref.iterations,
+            "restarts": p.restarts + ref.restarts,
+            "solution_count": solutions,
+        }
+    )
 
 
 class _Runner:
@@ -132,6 +265,8 @@ class _Runner:
         self.cert_reserve_s = 0.0
         self.last_found_iteration = 0
         self.polish_s = 0.0
+        self.notes: list[str] = []
+        """Remarks for the outcome's message (set when the run ends)."""
 
     # ------------------------------------------------------------------ helpers
     def elapsed(self) -> float:
@@ -293,29 +428,36 @@ class _Runner:
             close()
         if self.on_progress is not None:
             self.on_progress(progress)
-        n = len(self.solutions)
-        summary = (
-            f"{n} solution(s) in {progress.elapsed_s:.2f} s, {progress.iterations} iterations, "
-            f"{progress.restarts} restart(s)"
-        )
+        self.notes = []
         if self.polish_s > 0.0:
-            summary += f"; {1000 * self.polish_s:.0f} ms polishing plans"
+            self.notes.append(f"{1000 * self.polish_s:.0f} ms polishing plans")
         if self.rejected:
-            summary += f"; {self.rejected} plan(s) rejected by certification"
+            self.notes.append(f"{self.rejected} plan(s) rejected by certification")
         if optimal:
-            summary += "; stopped early: no plan can cost less"
-        if self.prep.notes:
-            summary += "; " + "; ".join(self.prep.notes)
-        status: Literal["succeeded", "no_solution", "cancelled"]
-        if cancelled:
-            status = "cancelled"
-            message = "cancelled: " + summary
-        elif n:
-            status = "succeeded"
-            message = summary
-        else:
-            status = "no_solution"
-            message = "no plan found: " + summary
-        return PlanOutcome(
-            status=status, message=message, solutions=self.solutions, progress=progress
-        )
+            self.notes.append("stopped early: no plan can cost less")
+        self.notes.extend(self.prep.notes)
+        return _outcome(self.solutions, progress, cancelled, self.notes)
+
+
+def _outcome(
+    solutions: list[Solution], progress: Progress, cancelled: bool, notes: list[str]
+) -> PlanOutcome:
+    n = len(solutions)
+    summary = "; ".join(
+        [
+            f"{n} solution(s) in {progress.elapsed_s:.2f} s, {progress.iterations} iterations, "
+            f"{progress.restarts} restart(s)",
+            *notes,
+        ]
+    )
+    status: Literal["succeeded", "no_solution", "cancelled"]
+    if cancelled:
+        status = "cancelled"
+        message = "cancelled: " + summary
+    elif n:
+        status = "succeeded"
+        message = summary
+    else:
+        status = "no_solution"
+        message = "no plan found: " + summary
+    return PlanOutcome(status=status, message=message, solutions=solutions, progress=progress)
