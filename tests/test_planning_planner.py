@@ -337,6 +337,13 @@ def test_detour_cap_keeps_every_plan_near_the_shortest_plan_found_first() -> Non
     assert out.solutions[0].found_at_s >= 0.5 * 0.4 * 2.0
     assert all(p.solution_count == 0 for p in prog if p.elapsed_s < 0.4)
     assert prog[-1].solution_count == len(out.solutions)
+    for p in prog:  # once a plan is out, progress shows the best one reported so far
+        shown = [s for s in out.solutions if s.found_at_s <= p.elapsed_s]
+        assert p.solution_count >= len(shown)
+        if p.solution_count:
+            best = out.solutions[p.solution_count - 1].cost
+            assert p.best_max_normal_force_mN_per_mm == best.max_normal_force_mN_per_mm
+            assert p.best_length_mm == best.length_mm
 
     # the reference is a real length search from the same seed: the first plan of any search
     # of this scene (shared by both objectives) is the detour, which the cap excludes

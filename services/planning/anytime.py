@@ -203,7 +203,7 @@ def _run_detour_capped(
 
     def forward_progress(p: Progress) -> None:
         assert on_progress is not None
-        on_progress(_merged_progress(p, ref.progress, t1 - t0, len(reported)))
+        on_progress(_merged_progress(p, ref.progress, t1 - t0, reported))
 
     runner = _Runner(
         capped_prep,
@@ -217,19 +217,27 @@ def _run_detour_capped(
     if seed is not None and set_guide is not None:
         set_guide(np.asarray(seed.points_mm)[::4])  # refine around it (~2 mm apart)
     out = runner.run()
-    progress = _merged_progress(out.progress, ref.progress, t1 - t0, len(reported))
+    progress = _merged_progress(out.progress, ref.progress, t1 - t0, reported)
     notes += [n for n in runner.notes if n not in notes]
     return _outcome(reported, progress, out.status == "cancelled", notes)
 
 
-def _merged_progress(p: Progress, ref: Progress, offset_s: float, solutions: int) -> Progress:
-    """Progress of the capped force search counted from the start of the whole job."""
+def _merged_progress(
+    p: Progress, ref: Progress, offset_s: float, solutions: list[Solution]
+) -> Progress:
+    """Progress of the capped force search counted from the start of the whole job, its best
+    costs those of the last reported plan (the first one came from the reference search)."""
+    best = solutions[-1].cost if solutions else None
     return p.model_copy(
         update={
             "elapsed_s": p.elapsed_s + offset_s,
             "iterations": p.iterations + ref.iterations,
             "restarts": p.restarts + ref.restarts,
-            "solution_count": solutions,
+            "solution_count": len(solutions),
+            "best_max_normal_force_mN_per_mm": None
+            if best is None
+            else best.max_normal_force_mN_per_mm,
+            "best_length_mm": None if best is None else best.length_mm,
         }
     )
 
