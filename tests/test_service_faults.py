@@ -317,6 +317,10 @@ def test_kill_9_of_the_whole_worker_is_reaped_and_resumed_elsewhere(
             "/v1/plans", json=scene("force", time_limit_s=5, seed=13), headers=fauth
         ).json()
         wait_for(lambda: status(c, fauth, plan["id"])["solution_count"] >= 1, 20, "a solution")
+        # Freeze the doomed worker first: a survivor takes seconds to start on a loaded machine,
+        # and the 5 s job must not finish on the doomed worker meanwhile (CI saw that race).
+        doomed.signal(signal.SIGSTOP)
+        assert status(c, fauth, plan["id"])["status"] == "running"
         survivor = start_worker(queues=("planning",), env=fenv)
         doomed.signal(signal.SIGKILL)  # the whole process group at once
         done = final(c, fauth, plan["id"], 60)
