@@ -129,12 +129,7 @@ def _run_detour_capped(
     problem = prep.problem
     opts = problem.options
     assert opts.max_detour is not None
-    ref_problem = problem.model_copy(
-        update={
-            "objective": "length",
-            "time_limit_s": opts.detour_reference_share * problem.time_limit_s,
-        }
-    )
+    ref_problem = problem.model_copy(update={"objective": "length"})
 
     def reference_progress(p: Progress) -> None:
         assert on_progress is not None  # no plan is reported yet: none is shown
@@ -155,6 +150,7 @@ def _run_detour_capped(
         reference_progress if on_progress is not None else None,
         should_cancel,
         math.inf,
+        time_limit_s=opts.detour_reference_share * problem.time_limit_s,
     ).run()
     if ref.status == "cancelled":
         notes = ["during the detour cap's reference length search", *prep.notes]
@@ -189,10 +185,6 @@ def _run_detour_capped(
             on_solution(first)
     capped_prep = prepare(capped, mesh_fields)
     t1 = time.monotonic()
-    # the force search gets what is left of the job's time limit (counted from t0)
-    capped_prep.problem = capped.model_copy(
-        update={"time_limit_s": max(1e-3, problem.time_limit_s - (t1 - t0))}
-    )
     n_head = len(reported)
 
     def forward(s: Solution) -> None:
@@ -212,10 +204,11 @@ def _run_detour_capped(
         forward_progress if on_progress is not None else None,
         should_cancel,
         min(initial_cost_bound, seed_force),
+        # the force search gets what is left of the job's time limit (counted from t0)
+        time_limit_s=max(1e-3, problem.time_limit_s - (t1 - t0)),
     )
-    set_guide = getattr(runner.alg, "set_guide", None)
-    if seed is not None and set_guide is not None:
-        set_guide(np.asarray(seed.points_mm)[::4])  # refine around it (~2 mm apart)
+    if seed is not None:
+        runner.guide_along(np.asarray(seed.points_mm))  # refine around the plan to beat
     out = runner.run()
     progress = _merged_progress(out.progress, ref.progress, t1 - t0, reported)
     notes += [n for n in runner.notes if n not in notes]
@@ -251,11 +244,13 @@ class _Runner:
         on_progress: Callable[[Progress], None] | None,
         should_cancel: Callable[[], bool] | None,
         initial_cost_bound: float,
+        time_limit_s: float | None = None,
     ) -> None:
         self.prep = prep
         self.problem = prep.problem
         self.t0 = t0
-        self.deadline = t0 + self.problem.time_limit_s
+        self.time_limit_s = prep.problem.time_limit_s if time_limit_s is None else time_limit_s
+        """Search time from ``t0`` (the problem's own limit unless a caller splits it)."""
         self.on_solution = on_solution
         self.on_progress = on_progress
         self.should_cancel = should_cancel
@@ -365,13 +360,17 @@ class _Runner:
         if self.on_solution is not None:
             self.on_solution(sol)
         self.rounds += 1
-        set_guide = getattr(self.alg, "set_guide", None)
-        if set_guide is not None:
-            set_guide(cert.points_mm[::4])  # ~2 mm apart
+        self.guide_along(cert.points_mm)
         self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
         self.since = 0
         self.restart_limit = float(self.restart_base)
         return True
+
+    def guide_along(self, points_mm: np.ndarray) -> None:
+        """Bias later samples toward this plan's polyline (if the ALG supports a guide)."""
+        set_guide = getattr(self.alg, "set_guide", None)
+        if set_guide is not None:
+            set_guide(points_mm[::4])  # ~2 mm apart
 
     # ------------------------------------------------------------------ loop
     def run(self) -> PlanOutcome:
@@ -386,9 +385,7 @@ class _Runner:
         next_progress = self.elapsed() + PROGRESS_INTERVAL_S
         while True:
             now = self.elapsed()
-            if now >= self.problem.time_limit_s - min(
-                self.cert_reserve_s, 0.5 * self.problem.time_limit_s
-            ):
+            if now >= self.time_limit_s - min(self.cert_reserve_s, 0.5 * self.time_limit_s):
                 break
             if self.should_cancel is not None and self.should_cancel():
                 cancelled = True
@@ -405,7 +402,7 @@ class _Runner:
             it0 = alg.iterations
             w0 = getattr(alg, "work", 0)
             t_batch = time.monotonic()
-            remaining = self.problem.time_limit_s - now
+            remaining = self.time_limit_s - now
             target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
             # restarts fall on exact iteration counts, so a seed fixes the whole sequence of
             # solutions (only where the time limit cuts it depends on the machine); the work
