@@ -162,12 +162,19 @@ def summarize(rows: list[dict[str, Any]], checkpoints: list[float]) -> str:
     lines.append(
         f"solved: force planner {solved_f}/{len(envs)}, length planner {solved_l}/{len(envs)}"
     )
-    firsts = [r["timeline"][0][0] for e in envs for r in by_env[e].values() if r["timeline"]]
-    if firsts:
-        lines.append(
-            f"time to first solution: median {1000 * statistics.median(firsts):.2f} ms, "
-            f"p90 {1000 * float(np.percentile(firsts, 90)):.2f} ms, max {1000 * max(firsts):.1f} ms"
-        )
+    for label, objectives in (("", ("force", "length")), (" (force planner)", ("force",))):
+        firsts = [
+            r["timeline"][0][0]
+            for e in envs
+            for obj, r in by_env[e].items()
+            if obj in objectives and r["timeline"]
+        ]
+        if firsts:
+            lines.append(
+                f"time to first solution{label}: median {1000 * statistics.median(firsts):.2f} "
+                f"ms, p90 {1000 * float(np.percentile(firsts, 90)):.2f} ms, "
+                f"max {1000 * max(firsts):.1f} ms"
+            )
     same_first = sum(
         1
         for e in complete

@@ -156,14 +156,16 @@ class PlannerOptions(_Model):
     (gaussian, 4 mm) so the search refines around the incumbent; 0 = uniform sampling."""
     max_detour: float | None = Field(default=None, ge=0.0, le=1.0)
     """Force objective: accept only plans at most (1 + max_detour) times as long as the
-    shortest plan that a length search, run first for ``detour_reference_share`` of the time
-    limit, found (0.001 = 0.1% longer). Trades force reduction where the gentlest route is a
-    detour; the first solution then comes when that search ends. None = no cap (the paper's
-    force planner: the lowest peak force whatever the length)."""
+    shortest plan that a length search (the reference) found (0.001 = 0.1% longer). The
+    reference runs alone for the first 40 ms (its shortest plan is the first solution), then
+    alternates with the force search until it has had ``detour_reference_share`` of the time
+    limit; until then plans may be no longer than its shortest plan so far. Trades force
+    reduction where the gentlest route is a detour. None = no cap (the paper's force planner:
+    the lowest peak force whatever the length)."""
     detour_reference_share: float = Field(default=0.05, gt=0.0, lt=1.0)
-    """Share of the time limit spent on the length search that sets ``max_detour``'s reference
-    (on the random-sphere benchmark the length planner's plan after 0.2 s is on average 0.024%
-    longer than after 10 s, after 0.05 s 0.1%: 20 environments)."""
+    """Share of the time limit given to the length search that sets ``max_detour``'s reference
+    (on the random-sphere benchmark the length planner's plan after 0.04 s is on average
+    0.055% longer than after 10 s, after 0.5 s 0.013%: 89 environments)."""
     polish_moves: int = Field(default=400, ge=0, le=1_000_000)
     """Random local moves (shift or delete one waypoint) tried on each found plan before it is
     reported, more for plans that took long to find (up to 8x); a move is kept only if every

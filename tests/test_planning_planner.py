@@ -6,6 +6,7 @@ import itertools
 import math
 import re
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ from schemas.planning import (
     Workspace,
 )
 from services.forcemodel.presets import get_preset
-from services.planning import warmup
+from services.planning import anytime, warmup
 from services.planning.anytime import run_anytime
 from services.planning.problem import InvalidProblemError
 from tests.test_planning_support import check_solution, improvement_failures
@@ -309,14 +310,25 @@ def test_schema_rejects_malformed_problems(bad: dict[str, object]) -> None:
 _CAP_RE = re.compile(r"shortest plan ([0-9.]+) mm after [0-9.]+ s .*plans limited to ([0-9.]+) mm")
 
 
-def test_detour_cap_keeps_every_plan_near_the_shortest_plan_found_first() -> None:
+def test_detour_cap_keeps_every_plan_near_the_shortest_plan_found_so_far(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """Benchmark scene 335: RG-RRT's first plan already takes the gentle route, ~3% longer
-    than the shortest one. Under max_detour = 0.001 every reported plan stays within 0.1% of
-    the reference length search's shortest plan; the plain force planner keeps the detour
-    and, in exchange, a lower peak force."""
+    than the shortest one. Under max_detour = 0.001 no reported plan is longer than the cap in
+    force when it was reported (the reference length search's shortest plan so far, +0.1% once
+    that search has ended); the plain force planner keeps the detour and, in exchange, a lower
+    peak force."""
     capped = make_problem(
         335, "force", 2.0, PlannerOptions(max_detour=0.001, detour_reference_share=0.4)
     )
+    caps: list[tuple[float, float]] = []  # (when, new maximum insertion length)
+    limit_length = anytime._Runner.limit_length
+
+    def spy(runner: Any, max_length_mm: float) -> None:
+        caps.append((runner.elapsed(), max_length_mm))
+        limit_length(runner, max_length_mm)
+
+    monkeypatch.setattr(anytime._Runner, "limit_length", spy)
     prog: list[Progress] = []
     t = time.monotonic()
     out = run_anytime(capped, on_progress=prog.append)
@@ -326,16 +338,23 @@ def test_detour_cap_keeps_every_plan_near_the_shortest_plan_found_first() -> Non
     assert m, out.message
     shortest_mm, cap_mm = float(m[1]), float(m[2])
     assert cap_mm == pytest.approx(shortest_mm * 1.001, abs=2e-3)
+    # while the reference runs the cap is its shortest plan so far (it only tightens); when it
+    # ends, the detour allowance is added once
+    assert caps and caps[-1][1] == pytest.approx(cap_mm, abs=1e-3)
+    assert all(b[1] < a[1] for a, b in itertools.pairwise(caps[:-1]))
+    assert len(caps) == 1 or caps[-1][1] <= caps[-2][1] * 1.001 * (1 + 1e-12)
     assert out.status == "succeeded" and out.solutions
     assert [s.index for s in out.solutions] == list(range(len(out.solutions)))
     for s in out.solutions:
         assert check_solution(s, capped) == [], s.index
         assert s.objective == "force"
-        assert s.cost.length_mm <= shortest_mm * 1.001 * (1 + 1e-9)
+        in_force = [c for when, c in caps if when <= s.found_at_s]
+        assert in_force, "a plan was reported before the first cap was set"
+        assert s.cost.length_mm <= in_force[-1] * (1 + 1e-9)
     assert improvement_failures(out.solutions, "force", capped.epsilon) == []
-    # nothing is reported while the reference search runs (its plans need not lower the force)
-    assert out.solutions[0].found_at_s >= 0.5 * 0.4 * 2.0
-    assert all(p.solution_count == 0 for p in prog if p.elapsed_s < 0.4)
+    # nothing is reported while the reference search runs alone
+    assert out.solutions[0].found_at_s >= anytime.REFERENCE_HEAD_S
+    assert all(p.solution_count == 0 for p in prog if p.elapsed_s < anytime.REFERENCE_HEAD_S)
     assert prog[-1].solution_count == len(out.solutions)
     for p in prog:  # once a plan is out, progress shows the best one reported so far
         shown = [s for s in out.solutions if s.found_at_s <= p.elapsed_s]

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 
 from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
+from services.planning import rgrrt
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
@@ -44,6 +45,12 @@ MIN_BATCH = 32
 MAX_BATCH = 1 << 20
 POLISH_SIGMA_MM = 2.0
 POLISH_MAX_FACTOR = 8
+REFERENCE_HEAD_S = 0.04
+"""Detour cap: the length search runs alone this long before the force search starts (its
+first plan comes within ~3 ms on the random-sphere scenes; after 30 ms it is within ~0.1% of
+the shortest found in 10 s, on average)."""
+REFERENCE_SLICE_S = 0.02
+"""Detour cap: the two searches then alternate in slices of this length."""
 
 
 class Alg(Protocol):
@@ -118,18 +125,23 @@ def _run_detour_capped(
     should_cancel: Callable[[], bool] | None,
     initial_cost_bound: float,
 ) -> PlanOutcome:
-    """Force objective under a detour cap: a length search (reference) for a share of the
-    time, then the force search with the maximum insertion length lowered to
-    (1 + max_detour) x the shortest plan found.
+    """Force objective under a detour cap: plans at most (1 + max_detour) x the shortest plan
+    that a length search (the reference) has found.
 
-    Nothing is reported during the reference search (its plans need not respect the cap nor
-    lower the force); when it ends, its gentlest plan within the cap is reported first and
-    the force search must beat it. Without a reference plan the force search runs uncapped.
+    The reference searches alone for :data:`REFERENCE_HEAD_S` (longer if it has no plan yet),
+    then alternates with the force search in slices until it has used
+    ``detour_reference_share`` of the time limit. Until then the cap is the reference's
+    shortest plan so far, so a plan reported early ends above the final cap by at most what
+    the reference gained later; when it ends, the cap becomes (1 + max_detour) x its shortest
+    plan. Plans already reported stay. Whenever the cap changes, the gentlest reference plan
+    within it is reported if it beats the best so far (the first is the run's first
+    solution). Without any reference plan the force search runs uncapped.
     """
     problem = prep.problem
     opts = problem.options
     assert opts.max_detour is not None
-    ref_problem = problem.model_copy(update={"objective": "length"})
+    detour = opts.max_detour
+    ref_budget_s = opts.detour_reference_share * problem.time_limit_s
 
     def reference_progress(p: Progress) -> None:
         assert on_progress is not None  # no plan is reported yet: none is shown
@@ -144,88 +156,113 @@ def _run_detour_capped(
         )
 
     ref = _Runner(
-        prepare(ref_problem, mesh_fields),
+        prepare(problem.model_copy(update={"objective": "length"}), mesh_fields),
         t0,
         None,
         reference_progress if on_progress is not None else None,
         should_cancel,
         math.inf,
-        time_limit_s=opts.detour_reference_share * problem.time_limit_s,
-    ).run()
-    if ref.status == "cancelled":
-        notes = ["during the detour cap's reference length search", *prep.notes]
-        return _outcome([], ref.progress, True, notes)
-    notes = list(prep.notes)
-    seed: Solution | None = None
-    capped = problem
-    if ref.solutions:
-        shortest_mm = ref.solutions[-1].cost.length_mm
-        cap_mm = min(problem.needle.max_length_mm, shortest_mm * (1.0 + opts.max_detour))
-        within = [s for s in ref.solutions if s.cost.length_mm <= cap_mm]
-        seed = min(within, key=lambda s: float(s.cost.max_normal_force_mN_per_mm or math.inf))
-        needle = problem.needle.model_copy(update={"max_length_mm": cap_mm})
-        capped = problem.model_copy(update={"needle": needle})
-        notes.append(
-            f"detour cap: shortest plan {shortest_mm:.3f} mm after "
-            f"{ref.progress.elapsed_s:.2f} s of length search, plans limited to {cap_mm:.3f} mm "
-            f"(max_detour {opts.max_detour:g})"
-        )
-    else:
-        notes.append("detour cap not applied: the reference length search found no plan")
-    seed_force = (
-        math.inf if seed is None else float(seed.cost.max_normal_force_mN_per_mm or math.inf)
+        time_limit_s=problem.time_limit_s,
     )
+    ref.start()
+    ref_used_s = 0.0
+
+    def run_reference(until_s: float) -> None:
+        nonlocal ref_used_s
+        started = ref.elapsed()
+        ref.advance(min(until_s, started + ref_budget_s - ref_used_s))
+        ref_used_s += ref.elapsed() - started
+
+    def reference_done() -> bool:
+        return ref.over or ref_used_s >= ref_budget_s
+
+    run_reference(min(REFERENCE_HEAD_S, ref_budget_s))
+    while not ref.solutions and not reference_done():
+        run_reference(ref.elapsed() + REFERENCE_SLICE_S)
+    ref.on_progress = None
+    if ref.cancelled:
+        ref.finish()
+        notes = ["during the detour cap's reference length search", *prep.notes]
+        return _outcome([], _merged_progress(ref.progress(), None, []), True, notes)
+
+    notes = list(prep.notes)
+    shortest_mm = math.inf
+    cap_mm = problem.needle.max_length_mm
     reported: list[Solution] = []
-    if seed is not None and seed_force < initial_cost_bound:
-        first = seed.model_copy(
-            update={"index": 0, "objective": "force", "found_at_s": time.monotonic() - t0}
-        )
-        reported.append(first)
-        if on_solution is not None:
-            on_solution(first)
-    capped_prep = prepare(capped, mesh_fields)
-    t1 = time.monotonic()
-    n_head = len(reported)
 
     def forward(s: Solution) -> None:
-        s = s.model_copy(update={"index": s.index + n_head, "found_at_s": s.found_at_s + t1 - t0})
         reported.append(s)
         if on_solution is not None:
             on_solution(s)
 
     def forward_progress(p: Progress) -> None:
         assert on_progress is not None
-        on_progress(_merged_progress(p, ref.progress, t1 - t0, reported))
+        on_progress(_merged_progress(p, ref.progress(), reported))
 
-    runner = _Runner(
-        capped_prep,
-        t1,
+    force = _Runner(
+        prep,
+        t0,
         forward,
         forward_progress if on_progress is not None else None,
         should_cancel,
-        min(initial_cost_bound, seed_force),
-        # the force search gets what is left of the job's time limit (counted from t0)
-        time_limit_s=max(1e-3, problem.time_limit_s - (t1 - t0)),
+        initial_cost_bound,
     )
-    if seed is not None:
-        runner.guide_along(np.asarray(seed.points_mm))  # refine around the plan to beat
-    out = runner.run()
-    progress = _merged_progress(out.progress, ref.progress, t1 - t0, reported)
-    notes += [n for n in runner.notes if n not in notes]
+
+    def take_reference(n_seen: int, final: bool) -> int:
+        """Set the cap from the reference's plans so far; offer the gentlest within it."""
+        nonlocal shortest_mm, cap_mm
+        new = ref.solutions[n_seen:]
+        if not new and not (final and ref.solutions):
+            return n_seen
+        shortest_mm = min(shortest_mm, ref.solutions[-1].cost.length_mm)
+        # while the reference may still shorten, plans may be no longer than its shortest one
+        # (a plan reported now and later left above the final cap would be a detour that no
+        # capped plan has to beat); the detour allowance is granted once the reference ends
+        allowance = detour if final else 0.0
+        new_cap = min(problem.needle.max_length_mm, shortest_mm * (1.0 + allowance))
+        if new_cap != cap_mm:
+            cap_mm = new_cap
+            force.limit_length(cap_mm)
+        within = [s for s in ref.solutions if s.cost.length_mm <= cap_mm]
+        if within:
+            force.adopt(
+                min(within, key=lambda s: float(s.cost.max_normal_force_mN_per_mm or math.inf))
+            )
+        return len(ref.solutions)
+
+    seen = take_reference(0, reference_done())
+    force.start()
+    while not force.over:
+        if reference_done():
+            force.advance(math.inf)
+            break
+        force.advance(force.elapsed() + REFERENCE_SLICE_S)
+        if force.over:
+            break
+        run_reference(ref.elapsed() + REFERENCE_SLICE_S)
+        seen = take_reference(seen, reference_done())
+    ref.finish()
+    if math.isinf(shortest_mm):
+        notes.append("detour cap not applied: the reference length search found no plan")
+    else:
+        notes.append(
+            f"detour cap: shortest plan {shortest_mm:.3f} mm after {ref_used_s:.2f} s of "
+            f"length search, plans limited to {cap_mm:.3f} mm (max_detour {detour:g})"
+        )
+    out = force.finish()
+    progress = _merged_progress(out.progress, ref.progress(), reported)
+    notes += [n for n in force.notes if n not in notes]
     return _outcome(reported, progress, out.status == "cancelled", notes)
 
 
-def _merged_progress(
-    p: Progress, ref: Progress, offset_s: float, solutions: list[Solution]
-) -> Progress:
-    """Progress of the capped force search counted from the start of the whole job, its best
-    costs those of the last reported plan (the first one came from the reference search)."""
+def _merged_progress(p: Progress, ref: Progress | None, solutions: list[Solution]) -> Progress:
+    """Progress of a capped run: both searches' iterations, the best costs those of the last
+    reported plan (reference plans are not reported as such)."""
     best = solutions[-1].cost if solutions else None
     return p.model_copy(
         update={
-            "elapsed_s": p.elapsed_s + offset_s,
-            "iterations": p.iterations + ref.iterations,
-            "restarts": p.restarts + ref.restarts,
+            "iterations": p.iterations + (0 if ref is None else ref.iterations),
+            "restarts": p.restarts + (0 if ref is None else ref.restarts),
             "solution_count": len(solutions),
             "best_max_normal_force_mN_per_mm": None
             if best is None
@@ -270,6 +307,15 @@ class _Runner:
         self.polish_s = 0.0
         self.notes: list[str] = []
         """Remarks for the outcome's message (set when the run ends)."""
+        # loop state (kept here so that :meth:`advance` can resume)
+        self.lower = _objective_lower_bound(prep)
+        self.cancelled = False
+        self.optimal = False
+        self.over = False
+        self.root_tried = False
+        self.batch = 256
+        self.work_rate = 2e8  # work units per second, re-measured every batch
+        self.next_progress = 0.0
 
     # ------------------------------------------------------------------ helpers
     def elapsed(self) -> float:
@@ -372,29 +418,74 @@ class _Runner:
         if set_guide is not None:
             set_guide(points_mm[::4])  # ~2 mm apart
 
+    def adopt(self, sol: Solution) -> bool:
+        """Report a plan certified elsewhere (the detour cap's length search) if it meets this
+        run's bound and limits; the search then has to beat it. False if it does not."""
+        value = (
+            sol.cost.max_normal_force_mN_per_mm
+            if self.prep.objective == "force"
+            else sol.cost.length_mm
+        )
+        if value is None or not value <= self.c_max():
+            return False
+        if sol.cost.length_mm > self.problem.needle.max_length_mm:
+            return False
+        adopted = sol.model_copy(
+            update={
+                "index": len(self.solutions),
+                "objective": self.prep.objective,
+                "found_at_s": self.elapsed(),
+            }
+        )
+        self.solutions.append(adopted)
+        self.best_cost = value
+        self.best_force = adopted.cost.max_normal_force_mN_per_mm
+        self.best_length = adopted.cost.length_mm
+        if self.on_solution is not None:
+            self.on_solution(adopted)
+        self.rounds += 1
+        self.guide_along(np.asarray(adopted.points_mm))
+        self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
+        self.since = 0
+        self.restart_limit = float(self.restart_base)
+        return True
+
+    def limit_length(self, max_length_mm: float) -> None:
+        """Lower the maximum insertion length from now on (search, pruning, certification);
+        plans already reported stay as they are."""
+        needle = self.problem.needle.model_copy(update={"max_length_mm": max_length_mm})
+        self.problem = self.problem.model_copy(update={"needle": needle})
+        self.prep.problem = self.problem
+        self.prep.prm[rgrrt.P_MAX_LEN] = max_length_mm
+        self.alg.set_bound(self.c_max(), True)
+
     # ------------------------------------------------------------------ loop
     def run(self) -> PlanOutcome:
+        self.start()
+        self.advance(math.inf)
+        return self.finish()
+
+    def start(self) -> None:
+        self.alg.set_bound(self.c_max(), True)
+        self.next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+
+    def advance(self, until_s: float) -> bool:
+        """Search until ``until_s`` (from ``t0``) or the end of the run; True once it has ended
+        (time limit, cancel, or provably optimal). Resumable, so two searches can alternate."""
         alg = self.alg
-        alg.set_bound(self.c_max(), True)
-        lower = _objective_lower_bound(self.prep)
-        cancelled = False
-        optimal = False
-        root_tried = False
-        batch = 256
-        work_rate = 2e8  # work units per second, re-measured every batch
-        next_progress = self.elapsed() + PROGRESS_INTERVAL_S
-        while True:
+        while not self.over and self.elapsed() < until_s:
             now = self.elapsed()
             if now >= self.time_limit_s - min(self.cert_reserve_s, 0.5 * self.time_limit_s):
+                self.over = True
                 break
             if self.should_cancel is not None and self.should_cancel():
-                cancelled = True
+                self.cancelled = self.over = True
                 break
-            if self.best_cost <= lower:
-                optimal = True
+            if self.best_cost <= self.lower:
+                self.optimal = self.over = True
                 break
-            if not root_tried:
-                root_tried = True
+            if not self.root_tried:
+                self.root_tried = True
                 found = alg.try_root()
                 if found is not None:
                     self.handle(found)
@@ -402,19 +493,19 @@ class _Runner:
             it0 = alg.iterations
             w0 = getattr(alg, "work", 0)
             t_batch = time.monotonic()
-            remaining = self.time_limit_s - now
+            remaining = min(self.time_limit_s, until_s) - now
             target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
             # restarts fall on exact iteration counts, so a seed fixes the whole sequence of
             # solutions (only where the time limit cuts it depends on the machine); the work
             # budget only splits batches, it never changes what the search does
             until_restart = max(1, math.ceil(self.restart_limit) - self.since)
-            max_work = max(1000, int(work_rate * target))
-            found = alg.step(min(batch, until_restart), max_work)
+            max_work = max(1000, int(self.work_rate * target))
+            found = alg.step(min(self.batch, until_restart), max_work)
             dt = time.monotonic() - t_batch
             done = alg.iterations - it0
             dw = getattr(alg, "work", 0) - w0
             if dw > 0 and dt > 0.0:
-                work_rate = max(1e6, 0.5 * work_rate + 0.5 * dw / dt)
+                self.work_rate = max(1e6, 0.5 * self.work_rate + 0.5 * dw / dt)
             self.since += done
             if found is not None:
                 self.handle(found)
@@ -423,12 +514,15 @@ class _Runner:
                 self.since = 0
                 self.restart_limit *= 1.0 + self.problem.options.restart_growth
             if done > 0 and dt > 0.0:
-                batch = int(min(MAX_BATCH, max(MIN_BATCH, done / dt * target)))
-            if self.on_progress is not None and self.elapsed() >= next_progress:
+                self.batch = int(min(MAX_BATCH, max(MIN_BATCH, done / dt * target)))
+            if self.on_progress is not None and self.elapsed() >= self.next_progress:
                 self.on_progress(self.progress())
-                next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+                self.next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+        return self.over
+
+    def finish(self) -> PlanOutcome:
         progress = self.progress()
-        close = getattr(alg, "close", None)
+        close = getattr(self.alg, "close", None)
         if close is not None:
             close()
         if self.on_progress is not None:
@@ -438,10 +532,10 @@ class _Runner:
             self.notes.append(f"{1000 * self.polish_s:.0f} ms polishing plans")
         if self.rejected:
             self.notes.append(f"{self.rejected} plan(s) rejected by certification")
-        if optimal:
+        if self.optimal:
             self.notes.append("stopped early: no plan can cost less")
         self.notes.extend(self.prep.notes)
-        return _outcome(self.solutions, progress, cancelled, self.notes)
+        return _outcome(self.solutions, progress, self.cancelled, self.notes)
 
 
 def _outcome(
