@@ -157,7 +157,8 @@ class PlannerOptions(_Model):
     max_detour: float | None = Field(default=None, ge=0.0, le=1.0)
     """Force objective: accept only plans at most (1 + max_detour) times as long as the
     shortest plan that a length search (the reference) found (0.001 = 0.1% longer). The
-    reference runs alone for the first 40 ms (its shortest plan is the first solution), then
+    reference runs alone for at least 40 ms, until its shortest plan gained less than
+    max_detour over the last half of that time (that plan is the first solution), then
     alternates with the force search until it has had ``detour_reference_share`` of the time
     limit; until then plans may be no longer than its shortest plan so far. Trades force
     reduction where the gentlest route is a detour. None = no cap (the paper's force planner:

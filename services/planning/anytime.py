@@ -46,9 +46,9 @@ MAX_BATCH = 1 << 20
 POLISH_SIGMA_MM = 2.0
 POLISH_MAX_FACTOR = 8
 REFERENCE_HEAD_S = 0.04
-"""Detour cap: the length search runs alone this long before the force search starts (its
-first plan comes within ~3 ms on the random-sphere scenes; after 30 ms it is within ~0.1% of
-the shortest found in 10 s, on average)."""
+"""Detour cap: the length search runs alone at least this long before the force search
+starts, then until it has settled (on the random-sphere scenes its first plan comes within
+~3 ms; three in four have settled after 40 ms, nine in ten after 80 ms)."""
 REFERENCE_SLICE_S = 0.02
 """Detour cap: the two searches then alternate in slices of this length."""
 
@@ -128,14 +128,15 @@ def _run_detour_capped(
     """Force objective under a detour cap: plans at most (1 + max_detour) x the shortest plan
     that a length search (the reference) has found.
 
-    The reference searches alone for :data:`REFERENCE_HEAD_S` (longer if it has no plan yet),
-    then alternates with the force search in slices until it has used
-    ``detour_reference_share`` of the time limit. Until then the cap is the reference's
-    shortest plan so far, so a plan reported early ends above the final cap by at most what
-    the reference gained later; when it ends, the cap becomes (1 + max_detour) x its shortest
-    plan. Plans already reported stay. Whenever the cap changes, the gentlest reference plan
-    within it is reported if it beats the best so far (the first is the run's first
-    solution). Without any reference plan the force search runs uncapped.
+    The reference searches alone for at least :data:`REFERENCE_HEAD_S`, until its shortest
+    plan gained less than max_detour over the last half of its time, then alternates with
+    the force search in slices until it has used ``detour_reference_share`` of the time
+    limit. Until then the cap is the reference's shortest plan so far, so a plan reported
+    early ends above the final cap by at most what the reference gained later; when it
+    ends, the cap becomes (1 + max_detour) x its shortest plan. Plans already reported stay.
+    Whenever the cap changes, the gentlest reference plan within it is reported if it beats
+    the best so far (the first is the run's first solution). Without any reference plan the
+    force search runs uncapped.
     """
     problem = prep.problem
     opts = problem.options
@@ -176,8 +177,20 @@ def _run_detour_capped(
     def reference_done() -> bool:
         return ref.over or ref_used_s >= ref_budget_s
 
+    def reference_settled() -> bool:
+        """Its shortest plan gained less than ``max_detour`` over the last half of its time
+        (it runs alone until then: a plan reported before it settles can be left above the
+        final cap, where no capped plan has to beat it)."""
+        if not ref.solutions:
+            return False
+        half_s = 0.5 * ref.elapsed()
+        earlier = [s for s in ref.solutions if s.found_at_s <= half_s]
+        return bool(earlier) and (
+            ref.solutions[-1].cost.length_mm >= earlier[-1].cost.length_mm * (1.0 - detour)
+        )
+
     run_reference(min(REFERENCE_HEAD_S, ref_budget_s))
-    while not ref.solutions and not reference_done():
+    while not reference_done() and not reference_settled():
         run_reference(ref.elapsed() + REFERENCE_SLICE_S)
     ref.on_progress = None
     if ref.cancelled:
