@@ -412,18 +412,22 @@ class _Runner:
             cert=cert,
             kappa_max_per_mm=self.problem.needle.kappa_max_per_mm,
         )
+        self._accept(sol, value, cert.points_mm)
+        return True
+
+    def _accept(self, sol: Solution, value: float, points_mm: np.ndarray) -> None:
+        """Report a certified plan and make it the bound the search must beat."""
         self.solutions.append(sol)
         self.best_cost = value
-        self.best_force = cert.max_normal_force_mN_per_mm
-        self.best_length = cert.length_mm
+        self.best_force = sol.cost.max_normal_force_mN_per_mm
+        self.best_length = sol.cost.length_mm
         if self.on_solution is not None:
             self.on_solution(sol)
         self.rounds += 1
-        self.guide_along(cert.points_mm)
+        self.guide_along(points_mm)
         self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
         self.since = 0
         self.restart_limit = float(self.restart_base)
-        return True
 
     def guide_along(self, points_mm: np.ndarray) -> None:
         """Bias later samples toward this plan's polyline (if the ALG supports a guide)."""
@@ -450,17 +454,7 @@ class _Runner:
                 "found_at_s": self.elapsed(),
             }
         )
-        self.solutions.append(adopted)
-        self.best_cost = value
-        self.best_force = adopted.cost.max_normal_force_mN_per_mm
-        self.best_length = adopted.cost.length_mm
-        if self.on_solution is not None:
-            self.on_solution(adopted)
-        self.rounds += 1
-        self.guide_along(np.asarray(adopted.points_mm))
-        self.alg.set_bound(self.c_max(), self.problem.options.reuse_tree)
-        self.since = 0
-        self.restart_limit = float(self.restart_base)
+        self._accept(adopted, value, np.asarray(adopted.points_mm))
         return True
 
     def limit_length(self, max_length_mm: float) -> None:
