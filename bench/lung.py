@@ -15,6 +15,9 @@ the end of the budget and at a few earlier checkpoints. The paper's lung case: f
 Rows stream to a JSON-lines file (``--out``) so a long run loses nothing; ``--summarize FILE``
 re-prints the summary of such a file.
 
+Tight cases: bench/narrow_slack.py plans examples/lung/narrow_slack.json, 20 transbronchial
+scenes proven feasible with 0.05-0.5 mm of vessel slack near the entry.
+
 Examples:
     .venv/bin/python bench/lung.py --runs 5 --time-limit 5
     .venv/bin/python bench/lung.py --runs 5 --time-limit 5 --scene examples/lung/transbronchial.json
@@ -79,7 +82,10 @@ def _init_worker(scene_path: str, grid_cache: str) -> None:
     problem, anatomy, _ = load_scene(
         Path(scene_path), time_limit_s=None, objective=None, parameter_set=None, seed=None
     )
-    _WORKER.update(problem=problem, anatomy=anatomy, grid_cache=grid_cache, scene=scene_path)
+    from services.stores.prepared import LocalPreparedCache
+
+    prepared = LocalPreparedCache(grid_cache, 8 * 1024**3).get_or_prepare(anatomy)
+    _WORKER.update(problem=problem, anatomy=anatomy, prepared=prepared, scene=scene_path)
 
 
 def _run_one(task: tuple[int, int, str, float]) -> dict[str, Any]:
@@ -93,7 +99,7 @@ def _run_one(task: tuple[int, int, str, float]) -> dict[str, Any]:
     t0 = time.monotonic()
     row: dict[str, Any] = {"phantom": phantom_seed, "run": run, "objective": objective}
     try:
-        out = run_anytime(problem, _WORKER["anatomy"], grid_cache_dir=_WORKER["grid_cache"])
+        out = run_anytime(problem, _WORKER["anatomy"], prepared=_WORKER["prepared"])
     except InvalidProblemError as exc:
         row.update(status="invalid", message=exc.message, solutions=[], wall_s=0.0)
         return row

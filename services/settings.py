@@ -44,6 +44,17 @@ class Settings(BaseSettings):
     # --- Local files -----------------------------------------------------------------------
     data_dir: Path = Field(default_factory=_default_data_dir)
     embedded_redis_port: int = Field(default=0, ge=0, le=65535, description="0 = any free port")
+    prepared_cache_max_bytes: int = Field(
+        default=4 * 1024**3,
+        ge=0,
+        description="local disk copies of prepared anatomies, least recently used evicted past it",
+    )
+    anatomy_grid_nodes: int = Field(
+        default=16_000_000,
+        ge=100_000,
+        le=64_000_000,
+        description="distance-grid nodes over an anatomy's extent (4 bytes per node and field)",
+    )
 
     # --- HTTP --------------------------------------------------------------------------------
     host: str = "127.0.0.1"
@@ -121,8 +132,8 @@ class Settings(BaseSettings):
         return job_time_limit_s + self.task_soft_margin_s + self.task_hard_grace_s
 
     @property
-    def grid_cache_dir(self) -> Path:
-        return self.data_dir / "grids"
+    def prepared_cache_dir(self) -> Path:
+        return self.data_dir / "prepared"
 
     @property
     def redis_dir(self) -> Path:

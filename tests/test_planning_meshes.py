@@ -76,7 +76,7 @@ def test_plan_leaves_the_airway_within_the_exemption_and_keeps_clear_of_the_vess
     anatomy: Anatomy, tmp_path: Path
 ) -> None:
     problem = _problem(5.0)
-    out = run_anytime(problem, anatomy, grid_cache_dir=str(tmp_path))
+    out = run_anytime(problem, anatomy)
     assert out.status == "succeeded", out.message
     assert out.solutions
     assert out.progress.elapsed_s <= problem.time_limit_s + 0.1  # incl. the last certification
@@ -109,14 +109,14 @@ def test_without_exemption_the_wall_start_is_refused_clearly(
     anatomy: Anatomy, tmp_path: Path
 ) -> None:
     with pytest.raises(InvalidProblemError) as exc:
-        run_anytime(_problem(0.0), anatomy, grid_cache_dir=str(tmp_path))
+        run_anytime(_problem(0.0), anatomy)
     assert "insertion point" in exc.value.message and "airway" in exc.value.message
 
 
 def test_target_inside_an_obstacle_mesh_is_refused(anatomy: Anatomy, tmp_path: Path) -> None:
     problem = _problem(5.0).model_copy(update={"target": Target(position_mm=(58.0, 48.0, 50.0))})
     with pytest.raises(InvalidProblemError) as exc:
-        run_anytime(problem, anatomy, grid_cache_dir=str(tmp_path))
+        run_anytime(problem, anatomy)
     assert "target" in exc.value.message and "vessel" in exc.value.message
 
 
@@ -124,5 +124,5 @@ def test_unknown_entry_structure_is_refused(anatomy: Anatomy, tmp_path: Path) ->
     doc = _problem(5.0).model_dump()
     doc["insertion"]["entry_structure"] = "bronchus"
     with pytest.raises(InvalidProblemError) as exc:
-        run_anytime(PlanningProblem.model_validate(doc), anatomy, grid_cache_dir=str(tmp_path))
+        run_anytime(PlanningProblem.model_validate(doc), anatomy)
     assert "bronchus" in exc.value.message

@@ -122,8 +122,8 @@ def test_no_moves_or_an_invalid_chain_gives_nothing() -> None:
     # a waypoint behind the tip: no forward arc of the needle reaches it
     behind = (p.root + 5.0 * p.approach)[None, :]
     args = dict(
-        entries=p.entries, spheres=p.spheres_eff, gmeta=p.gmeta, gorigin=p.gorigin,
-        gvals=p.gvals, prm=p.prm, fparams=p.fparams, rng=search.rng, n_moves=50,
+        entries=p.entries, spheres=p.spheres_eff, mesh=p.mesh, prm=p.prm, fparams=p.fparams,
+        rng=search.rng, n_moves=50,
         sigma_mm=2.0, by_force=False,
     )  # fmt: skip
     assert polish_chain(root, behind, **args) is None  # type: ignore[arg-type]
@@ -146,8 +146,8 @@ def test_a_straight_chain_in_free_space_only_gets_shorter_by_deleting_waypoints(
     )
     line = prep.root[None, :] + np.linspace(0.2, 0.8, 4)[:, None] * (prep.entries[0] - prep.root)
     res = polish_chain(
-        root, line, entries=prep.entries, spheres=prep.spheres_eff, gmeta=prep.gmeta,
-        gorigin=prep.gorigin, gvals=prep.gvals, prm=prep.prm, fparams=prep.fparams,
+        root, line, entries=prep.entries, spheres=prep.spheres_eff, mesh=prep.mesh, prm=prep.prm,
+        fparams=prep.fparams,
         rng=search.rng, n_moves=500, sigma_mm=2.0, by_force=False,
     )  # fmt: skip
     # nothing is shorter than the straight line, so no move is ever accepted

@@ -45,7 +45,7 @@ problem, anatomy, _ = load_scene(
     parameter_set=None, seed=None,
 )
 with tempfile.TemporaryDirectory() as grids:
-    counts["lung"] = len(run_anytime(problem, anatomy, grid_cache_dir=grids).solutions)
+    counts["lung"] = len(run_anytime(problem, anatomy).solutions)
 print(json.dumps({"compiled": compiled, "solutions": counts}))
 """
 

@@ -216,12 +216,16 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     keys = get_keys()
 
     def loop() -> None:
+        beats = 0
         while not _heartbeat_stop.is_set():
             try:
                 worker_store.beat(client, keys, hostname, queues, s.worker_heartbeat_ttl_s)
                 _reap(client, keys, s.worker_heartbeat_ttl_s, queues)
+                if beats % SWEEP_EVERY_BEATS == 0:
+                    _sweep_prepared(client)
             except Exception as exc:  # Redis restarting: keep trying, readiness follows
                 log.warning("heartbeat failed: %s", type(exc).__name__)
+            beats += 1
             _heartbeat_stop.wait(s.worker_heartbeat_s)
         with contextlib.suppress(Exception):
             worker_store.forget(client, keys, hostname)
@@ -230,6 +234,29 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     _heartbeat_thread = threading.Thread(target=loop, name="capstan-heartbeat", daemon=True)
     _heartbeat_thread.start()
     log.info("worker ready: %s queues=%s", hostname, ",".join(queues))
+
+
+SWEEP_EVERY_BEATS = 5
+"""Every this many heartbeats, this machine's copies of deleted anatomies are removed."""
+
+
+def _sweep_prepared(client: Any) -> None:
+    """Delete local copies of prepared anatomies whose anatomy no longer exists."""
+    from services.stores.anatomies import AnatomyStore
+    from services.stores.prepared import LocalPreparedCache
+
+    s = get_settings()
+    anatomies = AnatomyStore(client, client)
+
+    def exists(owner: str) -> bool:
+        tenant, _, anatomy_id = owner.partition(".")
+        if tenant == "hash":
+            return True  # a scene planned from files, not an uploaded anatomy
+        return anatomies.get(tenant, anatomy_id) is not None
+
+    removed = LocalPreparedCache(s.prepared_cache_dir, s.prepared_cache_max_bytes).sweep(exists)
+    if removed:
+        log.info("removed %d local prepared-anatomy file(s) of deleted anatomies", removed)
 
 
 def _reap(client: Any, keys: Any, ttl_s: float, queues: list[str]) -> None:

@@ -24,6 +24,7 @@ from services.settings import get_settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
 from services.stores.plans import PlanStore
+from services.stores.prepared import LocalPreparedCache, PreparedStore
 from worker.celery_app import celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.planning")
@@ -63,10 +64,46 @@ def load_anatomy(tenant: str, anatomy_id: str) -> Any:
     return _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
 
 
+def preparation_parameters() -> Any:
+    from services.anatomy.prepared import PreparationParameters
+
+    return PreparationParameters(grid_nodes=get_settings().anatomy_grid_nodes)
+
+
+def prepared_store() -> PreparedStore:
+    s = get_settings()
+    return PreparedStore(
+        worker_redis(binary=True),
+        LocalPreparedCache(s.prepared_cache_dir, s.prepared_cache_max_bytes),
+    )
+
+
+def load_prepared(tenant: str, anatomy_id: str, anatomy: Any) -> tuple[Any, str]:
+    """The anatomy's stored preparation (local copy, else the shared one); built and stored
+    here only when neither exists (an anatomy prepared by an older version). Returns it with
+    where it came from, for the job's notes."""
+    from services.anatomy.prepared import prepare_anatomy, to_bytes
+
+    params = preparation_parameters()
+    key = params.key(anatomy.content_hash)
+    store = prepared_store()
+    prepared = store.get(tenant, anatomy_id, key)
+    if prepared is not None:
+        return prepared, "stored"
+    prepared = prepare_anatomy(anatomy, params)
+    store.put(tenant, anatomy_id, key, to_bytes(prepared))
+    if AnatomyStore(worker_redis(), worker_redis(binary=True)).get(tenant, anatomy_id) is None:
+        store.delete(tenant, anatomy_id)  # deleted meanwhile: keep nothing of it
+    return prepared, "built"
+
+
 @celery_app.task(name=PREPARE_ANATOMY, acks_late=True, reject_on_worker_lost=True)
 def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
-    """Off the request path: re-parse the stored meshes and pre-build what planning needs."""
+    """Off the request path: parse the stored meshes, prepare them for planning (distance
+    grid + exact triangle hierarchy) and store the result where every worker finds it."""
     from services.anatomy.ingest import MeshValidationError
+    from services.anatomy.prepared import prepare_anatomy as prepare
+    from services.anatomy.prepared import to_bytes
 
     store = AnatomyStore(worker_redis(), worker_redis(binary=True))
     rec = store.get(tenant, anatomy_id)
@@ -74,7 +111,11 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
         return "skipped"
     try:
         anatomy = _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
-        grid = _prebuild_grid(anatomy)
+        params = preparation_parameters()
+        prepared = prepare(anatomy, params)
+        data = to_bytes(prepared)
+        fields = prepared_store()
+        fields.put(tenant, anatomy_id, params.key(anatomy.content_hash), data)
     except MeshValidationError as exc:
         store.set_status(tenant, anatomy_id, "failed", error=exc.message)
         return "failed"
@@ -84,26 +125,18 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
             tenant, anatomy_id, "failed", error=f"internal error ({type(exc).__name__})"
         )
         return "failed"
-    store.set_status(tenant, anatomy_id, "ready", grid=grid)
-    return "ready"
-
-
-def _prebuild_grid(anatomy: Any) -> dict[str, Any]:
-    """Warm the local distance-grid cache when the planner offers a default grid builder."""
-    try:
-        from services.planning import meshes
-    except ImportError:
-        return {"prebuilt": False}
-    fn = getattr(meshes, "prebuild_grid", None)
-    if fn is None:
-        return {"prebuilt": False}
-    grid = fn(anatomy, cache_dir=str(get_settings().grid_cache_dir))
-    return {
-        "prebuilt": True,
-        "spacing_mm": float(grid.spacing_mm),
-        "shape": list(grid.shape),
-        "build_seconds": round(float(grid.build_seconds), 3),
+    summary = {
+        "prepared": True,
+        "spacing_mm": round(float(prepared.grid.spacing_mm), 4),
+        "shape": list(prepared.grid.shape),
+        "triangles": int(prepared.index.triangles.shape[0]),
+        "bytes": len(data),
+        "build_seconds": round(float(prepared.build_seconds), 3),
     }
+    if not store.set_status(tenant, anatomy_id, "ready", grid=summary):
+        fields.delete(tenant, anatomy_id)  # deleted while it was being prepared
+        return "skipped"
+    return "ready"
 
 
 @dataclass
@@ -240,7 +273,10 @@ class PlanJob:
         try:
             problem = PlanningProblem.model_validate_json(plan.problem_json)
             problem = problem.model_copy(update={"time_limit_s": remaining_s})
-            anatomy = load_anatomy(self.tenant, plan.anatomy_id) if plan.anatomy_id else None
+            anatomy = prepared = None
+            if plan.anatomy_id:
+                anatomy = load_anatomy(self.tenant, plan.anatomy_id)
+                prepared, _source = load_prepared(self.tenant, plan.anatomy_id, anatomy)
             outcome = run_anytime(
                 problem,
                 anatomy,
@@ -248,7 +284,7 @@ class PlanJob:
                 on_progress=self.on_progress,
                 should_cancel=self.flags.should_stop,
                 initial_cost_bound=started.best_cost if started.best_cost is not None else math.inf,
-                grid_cache_dir=str(self.settings.grid_cache_dir),
+                prepared=prepared,
             )
         except InvalidProblemError as exc:
             finish("failed", f"the problem cannot be planned: {exc.message}")

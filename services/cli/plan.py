@@ -185,7 +185,10 @@ def plan_command(
     seed: Annotated[int | None, typer.Option("--seed", help="random seed")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="RESULT.json")] = None,
     grid_cache: Annotated[
-        Path | None, typer.Option("--grid-cache", help="directory for cached distance grids")
+        Path | None,
+        typer.Option(
+            "--grid-cache", help="directory for prepared anatomies (reused by later runs)"
+        ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress output")] = False,
     plots: Annotated[
@@ -221,6 +224,13 @@ def plan_command(
     t_warm = warmup()
     if t_warm > 2.0:
         log(f"compiled planner kernels in {t_warm:.1f} s (cached for next runs)")
+    prepared = None
+    if anatomy is not None and grid_cache is not None:
+        from services.settings import get_settings
+        from services.stores.prepared import LocalPreparedCache
+
+        cache = LocalPreparedCache(grid_cache, get_settings().prepared_cache_max_bytes)
+        prepared = cache.get_or_prepare(anatomy)
 
     solutions: list[Solution] = []
     interrupted = {"flag": False}
@@ -305,7 +315,7 @@ def plan_command(
                 on_solution=on_solution,
                 on_progress=on_progress,
                 should_cancel=lambda: interrupted["flag"],
-                grid_cache_dir=str(grid_cache) if grid_cache is not None else None,
+                prepared=prepared,
             )
         finally:
             if live is not None:

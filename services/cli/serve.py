@@ -151,7 +151,7 @@ class Stack:
             self.embedded = EmbeddedRedis(s.redis_dir, port=s.embedded_redis_port, host="127.0.0.1")
             self.redis_url = self.embedded.start()
             _err(f"redis: {self.redis_url} (embedded, AOF in {s.redis_dir})")
-        s.grid_cache_dir.mkdir(parents=True, exist_ok=True)
+        s.prepared_cache_dir.mkdir(parents=True, exist_ok=True)
         worker = self._spawn(
             "worker",
             [

@@ -57,8 +57,8 @@ def warmup(*, meshes: bool = True) -> float:
         # compile the polishing kernels (the chain need not be valid for that)
         polish_chain(
             search.F[:, 0].copy(), 0.5 * (prep.root + prep.entries[0])[None, :],
-            entries=prep.entries, spheres=prep.spheres_eff, gmeta=prep.gmeta,
-            gorigin=prep.gorigin, gvals=prep.gvals, prm=prep.prm, fparams=prep.fparams,
+            entries=prep.entries, spheres=prep.spheres_eff, mesh=prep.mesh, prm=prep.prm,
+            fparams=prep.fparams,
             rng=search.rng, n_moves=4, sigma_mm=1.0, by_force=objective == "force",
         )  # fmt: skip
         search.drop(max(1, search.n - 1)) if search.n > 1 else None
@@ -90,7 +90,6 @@ def warmup_meshes() -> float:
     """Compile the anatomy kernels (distance grids, containment) by preparing a tiny
     two-structure anatomy, an obstacle sphere inside a boundary box; returns seconds spent.
     Runs numba's parallel thread pool: call it in the process that will run the jobs."""
-    import tempfile
     import time
 
     import numpy as np
@@ -100,6 +99,8 @@ def warmup_meshes() -> float:
     from services.anatomy.ingest import Anatomy, load_mesh
     from services.anatomy.kernels import winding_number
     from services.planning.meshes import MeshFields
+    from services.planning.problem import prepare
+    from services.planning.search import RgRrtSearch
 
     t0 = time.monotonic()
     problem = PlanningProblem(
@@ -122,8 +123,8 @@ def warmup_meshes() -> float:
         load_mesh(stl(obstacle), "o.stl", role="obstacle", structure="o", max_triangles=10_000),
         load_mesh(stl(boundary), "b.stl", role="boundary", structure="b", max_triangles=10_000),
     ]
-    with tempfile.TemporaryDirectory(prefix="capstan-warmup-") as cache_dir:
-        MeshFields.build(Anatomy.from_structures(structures), problem, cache_dir=cache_dir)
+    fields = MeshFields.build(Anatomy.from_structures(structures), problem)
+    RgRrtSearch(prepare(problem, fields), 0).step(200)
     # containment tests of certification and the API (writable C arrays, unlike the grid's)
     triangles = np.array(obstacle.triangles, dtype=np.float64)  # a writable copy
     winding_number(triangles, np.zeros(3))

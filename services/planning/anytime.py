@@ -26,7 +26,9 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 
 from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
+from services.anatomy.prepared import PreparedAnatomy
 from services.planning import rgrrt
+from services.planning.meshes import MeshFields
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
@@ -90,20 +92,19 @@ def run_anytime(
     on_progress: Callable[[Progress], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     initial_cost_bound: float = math.inf,
-    grid_cache_dir: str | None = None,
+    prepared: PreparedAnatomy | None = None,
 ) -> PlanOutcome:
     """Plan until the time limit; report each strictly improved certified solution.
 
-    The time limit (and ``found_at_s``) counts from the end of preparation: building an
-    anatomy's distance grid (seconds, once per anatomy; cached in ``grid_cache_dir``) is not
-    search time. Raises :class:`InvalidProblemError` for scenes that cannot be planned.
+    The time limit (and ``found_at_s``) counts from the end of preparation: ``prepared`` is
+    the anatomy's stored preparation (:mod:`services.anatomy.prepared`, built at upload); when
+    it is not given it is built here first, which takes seconds and is not search time.
+    Raises :class:`InvalidProblemError` for scenes that cannot be planned.
     """
     t_prep = time.monotonic()
-    mesh_fields = None
+    mesh_fields: MeshFields | None = None
     if anatomy is not None and len(anatomy.structures) > 0:
-        from services.planning.meshes import MeshFields
-
-        mesh_fields = MeshFields.build(anatomy, problem, cache_dir=grid_cache_dir)
+        mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared)
     prep = prepare(problem, mesh_fields)
     t0 = time.monotonic()
     if mesh_fields is not None:
@@ -118,7 +119,7 @@ def run_anytime(
 
 def _run_detour_capped(
     prep: PreparedProblem,
-    mesh_fields: object | None,
+    mesh_fields: MeshFields | None,
     t0: float,
     on_solution: Callable[[Solution], None] | None,
     on_progress: Callable[[Progress], None] | None,

@@ -1,19 +1,18 @@
-"""Triangle-mesh anatomy for the planner: conservative grids for the search, fcl for certification.
+"""Triangle-mesh anatomy for the planner: a prepared anatomy for the search, fcl for certification.
 
-The search reads certified lower bounds of signed distances from one regular grid
-(:mod:`services.anatomy.sdf`): it may reject a free edge, never accept a colliding one. Every
-plan is then certified exactly against the meshes (:class:`services.anatomy.certify.Certifier`).
+The search checks arcs against the anatomy's prepared fields (:mod:`services.anatomy.prepared`):
+a conservative grid where it is decisive, exact triangle distances near the surfaces
+(:mod:`services.planning.collision`). Every plan is then certified exactly against the
+meshes (:class:`services.anatomy.certify.Certifier`).
 
-Fields and rules (issue 8): obstacles keep ``radius + clearance`` from the centreline
-everywhere; the entry structure (kept in its own field) and the boundary (stay inside, e.g. the
-pleura, centreline at least one needle radius inside) are ignored along the first
-``exemption_length_mm`` of the path, when an entry structure is named.
+Rules: obstacles keep ``radius + clearance`` from the centreline everywhere; when an entry
+structure is named, it and the boundary (stay inside, e.g. the pleura, centreline at least
+one needle radius inside) are ignored along the first ``exemption_length_mm`` of the path.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass
 
@@ -22,36 +21,49 @@ import numpy as np
 from schemas.planning import PlanningProblem
 from services.anatomy.certify import Certifier
 from services.anatomy.ingest import Anatomy
-from services.anatomy.sdf import DistanceGrid, build_distance_grid, get_or_build_grid
-from services.planning import rgrrt
-from services.planning.problem import PLANNER_MARGIN_MM, InvalidProblemError
-from services.planning.verify import StructureClearanceResult
+from services.anatomy.prepared import PreparedAnatomy, prepare_anatomy
+from services.planning.collision import (
+    EXEMPT_EXACT,
+    EXEMPT_SKIP,
+    N_META,
+    MeshArrays,
+)
+from services.planning.problem import (
+    PLANNER_MARGIN_MM,
+    InvalidProblemError,
+    StructureClearanceResult,
+)
 
-__all__ = ["GRID_TARGET_NODES", "MeshFields", "choose_spacing_mm"]
+__all__ = ["CLIP_PAD_MM", "MeshFields"]
 
-GRID_TARGET_NODES = 16_000_000
-"""Grid resolution: about this many nodes over the workspace (64 MB per float32 field)."""
-MIN_SPACING_MM = 0.4
-GRID_PAD_MM = 2.0
+CLIP_PAD_MM = 2.0
+"""The grid is clipped to the workspace plus this margin (points beyond it stay certified:
+a lookup outside the grid loses its distance to the grid)."""
 
 
-def choose_spacing_mm(lo: np.ndarray, hi: np.ndarray) -> float:
-    volume = float(np.prod(hi - lo))
-    return max(MIN_SPACING_MM, (volume / GRID_TARGET_NODES) ** (1.0 / 3.0))
+def _clip_range(lo_mm: float, hi_mm: float, origin_mm: float, spacing_mm: float, n: int) -> slice:
+    i0 = math.floor((lo_mm - origin_mm) / spacing_mm)
+    i1 = math.ceil((hi_mm - origin_mm) / spacing_mm)
+    i0 = min(max(i0, 0), n - 2)
+    i1 = min(max(i1, i0 + 1), n - 1)
+    return slice(i0, i1 + 1)
 
 
 @dataclass
 class MeshFields:
+    """One anatomy's obstacle model for one problem (implements ``problem.ObstacleModel``)."""
+
     anatomy: Anatomy
-    grid: DistanceGrid
+    prepared: PreparedAnatomy
     certifier: Certifier
     entry_structure: str | None
     build_seconds: float
 
     @staticmethod
     def build(
-        anatomy: Anatomy, problem: PlanningProblem, *, cache_dir: str | os.PathLike[str] | None
+        anatomy: Anatomy, problem: PlanningProblem, *, prepared: PreparedAnatomy | None = None
     ) -> MeshFields:
+        """``prepared``: the anatomy's stored preparation (built here when not given)."""
         t0 = time.monotonic()
         entry = problem.insertion.entry_structure
         names = {s.name for s in anatomy.structures}
@@ -60,58 +72,54 @@ class MeshFields:
                 f"insertion.entry_structure {entry!r} is not one of the anatomy's structures "
                 f"({', '.join(sorted(names))})"
             )
-        lo = np.array(problem.workspace.min_mm) - GRID_PAD_MM
-        hi = np.array(problem.workspace.max_mm) + GRID_PAD_MM
-        spacing = choose_spacing_mm(lo, hi)
-        req = problem.needle.required_centreline_distance_mm
-        band = max(3.0, req + 2.0 * spacing)
-        bounds = (
-            (float(lo[0]), float(lo[1]), float(lo[2])),
-            (float(hi[0]), float(hi[1]), float(hi[2])),
-        )
-        separate = (entry,) if entry is not None else ()
-        if cache_dir is not None:
-            grid = get_or_build_grid(
-                anatomy,
-                cache_dir=cache_dir,
-                spacing_mm=spacing,
-                bounds_mm=bounds,
-                band_mm=band,
-                separate_structures=separate,
-            )
-        else:
-            grid = build_distance_grid(
-                anatomy,
-                bounds_mm=bounds,
-                spacing_mm=spacing,
-                band_mm=band,
-                separate_structures=separate,
-            )
+        if prepared is None:
+            prepared = prepare_anatomy(anatomy)
+        elif prepared.content_hash != anatomy.content_hash:
+            raise ValueError("the prepared fields belong to another anatomy")
         certifier = Certifier(anatomy)
-        return MeshFields(anatomy, grid, certifier, entry, time.monotonic() - t0)
+        return MeshFields(anatomy, prepared, certifier, entry, time.monotonic() - t0)
 
     # ------------------------------------------------------------------ search arrays
-    def arrays(self, problem: PlanningProblem) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """(gmeta, origin, spacing, stacked fields) for :func:`services.planning.rgrrt.arc_free`."""
+    def arrays(self, problem: PlanningProblem) -> MeshArrays:
+        """The search's view of the anatomy for ``problem`` (see services.planning.collision)."""
         needle = problem.needle
-        req = needle.required_centreline_distance_mm + PLANNER_MARGIN_MM
+        grid = self.prepared.grid
+        index = self.prepared.index
         exempt = problem.insertion.exemption_length_mm if self.entry_structure is not None else -1.0
-        fields: list[np.ndarray] = [self.grid.obstacle_mm]
-        meta: list[tuple[float, float]] = [(req, -1.0)]
-        for name, values in self.grid.structure_mm.items():
-            fields.append(values)
-            meta.append((req, exempt if name == self.entry_structure else -1.0))
-        if self.grid.boundary_mm is not None:
-            fields.append(self.grid.boundary_mm)
-            meta.append((0.5 * needle.outer_diameter_mm + PLANNER_MARGIN_MM, exempt))
-        gvals = fields[0][None] if len(fields) == 1 else np.stack(fields)
-        gvals = np.ascontiguousarray(gvals, dtype=np.float32)
-        gmeta = np.array(meta, dtype=np.float64).reshape(-1, rgrrt.N_GMETA)
-        return (
-            gmeta,
-            np.asarray(self.grid.origin_mm, dtype=np.float64),
-            float(self.grid.spacing_mm),
-            gvals,
+        req_obstacles = needle.required_centreline_distance_mm + PLANNER_MARGIN_MM
+        req_boundary = 0.5 * needle.outer_diameter_mm + PLANNER_MARGIN_MM
+        ws_lo = np.asarray(problem.workspace.min_mm) - CLIP_PAD_MM
+        ws_hi = np.asarray(problem.workspace.max_mm) + CLIP_PAD_MM
+        h = grid.spacing_mm
+        box = tuple(
+            _clip_range(ws_lo[d], ws_hi[d], grid.origin_mm[d], h, grid.shape[d]) for d in range(3)
+        )
+        origin = grid.origin_mm + h * np.array([sl.start for sl in box], dtype=np.float64)
+        fields = [grid.obstacle_mm[box]]
+        meta = [(req_obstacles, exempt, EXEMPT_EXACT)]
+        if grid.boundary_mm is not None:
+            fields.append(grid.boundary_mm[box])
+            meta.append((req_boundary, exempt, EXEMPT_SKIP))
+        values = np.ascontiguousarray(np.stack(fields), dtype=np.float32)
+        skip = (
+            index.parts_matching(self.entry_structure)
+            if self.entry_structure is not None
+            else np.zeros(len(index.part_names), dtype=np.uint8)
+        )
+        return MeshArrays(
+            meta=np.array(meta, dtype=np.float64).reshape(-1, N_META),
+            origin_mm=origin,
+            spacing_mm=float(h),
+            values=values,
+            triangles=index.triangles,
+            triangle_part=index.triangle_part,
+            part_skip=skip,
+            field_root=index.field_root,
+            node_lo=index.node_lo,
+            node_hi=index.node_hi,
+            node_a=index.node_a,
+            node_b=index.node_b,
+            node_count=index.node_count,
         )
 
     # ------------------------------------------------------------------ exact checks

@@ -30,6 +30,7 @@ from ompl import util as ou
 from services.forcemodel.kernels import extend_chain_state
 from services.planning import rgrrt
 from services.planning.arcs import _offsets, perpendicular_frame, perpendicular_frame_np
+from services.planning.collision import MeshArrays
 from services.planning.geometry import Segment
 from services.planning.problem import PreparedProblem
 from services.planning.search import FoundPlan, RgRrtSearch
@@ -50,9 +51,7 @@ def _propagate_kernel(
     psi: float,
     duration: float,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
 ) -> np.ndarray:
@@ -84,7 +83,7 @@ def _propagate_kernel(
     st = math.sin(th)
     free = rgrrt.arc_free(
         v[0], v[1], v[2], ux, uy, uz, nx, ny, nz, k, duration, qx, qy, qz, math.inf,
-        spheres, gmeta, gorigin, gvals, prm,
+        spheres, mesh, prm,
     )  # fmt: skip
     if fparams.shape[0] > 0:
         nr, nn, sr, sn, pk = extend_chain_state(
@@ -114,9 +113,7 @@ def _connect_kernel(
     F: np.ndarray,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
 ) -> tuple[int, float]:
@@ -134,7 +131,7 @@ def _connect_kernel(
     for i in range(5):
         F[rgrrt.CH_NROT + i, 1] = v[6 + i] / S_AUX
     F[rgrrt.PLEN, 1] = v[11] / S_AUX
-    return rgrrt.try_connect(F, 1, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)
+    return rgrrt.try_connect(F, 1, entries, spheres, mesh, prm, fparams, -1)
 
 
 def warmup_kernels(prep: PreparedProblem) -> None:
@@ -142,10 +139,10 @@ def warmup_kernels(prep: PreparedProblem) -> None:
     v = np.zeros(_DIM)
     v[2] = 1.0
     v[5] = S_DIR
-    _propagate_kernel(v, 0.01, 0.3, 1.0, prep.spheres_eff, prep.gmeta, prep.gorigin, prep.gvals,
+    _propagate_kernel(v, 0.01, 0.3, 1.0, prep.spheres_eff, prep.mesh,
                       prep.prm, prep.fparams)  # fmt: skip
-    _connect_kernel(v, np.zeros((rgrrt.N_ROWS, 2)), prep.entries, prep.spheres_eff, prep.gmeta,
-                    prep.gorigin, prep.gvals, prep.prm, prep.fparams)  # fmt: skip
+    _connect_kernel(v, np.zeros((rgrrt.N_ROWS, 2)), prep.entries, prep.spheres_eff, prep.mesh,
+                    prep.prm, prep.fparams)  # fmt: skip
 
 
 class OmplRrtSearch:
@@ -233,15 +230,15 @@ class OmplRrtSearch:
         prep = self.prep
         out = _propagate_kernel(
             np.array(state[0:_DIM]), float(control[0]), float(control[1]), float(duration),  # type: ignore[index]
-            prep.spheres_eff, prep.gmeta, prep.gorigin, prep.gvals, prep.prm, prep.fparams,
+            prep.spheres_eff, prep.mesh, prep.prm, prep.fparams,
         )  # fmt: skip
         result[0:_DIM] = out.tolist()  # type: ignore[index]
 
     def _connect(self, s: object) -> tuple[int, float]:
         prep = self.prep
         e, c = _connect_kernel(
-            np.array(s[0:_DIM]), self._scratch, prep.entries, prep.spheres_eff, prep.gmeta,  # type: ignore[index]
-            prep.gorigin, prep.gvals, prep.prm, prep.fparams,
+            np.array(s[0:_DIM]), self._scratch, prep.entries, prep.spheres_eff, prep.mesh,  # type: ignore[index]
+            prep.prm, prep.fparams,
         )  # fmt: skip
         return int(e), float(c)
 

@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from services.planning import rgrrt
+from services.planning.collision import MeshArrays
 from services.planning.rng import normal, uniform
 
 __all__ = ["polish_chain"]
@@ -43,9 +44,7 @@ def _extend(
     m: int,
     W: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
 ) -> bool:
@@ -65,7 +64,7 @@ def _extend(
             return False
         if not rgrrt.arc_free(
             Fp[rgrrt.PX, i - 1], Fp[rgrrt.PY, i - 1], Fp[rgrrt.PZ, i - 1], ux, uy, uz, nx, ny,
-            nz, k, length, x, y, z, math.inf, spheres, gmeta, gorigin, gvals, prm,
+            nz, k, length, x, y, z, math.inf, spheres, mesh, prm,
         ):  # fmt: skip
             return False
         nr, nn, fsr, fsn, pk, cost = rgrrt._chain_cost(Fp, i - 1, k, length, fparams, prm)
@@ -81,15 +80,13 @@ def _close(
     m: int,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
 ) -> tuple[int, float, float]:
     """Connect chain node m to its cheapest admissible insertion point: (entry, peak force,
     total length), entry -1 if none."""
-    e, _cost = rgrrt.try_connect(Fp, m, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)
+    e, _cost = rgrrt.try_connect(Fp, m, entries, spheres, mesh, prm, fparams, -1)
     if e < 0:
         return -1, math.inf, math.inf
     k, length, _ux, _uy, _uz, _nx, _ny, _nz = rgrrt._edge(
@@ -106,9 +103,7 @@ def _polish(
     m: int,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
     rng: np.ndarray,
@@ -122,9 +117,9 @@ def _polish(
     moves]."""
     Ft = np.empty_like(Fa)
     Wt = np.empty_like(W)
-    if not _extend(Fa, 1, m, W, spheres, gmeta, gorigin, gvals, prm, fparams):
+    if not _extend(Fa, 1, m, W, spheres, mesh, prm, fparams):
         return -1
-    best_e, best_pk, best_len = _close(Fa, m, entries, spheres, gmeta, gorigin, gvals, prm, fparams)
+    best_e, best_pk, best_len = _close(Fa, m, entries, spheres, mesh, prm, fparams)
     if best_e < 0:
         return -1
     accepted = 0
@@ -145,9 +140,9 @@ def _polish(
                 Wt[i, c] += scale * normal(rng)
         for c in range(i + 1):  # nodes up to i do not depend on waypoint i
             Ft[:, c] = Fa[:, c]
-        if not _extend(Ft, i + 1, mt, Wt, spheres, gmeta, gorigin, gvals, prm, fparams):
+        if not _extend(Ft, i + 1, mt, Wt, spheres, mesh, prm, fparams):
             continue
-        e, pk, length = _close(Ft, mt, entries, spheres, gmeta, gorigin, gvals, prm, fparams)
+        e, pk, length = _close(Ft, mt, entries, spheres, mesh, prm, fparams)
         if e < 0:
             continue
         if by_force:
@@ -176,9 +171,7 @@ def polish_chain(
     *,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
     rng: np.ndarray,
@@ -204,7 +197,7 @@ def polish_chain(
     open_prm[rgrrt.P_ROOT_FREE] = 0.0
     out = np.zeros(4)
     m_new = _polish(
-        Fa, W, m, entries, spheres, gmeta, gorigin, gvals, open_prm, fparams, rng,
+        Fa, W, m, entries, spheres, mesh, open_prm, fparams, rng,
         n_moves, sigma_mm, by_force, out,
     )  # fmt: skip
     if m_new < 0 or out[3] == 0:

@@ -9,14 +9,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from schemas.planning import PlanningProblem
 from services.forcemodel.model import FrictionModel
 from services.planning import rgrrt
+from services.planning.collision import MeshArrays, empty_mesh_arrays
 
-__all__ = ["PLANNER_MARGIN_MM", "InvalidProblemError", "PreparedProblem", "prepare"]
+__all__ = [
+    "PLANNER_MARGIN_MM",
+    "InvalidProblemError",
+    "ObstacleModel",
+    "PreparedProblem",
+    "StructureClearanceResult",
+    "prepare",
+]
 
 PLANNER_MARGIN_MM = 1e-3
 """Extra clearance the search keeps beyond the required one, so that a plan built by the
@@ -24,7 +33,6 @@ compiled checks never fails the independent certification on round-off."""
 
 GOAL_RADIUS_MM = 10.0
 MIN_EDGE_MM = 0.05
-GRID_STEP_MIN_MM = 0.02
 GUIDE_SIGMA_MM = 4.0
 
 
@@ -34,6 +42,39 @@ class InvalidProblemError(ValueError):
     def __init__(self, message: str) -> None:
         super().__init__(message)
         self.message = message
+
+
+@dataclass(frozen=True)
+class StructureClearanceResult:
+    structure: str
+    role: str
+    min_clearance_mm: float
+    min_clearance_after_exemption_mm: float
+
+
+class ObstacleModel(Protocol):
+    """Geometry beyond the problem's spheres (an anatomy's meshes: services.planning.meshes).
+
+    The search reads :meth:`arrays`; submission checks use :meth:`check_endpoints`; every
+    plan is certified by :meth:`certify` before it is reported.
+    """
+
+    def arrays(self, problem: PlanningProblem) -> MeshArrays:
+        """The compiled search's view of the geometry for ``problem``."""
+        ...
+
+    def check_endpoints(
+        self, root: np.ndarray, entries: np.ndarray, problem: PlanningProblem
+    ) -> tuple[list[bool], list[str]]:
+        """Usable mask over ``entries`` and the reasons for the unusable ones; raises
+        :class:`InvalidProblemError` when the target or every entry is unusable."""
+        ...
+
+    def certify(
+        self, pts: np.ndarray, s_mm: np.ndarray, problem: PlanningProblem
+    ) -> tuple[bool, list[str], list[StructureClearanceResult]]:
+        """Exact rules for a dense polyline base -> tip: (ok, reasons, clearances)."""
+        ...
 
 
 @dataclass
@@ -46,15 +87,13 @@ class PreparedProblem:
     entry_ok: list[bool]
     spheres_eff: np.ndarray
     sphere_names: list[str]
-    gmeta: np.ndarray
-    gorigin: np.ndarray
-    gvals: np.ndarray
+    mesh: MeshArrays
     prm: np.ndarray
     fparams: np.ndarray
     required_mm: float
     notes: list[str] = field(default_factory=list)
-    mesh_checker: object | None = None
-    """Exact mesh certification (services.planning.meshes.MeshChecker) when meshes are used."""
+    obstacles: ObstacleModel | None = None
+    """The anatomy's geometry (exact certification included) when meshes are used."""
 
     @property
     def objective(self) -> str:
@@ -72,7 +111,7 @@ def _sphere_clearances(spheres: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.linalg.norm(spheres[:, :3] - p[None, :], axis=1) - spheres[:, 3]
 
 
-def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> PreparedProblem:
+def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) -> PreparedProblem:
     """Validate semantics and build the planner's arrays (meshes: see services.planning.meshes)."""
     needle = problem.needle
     req = needle.required_centreline_distance_mm
@@ -132,22 +171,14 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
         friction = problem.friction.to_model().with_kappa_max(kmax)
     fparams = friction.kernel_params() if friction is not None else np.zeros(0)
 
-    if mesh_fields is None:
-        gmeta = np.zeros((0, rgrrt.N_GMETA))
-        gorigin = np.zeros(3)
-        gvals = np.zeros((0, 2, 2, 2), dtype=np.float32)
-        gspacing = 1.0
-        checker = None
+    if obstacles is None:
+        mesh = empty_mesh_arrays()
     else:
-        from services.planning.meshes import MeshFields
-
-        assert isinstance(mesh_fields, MeshFields)
-        gmeta, gorigin, gspacing, gvals = mesh_fields.arrays(problem)
-        mask, bad = mesh_fields.check_endpoints(root, entries, problem)
+        mesh = obstacles.arrays(problem)
+        mask, bad = obstacles.check_endpoints(root, entries, problem)
         if not all(mask):
             notes.append(f"{len(bad)} insertion candidate(s) unusable: " + "; ".join(bad))
             entries = entries[np.array(mask)]
-        checker = mesh_fields
 
     ins = problem.insertion
     prm = np.zeros(rgrrt.N_PRM)
@@ -169,8 +200,6 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
     prm[rgrrt.P_INFORMED] = 1.0 if informed else 0.0
     prm[rgrrt.P_MIN_EDGE] = MIN_EDGE_MM
     prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0
-    prm[rgrrt.P_GRID_STEP_MIN] = GRID_STEP_MIN_MM
-    prm[rgrrt.P_GSPACING] = gspacing
     prm[rgrrt.P_PARENT_RADIUS] = problem.options.parent_radius_mm
     prm[rgrrt.P_GUIDE_BIAS] = problem.options.guide_bias
     prm[rgrrt.P_GUIDE_SIGMA] = GUIDE_SIGMA_MM
@@ -183,12 +212,10 @@ def prepare(problem: PlanningProblem, mesh_fields: object | None = None) -> Prep
         entry_ok=ok,
         spheres_eff=spheres,
         sphere_names=names,
-        gmeta=gmeta,
-        gorigin=gorigin,
-        gvals=gvals,
+        mesh=mesh,
         prm=prm,
         fparams=fparams,
         required_mm=req,
         notes=notes,
-        mesh_checker=checker,
+        obstacles=obstacles,
     )

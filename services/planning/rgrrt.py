@@ -24,9 +24,9 @@ import math
 import numpy as np
 from numba import njit
 
-from services.anatomy.sdf import grid_lower_bound_mm
 from services.forcemodel.kernels import extend_chain_state
 from services.planning.arcs import _offsets, arc_point_distance, arc_to_point, perpendicular_frame
+from services.planning.collision import MeshArrays, mesh_arc_clear
 from services.planning.rng import normal, uniform
 
 # ---- rows of F
@@ -59,8 +59,6 @@ P_GOAL_RADIUS = 18  # radius of the near-entry sampling ball used by half the go
 P_INFORMED = 19  # 1: sample the ellipsoid |x-root| + |x-e| <= c_max (length objective)
 P_MIN_EDGE = 20  # shortest edge added (mm)
 P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
-P_GRID_STEP_MIN = 22  # smallest sphere-tracing step in mesh grids before declaring contact
-P_GSPACING = 23
 P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
 P_CELL = 25  # cell size (mm) of the node grid used for neighbour queries in large trees
 P_GUIDE_BIAS = 26  # fraction of samples drawn near the best plan so far (after the first one)
@@ -86,13 +84,6 @@ ST_BUDGET = 0
 ST_SOLUTION = 1
 ST_FULL = 2
 
-# ---- obstacle fields (services.anatomy.sdf): all share one grid geometry, stacked in
-# ``gvals[field, i, j, k]`` (float32; certified lower bounds of a signed distance, positive =
-# free), origin ``gorigin`` and spacing prm[P_GSPACING]. ``gmeta[field]`` = (required value,
-# exempt-until-s: arc length from the entry during which the field is ignored, -1 = never).
-G_REQ, G_EXEMPT = 0, 1
-N_GMETA = 2
-
 
 @njit(cache=True, nogil=True)
 def arc_free(
@@ -112,16 +103,15 @@ def arc_free(
     ez: float,
     s_from_entry_at_end: float,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
 ) -> bool:
     """True if the backward arc (p, u, n, k, L) ending at e keeps clearance everywhere.
 
     Spheres: exact arc-point distance against (radius + required distance), after a bounding
     sphere cull (an arc with central angle <= pi lies in the ball on its chord). Meshes:
-    sphere tracing on conservative grids. Workspace: the chord ball or samples every 2 mm.
+    sphere tracing on conservative grids, exact near the surfaces. Workspace: the chord ball
+    or samples every 2 mm.
     ``s_from_entry_at_end``: arc length from the entry to e (the arc's end), used for the
     entry-structure exemption; the arc's start is then at s_from_entry_at_end + length.
     """
@@ -179,33 +169,10 @@ def arc_free(
         d = arc_point_distance(px, py, pz, ux, uy, uz, nx, ny, nz, k, length, cx, cy, cz)
         if d < r:
             return False
-    # meshes: sphere tracing along the arc (arc length >= Euclidean distance)
-    if gmeta.shape[0] == 0:
+    # meshes: sphere tracing, grid first and exact near the surfaces (services.planning.collision)
+    if mesh.meta.shape[0] == 0:
         return True
-    step_min = prm[P_GRID_STEP_MIN]
-    spacing = prm[P_GSPACING]
-    q = np.empty(3)
-    for g in range(gmeta.shape[0]):
-        req = gmeta[g, G_REQ]
-        exempt = gmeta[g, G_EXEMPT]
-        values = gvals[g]
-        s = 0.0
-        while True:
-            # arc length from the entry at this point
-            s_entry = s_from_entry_at_end + length - s
-            if exempt >= 0.0 and s_entry < exempt:
-                break  # the rest of the arc, toward the entry, lies inside the exemption
-            a, b = _offsets(k, s)
-            q[0] = px + ux * a + nx * b
-            q[1] = py + uy * a + ny * b
-            q[2] = pz + uz * a + nz * b
-            v = grid_lower_bound_mm(values, gorigin, spacing, q) - req
-            if v < step_min:
-                return False
-            if s >= length:
-                break
-            s = min(length, s + v)
-    return True
+    return mesh_arc_clear(mesh, px, py, pz, ux, uy, uz, nx, ny, nz, k, length, s_from_entry_at_end)
 
 
 @njit(cache=True, nogil=True)
@@ -646,9 +613,7 @@ def try_connect(
     j: int,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
     only_entry: int,
@@ -712,7 +677,7 @@ def try_connect(
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
         if arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nx, ny, nz, k, length, ex, ey, ez, 0.0,
-            spheres, gmeta, gorigin, gvals, prm,
+            spheres, mesh, prm,
         ):  # fmt: skip
             return cand_e, cand_c
         if tried >= 16:
@@ -856,9 +821,7 @@ def _choose_parent(
     qz: float,
     root_free: bool,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
     lb: float,
@@ -951,7 +914,7 @@ def _choose_parent(
         k, length, ux, uy, uz, nx, ny, nz = _edge(F, i, qx, qy, qz, root_free)
         if not arc_free(
             F[PX, i], F[PY, i], F[PZ, i], ux, uy, uz, nx, ny, nz, k, length, qx, qy, qz, math.inf,
-            spheres, gmeta, gorigin, gvals, prm,
+            spheres, mesh, prm,
         ):  # fmt: skip
             continue
         nr, nn, fsr, fsn, pk, cost = _chain_cost(F, i, k, length, fparams, prm)
@@ -1037,9 +1000,7 @@ def grow(
     n_nodes: int,
     entries: np.ndarray,
     spheres: np.ndarray,
-    gmeta: np.ndarray,
-    gorigin: np.ndarray,
-    gvals: np.ndarray,
+    mesh: MeshArrays,
     prm: np.ndarray,
     fparams: np.ndarray,
     rng: np.ndarray,
@@ -1082,7 +1043,7 @@ def grow(
     it = 0
     out[0] = ST_BUDGET
     work = 0
-    check_work = 16 + spheres.shape[0] + 200 * gmeta.shape[0]
+    check_work = 16 + spheres.shape[0] + 200 * mesh.meta.shape[0]
     big = GRID_MIN_NODES
     k2 = kmax * kmax
     linear = False
@@ -1112,7 +1073,7 @@ def grow(
         if j < 0:
             continue
         if goal_e >= 0:
-            e, _c = try_connect(F, j, entries, spheres, gmeta, gorigin, gvals, prm, fparams, goal_e)
+            e, _c = try_connect(F, j, entries, spheres, mesh, prm, fparams, goal_e)
             if e >= 0:
                 out[0] = ST_SOLUTION
                 out[2] = j
@@ -1150,7 +1111,7 @@ def grow(
         if use_cp:
             work += n if n < big else 600
             j = _choose_parent(
-                F, n, qx, qy, qz, root_free, spheres, gmeta, gorigin, gvals, prm, fparams, lb, cp,
+                F, n, qx, qy, qz, root_free, spheres, mesh, prm, fparams, lb, cp,
                 dims, head, nxt, pbuf, linear, key, keys_of_x, G,
             )  # fmt: skip
             if j < 0:
@@ -1162,7 +1123,7 @@ def grow(
         elif not arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k, length, qx, qy, qz,
             # arc length from the entry is unknown during growth: never inside an exemption
-            math.inf, spheres, gmeta, gorigin, gvals, prm,
+            math.inf, spheres, mesh, prm,
         ):  # fmt: skip
             continue
         write_node(
@@ -1174,7 +1135,7 @@ def grow(
             G[r, n] = F[r, n]
         grid_insert(F, n, prm, dims, head, nxt)
         n += 1
-        e, _c = try_connect(F, n - 1, entries, spheres, gmeta, gorigin, gvals, prm, fparams, -1)
+        e, _c = try_connect(F, n - 1, entries, spheres, mesh, prm, fparams, -1)
         if e >= 0:
             out[0] = ST_SOLUTION
             out[2] = n - 1

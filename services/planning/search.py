@@ -144,7 +144,7 @@ class RgRrtSearch:
         """The trivial plan: one arc from the target pose to an insertion point."""
         p = self.prep
         e, cost = rgrrt.try_connect(
-            self.F, 0, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals, p.prm, p.fparams, -1
+            self.F, 0, p.entries, p.spheres_eff, p.mesh, p.prm, p.fparams, -1
         )
         if e < 0:
             return None
@@ -156,7 +156,7 @@ class RgRrtSearch:
         p = self.prep
         while True:
             rgrrt.grow(
-                self.F, self.parent, self.n, p.entries, p.spheres_eff, p.gmeta, p.gorigin, p.gvals,
+                self.F, self.parent, self.n, p.entries, p.spheres_eff, p.mesh,
                 p.prm, p.fparams, self.rng, n_iterations, max_work, self.out, self.dims, self.head,
                 self.nxt, self.guide, self.key, self.mirror,
             )  # fmt: skip
@@ -183,9 +183,7 @@ class RgRrtSearch:
             node,
             p.entries,
             p.spheres_eff,
-            p.gmeta,
-            p.gorigin,
-            p.gvals,
+            p.mesh,
             p.prm,
             p.fparams,
             entry,
@@ -229,8 +227,8 @@ class RgRrtSearch:
         res = polish_chain(
             chain.root,
             chain.waypoints_mm,
-            entries=p.entries, spheres=p.spheres_eff, gmeta=p.gmeta, gorigin=p.gorigin,
-            gvals=p.gvals, prm=p.prm, fparams=p.fparams, rng=self.rng, n_moves=n_moves,
+            entries=p.entries, spheres=p.spheres_eff, mesh=p.mesh, prm=p.prm, fparams=p.fparams,
+            rng=self.rng, n_moves=n_moves,
             sigma_mm=sigma_mm, by_force=p.objective == "force",
         )  # fmt: skip
         if res is None:

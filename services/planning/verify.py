@@ -17,21 +17,13 @@ import numpy as np
 from services.forcemodel.evaluate import ForceEvaluation, evaluate
 from services.forcemodel.path import SegmentPath
 from services.planning.geometry import DEFAULT_SPACING_MM, Segment, dense_points, segment_end
-from services.planning.problem import PreparedProblem
+from services.planning.problem import PreparedProblem, StructureClearanceResult
 
 __all__ = ["Certificate", "StructureClearanceResult", "certify_plan", "sphere_arc_distances"]
 
 POS_TOL_MM = 1e-6
 DIR_TOL = 1e-6
 REL_COST_TOL = 1e-9
-
-
-@dataclass(frozen=True)
-class StructureClearanceResult:
-    structure: str
-    role: str
-    min_clearance_mm: float
-    min_clearance_after_exemption_mm: float
 
 
 @dataclass
@@ -188,11 +180,8 @@ def certify_plan(
                 StructureClearanceResult(prep.sphere_names[i], "sphere", float(c), float(c))
             )
         min_clear = min(min_clear, float(clear.min()))
-    if prep.mesh_checker is not None:
-        from services.planning.meshes import MeshFields
-
-        assert isinstance(prep.mesh_checker, MeshFields)
-        mesh_ok, mesh_reasons, mesh_clear = prep.mesh_checker.certify(pts, s_mm, problem)
+    if prep.obstacles is not None:
+        mesh_ok, mesh_reasons, mesh_clear = prep.obstacles.certify(pts, s_mm, problem)
         if not mesh_ok:
             reasons.extend(mesh_reasons)
         for c in mesh_clear:

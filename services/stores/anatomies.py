@@ -1,8 +1,9 @@
 """Anatomies in Redis: the uploaded mesh bytes (the source of truth) plus validated metadata.
 
-The meshes are kept as uploaded so any worker on any machine can rebuild the ``Anatomy`` (and
-its distance grid, cached on local disk by content hash). Status: ``processing`` until a worker
-has built the grid, then ``ready`` (or ``failed`` with a reason). Deletion is refused while an
+The meshes are kept as uploaded so any worker on any machine can rebuild the ``Anatomy``; its
+preparation for planning is stored beside them (services.stores.prepared) and deleted with
+them. Status: ``processing`` until a worker has prepared it, then ``ready`` (or ``failed``
+with a reason). Deletion is refused while an
 active plan uses the anatomy (the plan-submission script adds itself to ``anatomy_jobs``).
 """
 
@@ -52,7 +53,7 @@ if redis.call('SCARD', KEYS[2]) > 0 then return -1 end
 local n = tonumber(redis.call('HGET', KEYS[1], 'file_count') or '0')
 for i = 0, n - 1 do redis.call('DEL', KEYS[1] .. ':mesh:' .. i) end
 local member = redis.call('HGET', KEYS[1], 'index_member')
-redis.call('DEL', KEYS[1], KEYS[2])
+redis.call('DEL', KEYS[1], KEYS[2], KEYS[1] .. ':prepared')
 if member then redis.call('ZREM', KEYS[3], member) end
 return 1
 """

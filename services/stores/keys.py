@@ -130,6 +130,12 @@ class RedisKeys:
         """String: raw bytes of the index-th uploaded mesh file."""
         return f"{self.anatomy(tenant, anatomy_id)}:mesh:{int(index)}"
 
+    def anatomy_prepared(self, tenant: str, anatomy_id: str) -> str:
+        """Hash: the prepared anatomy in chunks, ``{params}:c{i}`` and ``{params}:manifest``
+        (services.stores.prepared). Also built as ``<anatomy key> .. ':prepared'`` in the
+        anatomy's delete script."""
+        return f"{self.anatomy(tenant, anatomy_id)}:prepared"
+
     def anatomy_jobs(self, tenant: str, anatomy_id: str) -> str:
         """Set of active plan IDs using this anatomy (DELETE refused while non-empty)."""
         return f"{self.anatomy(tenant, anatomy_id)}:jobs"
