@@ -36,6 +36,7 @@ from services.planning.verify import certify_plan
 
 if TYPE_CHECKING:
     from services.anatomy.ingest import Anatomy
+    from services.planning.diagnose import MeshGeometry
 
 __all__ = ["InvalidProblemError", "run_anytime"]
 
@@ -111,10 +112,13 @@ def run_anytime(
         # distance grids are built once per anatomy (then cached): not part of the search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
     if problem.objective == "force" and problem.options.max_detour is not None:
-        return _run_detour_capped(
+        outcome = _run_detour_capped(
             prep, mesh_fields, t0, on_solution, on_progress, should_cancel, initial_cost_bound
         )
-    return _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound).run()
+    else:
+        runner = _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound)
+        outcome = runner.run()
+    return _explained(outcome, prep, mesh_fields)
 
 
 def _run_detour_capped(
@@ -544,6 +548,30 @@ class _Runner:
             self.notes.append("stopped early: no plan can cost less")
         self.notes.extend(self.prep.notes)
         return _outcome(self.solutions, progress, self.cancelled, self.notes)
+
+
+def _explained(
+    outcome: PlanOutcome, prep: PreparedProblem, meshes: MeshGeometry | None
+) -> PlanOutcome:
+    """A run without plans says what bound the search (:mod:`services.planning.diagnose`,
+    exact probes, ~0.1 s); if the diagnosis itself fails the message stays as it was."""
+    if outcome.status != "no_solution":
+        return outcome
+    try:
+        from services.planning.diagnose import explain_no_plan
+
+        why = explain_no_plan(
+            prep,
+            certifier=None if meshes is None else meshes.certifier,
+            entry_structure=None if meshes is None else meshes.entry_structure,
+            iterations=outcome.progress.iterations,
+            tree_size=outcome.progress.tree_size,
+        )
+    except Exception:
+        log.exception("could not diagnose the run without plans")
+        return outcome
+    rest = outcome.message.removeprefix("no plan found: ")
+    return outcome.model_copy(update={"message": f"no plan found: {why}; {rest}"})
 
 
 def _outcome(
