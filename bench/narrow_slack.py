@@ -654,9 +654,10 @@ _PREP_NOTE = re.compile(r"anatomy prepared in ([0-9.]+) s")
 
 
 def run_case(
-    case: dict[str, Any], anatomy: Any, time_limit: float, grid_cache: str
+    case: dict[str, Any], anatomy: Any, time_limit: float, grid_cache: str, prepared: Any = None
 ) -> dict[str, Any]:
-    """Plan one case; one result row."""
+    """Plan one case; one result row. ``prepared``: the anatomy's stored preparation, for a
+    planner that takes one (then preparation is not repeated per case)."""
     from schemas.planning import PlanningProblem
     from services.planning.anytime import InvalidProblemError, run_anytime
 
@@ -669,9 +670,11 @@ def run_case(
         "slack_mm": case["slack_mm"],
         "time_limit_s": time_limit,
     }
-    # the grid cache keyword exists up to the mesh-collision rewrite; pass it only if known
+    # the planner took a grid cache directory up to 626bb66, a prepared anatomy since
     extra: dict[str, Any] = {}
-    if "grid_cache_dir" in _parameters(run_anytime):
+    if prepared is not None:
+        extra["prepared"] = prepared
+    elif "grid_cache_dir" in _parameters(run_anytime):
         extra["grid_cache_dir"] = grid_cache
     t0 = time.monotonic()
     try:
@@ -732,6 +735,20 @@ def summarize(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _prepare(anatomy: Any, cache: str) -> Any:
+    """The anatomy's stored preparation if this planner has one (else None), built once."""
+    from services.planning.anytime import run_anytime
+
+    if "prepared" not in _parameters(run_anytime):
+        return None
+    from services.stores.prepared import LocalPreparedCache
+
+    t0 = time.monotonic()
+    prepared = LocalPreparedCache(cache, 8 * 1024**3).get_or_prepare(anatomy)
+    print(f"# anatomy preparation {time.monotonic() - t0:.1f} s (once, not search time)")
+    return prepared
+
+
 def run(path: Path, time_limit: float, out: Path | None, grid_cache: Path | None) -> None:
     """Plan every case in ``path`` and stream result rows."""
     from services.planning import warmup
@@ -746,8 +763,10 @@ def run(path: Path, time_limit: float, out: Path | None, grid_cache: Path | None
     for case in cases:
         key = json.dumps(case["problem"]["meshes"], sort_keys=True)
         if key not in anatomies:
-            anatomies[key] = load_anatomy(path.resolve().parent, case["problem"]["meshes"])
-        row = run_case(case, anatomies[key], time_limit, cache)
+            anatomy = load_anatomy(path.resolve().parent, case["problem"]["meshes"])
+            anatomies[key] = (anatomy, _prepare(anatomy, cache))
+        anatomy, prepared = anatomies[key]
+        row = run_case(case, anatomy, time_limit, cache, prepared)
         rows.append(row)
         print(json.dumps(row), flush=True)
         if fh:
