@@ -50,7 +50,7 @@ class Settings(BaseSettings):
         description="local disk copies of prepared anatomies, least recently used evicted past it",
     )
     anatomy_grid_nodes: int = Field(
-        default=16_000_000,
+        default=8_000_000,
         ge=100_000,
         le=64_000_000,
         description="distance-grid nodes over an anatomy's extent (4 bytes per node and field)",

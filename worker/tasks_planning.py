@@ -56,14 +56,6 @@ def _parsed_anatomy(tenant: str, anatomy_id: str, content_hash: str) -> Any:
     return anatomy
 
 
-def load_anatomy(tenant: str, anatomy_id: str) -> Any:
-    store = AnatomyStore(worker_redis(), worker_redis(binary=True))
-    rec = store.get(tenant, anatomy_id)
-    if rec is None:
-        raise LookupError(f"anatomy {anatomy_id} no longer exists")
-    return _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
-
-
 def preparation_parameters() -> Any:
     from services.anatomy.prepared import PreparationParameters
 
@@ -78,23 +70,39 @@ def prepared_store() -> PreparedStore:
     )
 
 
-def load_prepared(tenant: str, anatomy_id: str, anatomy: Any) -> tuple[Any, str]:
-    """The anatomy's stored preparation (local copy, else the shared one); built and stored
-    here only when neither exists (an anatomy prepared by an older version). Returns it with
-    where it came from, for the job's notes."""
+def load_geometry(tenant: str, anatomy_id: str) -> tuple[Any, Any, str]:
+    """(anatomy, its preparation, where the preparation came from). The stored preparation
+    (local copy, else the shared one) is fetched while the meshes are parsed; it is built and
+    stored here only when neither copy exists (an anatomy prepared by an older version)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    store = AnatomyStore(worker_redis(), worker_redis(binary=True))
+    rec = store.get(tenant, anatomy_id)
+    if rec is None:
+        raise LookupError(f"anatomy {anatomy_id} no longer exists")
+    params = preparation_parameters()
+    key = params.key(rec.content_hash)
+    fields = prepared_store()
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        stored = pool.submit(fields.get, tenant, anatomy_id, key)
+        anatomy = _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
+        prepared = stored.result()
+    if prepared is not None:
+        return anatomy, prepared, "stored"
+    prepared = _build_and_store(tenant, anatomy_id, anatomy, key, fields)
+    return anatomy, prepared, "missing, rebuilt"
+
+
+def _build_and_store(
+    tenant: str, anatomy_id: str, anatomy: Any, key: str, store: PreparedStore
+) -> Any:
     from services.anatomy.prepared import prepare_anatomy, to_bytes
 
-    params = preparation_parameters()
-    key = params.key(anatomy.content_hash)
-    store = prepared_store()
-    prepared = store.get(tenant, anatomy_id, key)
-    if prepared is not None:
-        return prepared, "stored"
-    prepared = prepare_anatomy(anatomy, params)
+    prepared = prepare_anatomy(anatomy, preparation_parameters())
     store.put(tenant, anatomy_id, key, to_bytes(prepared))
     if AnatomyStore(worker_redis(), worker_redis(binary=True)).get(tenant, anatomy_id) is None:
         store.delete(tenant, anatomy_id)  # deleted meanwhile: keep nothing of it
-    return prepared, "built"
+    return prepared
 
 
 @celery_app.task(name=PREPARE_ANATOMY, acks_late=True, reject_on_worker_lost=True)
@@ -274,9 +282,11 @@ class PlanJob:
             problem = PlanningProblem.model_validate_json(plan.problem_json)
             problem = problem.model_copy(update={"time_limit_s": remaining_s})
             anatomy = prepared = None
+            loaded = ""
             if plan.anatomy_id:
-                anatomy = load_anatomy(self.tenant, plan.anatomy_id)
-                prepared, _source = load_prepared(self.tenant, plan.anatomy_id, anatomy)
+                t_load = time.monotonic()
+                anatomy, prepared, source = load_geometry(self.tenant, plan.anatomy_id)
+                loaded = f"; {source} preparation loaded in {time.monotonic() - t_load:.2f} s"
             outcome = run_anytime(
                 problem,
                 anatomy,
@@ -318,7 +328,7 @@ class PlanJob:
             )
             raise Reject("worker shutting down; job handed back", requeue=True)
         status = outcome.status
-        message = outcome.message
+        message = outcome.message + loaded
         if status == "cancelled":
             message = f"cancelled on request; {self.next_seq} solution(s) kept"
         elif status == "no_solution" and self.next_seq:

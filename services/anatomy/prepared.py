@@ -20,6 +20,7 @@ import io
 import json
 import math
 import time
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +49,7 @@ FIELD_BOUNDARY = 1
 class PreparationParameters:
     """What a preparation depends on besides the meshes (part of its storage key)."""
 
-    grid_nodes: int = 16_000_000
+    grid_nodes: int = 8_000_000
     """About this many nodes over the anatomy's extent (4 bytes each per field)."""
     min_spacing_mm: float = 0.4
     band_mm: float = DEFAULT_BAND_MM
@@ -192,7 +193,7 @@ def from_bytes(data: bytes) -> PreparedAnatomy:
                 node_b=np.ascontiguousarray(z["node_b"], dtype=np.int32),
                 node_count=np.ascontiguousarray(z["node_count"], dtype=np.int32),
             )
-    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
         if isinstance(exc, PreparedFormatError):
             raise
         raise PreparedFormatError(f"unreadable prepared anatomy ({type(exc).__name__})") from exc

@@ -70,7 +70,8 @@ class LocalPreparedCache:
         return data
 
     def put(self, owner: str, params_key: str, data: bytes) -> None:
-        """Write atomically (temp file + rename), then evict past the byte budget."""
+        """Write atomically (temp file + rename; no fsync: a copy torn by a power cut fails
+        its format check and is fetched again), then evict past the byte budget."""
         if len(data) > self.max_bytes:
             return  # never fits: keep nothing rather than evict everything else
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -78,8 +79,6 @@ class LocalPreparedCache:
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
             os.replace(tmp, self._path(owner, params_key))
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
