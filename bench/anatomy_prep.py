@@ -2,12 +2,14 @@
 
 Generates a procedural thorax (two pleural cavities as the boundary; branching vessel
 and airway trees, heart and spine as obstacles), writes it as binary STL files, then in a
-fresh child process ingests the files and builds the signed-distance grid, reporting wall
-time and the child's peak RSS (the figures the <= 60 s / <= 2 GB target refers to).
+fresh child process ingests the files and prepares them as an upload is prepared (the
+distance grid over the anatomy's extent and the exact triangle hierarchy; ``--grid-nodes 0``:
+one grid at ``--spacing-mm`` instead), reporting wall time, cost per triangle and per grid
+node, and the child's peak RSS (target: <= 5 s and <= 1.5 GB on one core).
 Finally measures the grid against exact distances (python-fcl point distances, sign from
 generalised winding numbers) on random points, and the lookup speed from compiled code.
 
-    .venv/bin/python bench/anatomy_prep.py [--spacing-mm 1.0] [--triangles 300000]
+    .venv/bin/python bench/anatomy_prep.py [--grid-nodes 8000000] [--triangles 300000]
 """
 
 from __future__ import annotations
@@ -177,9 +179,15 @@ def make_thorax(target_triangles: int, seed: int = 7) -> dict[str, tuple[str, tr
 # child: ingest + grid build (measured), then error and lookup measurements
 
 
-def child(folder: Path, spacing_mm: float, band_mm: float, samples: int) -> dict[str, object]:
+def child(
+    folder: Path, spacing_mm: float, band_mm: float, samples: int, grid_nodes: int
+) -> dict[str, object]:
+    """``grid_nodes > 0``: the upload-time preparation (services.anatomy.prepared: the grid
+    over the anatomy's extent plus the exact triangle hierarchy); else one grid at
+    ``spacing_mm`` over the cube."""
     t_start = time.perf_counter()
     from services.anatomy.ingest import Anatomy, load_mesh
+    from services.anatomy.prepared import PreparationParameters, prepare_anatomy, to_bytes
     from services.anatomy.sdf import build_distance_grid
 
     t_import = time.perf_counter()
@@ -192,11 +200,38 @@ def child(folder: Path, spacing_mm: float, band_mm: float, samples: int) -> dict
         )
     anatomy = Anatomy.from_structures(structures)
     t_ingest = time.perf_counter()
-    bounds = ((-HALF_MM,) * 3, (HALF_MM,) * 3)
-    grid = build_distance_grid(anatomy, bounds_mm=bounds, spacing_mm=spacing_mm, band_mm=band_mm)  # type: ignore[arg-type]
-    t_grid = time.perf_counter()
+    extra: dict[str, object] = {}
+    if grid_nodes > 0:
+        params = PreparationParameters(grid_nodes=grid_nodes, band_mm=band_mm)
+        prepared = prepare_anatomy(anatomy, params)
+        grid = prepared.grid
+        spacing_mm = grid.spacing_mm
+        t_grid = time.perf_counter()
+        t_bytes = time.perf_counter()
+        stored = len(to_bytes(prepared))
+        nodes = int(np.prod(grid.shape))
+        tris = int(prepared.index.triangles.shape[0])
+        extra = {
+            "mode": "prepared (grid over the anatomy + triangle BVH)",
+            "grid_nodes_target": grid_nodes,
+            "grid_only_s": grid.build_seconds,
+            "bvh_s": prepared.build_seconds - grid.build_seconds,
+            "stored_mb": stored / 2**20,
+            "serialise_s": time.perf_counter() - t_bytes,
+            "us_per_grid_node": grid.build_seconds / nodes * 1e6,
+            "us_per_triangle_bvh": (prepared.build_seconds - grid.build_seconds) / tris * 1e6,
+            "us_per_triangle_all": prepared.build_seconds / tris * 1e6,
+        }
+    else:
+        bounds = ((-HALF_MM,) * 3, (HALF_MM,) * 3)
+        grid = build_distance_grid(
+            anatomy, bounds_mm=bounds, spacing_mm=spacing_mm, band_mm=band_mm
+        )  # type: ignore[arg-type]
+        t_grid = time.perf_counter()
+        extra = {"mode": f"one grid at {spacing_mm} mm over the cube"}
     rss_prep_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     result: dict[str, object] = {
+        **extra,
         "triangles": sum(s.triangle_count for s in structures),
         "structures": {s.name: s.triangle_count for s in structures},
         "grid_shape": list(grid.shape),
@@ -335,7 +370,13 @@ def measure_lookup(grid: object) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--spacing-mm", type=float, default=1.0)
+    ap.add_argument("--spacing-mm", type=float, default=1.0, help="with --grid-nodes 0 only")
+    ap.add_argument(
+        "--grid-nodes",
+        type=int,
+        default=8_000_000,
+        help="upload-time preparation with this grid size (the default setting); 0 = one grid",
+    )
     ap.add_argument("--band-mm", type=float, default=3.0)
     ap.add_argument("--triangles", type=int, default=300_000)
     ap.add_argument("--samples", type=int, default=4000, help="points for the error measurement")
@@ -344,10 +385,12 @@ def main() -> None:
         action="store_true",
         help="give the child an empty numba cache, so prep includes JIT compilation",
     )
+    ap.add_argument("--threads", type=int, default=1, help="numba threads of the child (1)")
     ap.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(child(args.child, args.spacing_mm, args.band_mm, args.samples)))
+        out = child(args.child, args.spacing_mm, args.band_mm, args.samples, args.grid_nodes)
+        print(json.dumps(out))
         return
 
     print("command:", shlex.join([sys.executable, *sys.argv]))
@@ -367,9 +410,10 @@ def main() -> None:
         cmd = [
             sys.executable, __file__, "--child", str(folder),
             "--spacing-mm", str(args.spacing_mm), "--band-mm", str(args.band_mm),
-            "--samples", str(args.samples),
+            "--samples", str(args.samples), "--grid-nodes", str(args.grid_nodes),
         ]  # fmt: skip
         env = dict(os.environ)
+        env["NUMBA_NUM_THREADS"] = str(args.threads)
         if args.cold_jit:
             env["NUMBA_CACHE_DIR"] = str(folder / "numba-cache")
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT, env=env)
@@ -381,14 +425,14 @@ def main() -> None:
     result["child_peak_rss_mb_total"] = child_peak_mb
     result["numba_cache"] = "cold (JIT included)" if args.cold_jit else "warm"
     print(json.dumps(result, indent=2))
-    ok_time = result["prep_total_s"] <= 60.0
-    ok_mem = result["peak_rss_mb_after_prep"] <= 2048.0
+    build_s = float(result["grid_build_s"])
+    ok_time = build_s <= 5.0
+    ok_mem = result["peak_rss_mb_after_prep"] <= 1536.0
     print(
-        f"prep {result['prep_total_s']:.1f} s (ingest {result['ingest_s']:.1f} s, grid "
-        f"{result['grid_build_s']:.1f} s), peak RSS {result['peak_rss_mb_after_prep']:.0f} MB "
-        f"for {result['triangles']} triangles at {args.spacing_mm} mm, numba cache "
-        f"{'cold' if args.cold_jit else 'warm'} -> "
-        f"{'OK' if ok_time and ok_mem else 'OVER TARGET'} (<= 60 s, <= 2048 MB)"
+        f"preparation {build_s:.1f} s (+ ingest {result['ingest_s']:.1f} s), peak RSS "
+        f"{result['peak_rss_mb_after_prep']:.0f} MB for {result['triangles']} triangles at "
+        f"{float(result['spacing_mm']):.3g} mm, numba cache {'cold' if args.cold_jit else 'warm'}"
+        f" -> {'OK' if ok_time and ok_mem else 'OVER TARGET'} (<= 5 s, <= 1536 MB)"
     )
 
 

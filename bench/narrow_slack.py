@@ -653,16 +653,31 @@ def _parameters(fn: Any) -> set[str]:
 _PREP_NOTE = re.compile(r"anatomy prepared in ([0-9.]+) s")
 
 
+def anatomy_workspace(anatomy: Any, pad_mm: float = 5.0) -> dict[str, list[float]]:
+    """The whole segmentation's box: how a hospital that does not crop the workspace plans."""
+    lo = np.min([s.bounds_mm[0] for s in anatomy.structures], axis=0) - pad_mm
+    hi = np.max([s.bounds_mm[1] for s in anatomy.structures], axis=0) + pad_mm
+    return {"min_mm": [float(v) for v in lo], "max_mm": [float(v) for v in hi]}
+
+
 def run_case(
-    case: dict[str, Any], anatomy: Any, time_limit: float, grid_cache: str, prepared: Any = None
+    case: dict[str, Any],
+    anatomy: Any,
+    time_limit: float,
+    grid_cache: str,
+    prepared: Any = None,
+    workspace: str = "case",
 ) -> dict[str, Any]:
     """Plan one case; one result row. ``prepared``: the anatomy's stored preparation, for a
-    planner that takes one (then preparation is not repeated per case)."""
+    planner that takes one (then preparation is not repeated per case). ``workspace``:
+    ``case`` (the case's own box around its witness) or ``anatomy`` (the whole segmentation)."""
     from schemas.planning import PlanningProblem
     from services.planning.anytime import InvalidProblemError, run_anytime
 
     data = {k: v for k, v in case["problem"].items() if k != "meshes"}
     data["time_limit_s"] = time_limit
+    if workspace == "anatomy":
+        data["workspace"] = anatomy_workspace(anatomy)
     problem = PlanningProblem.model_validate(data)
     row: dict[str, Any] = {
         "name": case["name"],
@@ -749,7 +764,13 @@ def _prepare(anatomy: Any, cache: str) -> Any:
     return prepared
 
 
-def run(path: Path, time_limit: float, out: Path | None, grid_cache: Path | None) -> None:
+def run(
+    path: Path,
+    time_limit: float,
+    out: Path | None,
+    grid_cache: Path | None,
+    workspace: str = "case",
+) -> None:
     """Plan every case in ``path`` and stream result rows."""
     from services.planning import warmup
 
@@ -766,7 +787,8 @@ def run(path: Path, time_limit: float, out: Path | None, grid_cache: Path | None
             anatomy = load_anatomy(path.resolve().parent, case["problem"]["meshes"])
             anatomies[key] = (anatomy, _prepare(anatomy, cache))
         anatomy, prepared = anatomies[key]
-        row = run_case(case, anatomy, time_limit, cache, prepared)
+        row = run_case(case, anatomy, time_limit, cache, prepared, workspace)
+        row["workspace"] = workspace
         rows.append(row)
         print(json.dumps(row), flush=True)
         if fh:
@@ -787,6 +809,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None, help="JSON-lines results (appended)")
     ap.add_argument("--grid-cache", type=Path, default=None, help="planner grid cache dir")
     ap.add_argument("--seed", type=int, default=SEED, help=f"generator seed ({SEED})")
+    ap.add_argument(
+        "--workspace",
+        choices=("case", "anatomy"),
+        default="case",
+        help="plan in each case's own box, or in the whole segmentation's box",
+    )
     args = ap.parse_args(argv)
     print("# command: " + shlex.join([sys.executable, *sys.argv]), flush=True)
     if args.summarize is not None:
@@ -804,7 +832,7 @@ def main(argv: list[str] | None = None) -> None:
     else:
         if not args.time_limit > 0:
             raise SystemExit("--time-limit must be > 0")
-        run(args.run, args.time_limit, args.out, args.grid_cache)
+        run(args.run, args.time_limit, args.out, args.grid_cache, args.workspace)
 
 
 if __name__ == "__main__":

@@ -175,3 +175,39 @@ def test_case_is_proven(
                 exemption_length_mm=ins.exemption_length_mm,
             )
             assert not blocked.ok
+
+
+@pytest.mark.parametrize("name", ["straight-00", "arc-08"])
+def test_the_planner_finds_a_plan_within_1_s_in_the_whole_segmentation(
+    cases: list[dict[str, Any]], anatomy: Anatomy, name: str
+) -> None:
+    """Planned in the whole segmentation's box (a ~1 mm grid, as a hospital that does not crop
+    the workspace gets): the least slack of the straight cases, and the arc case the grid-only
+    checker missed at 1 s. The plan must exist within the 1 s limit and be certified."""
+    from schemas.planning import PlanningProblem
+    from services.anatomy.prepared import prepare_anatomy
+    from services.planning import warmup
+    from services.planning.anytime import run_anytime
+
+    warmup()
+    case = next(c for c in cases if c["name"] == name)
+    data = {k: v for k, v in case["problem"].items() if k != "meshes"}
+    lo = np.min([s.bounds_mm[0] for s in anatomy.structures], axis=0) - 5.0
+    hi = np.max([s.bounds_mm[1] for s in anatomy.structures], axis=0) + 5.0
+    data["workspace"] = {"min_mm": lo.tolist(), "max_mm": hi.tolist()}
+    data["time_limit_s"] = 1.0
+    problem = PlanningProblem.model_validate(data)
+    out = run_anytime(problem, anatomy, prepared=_prepared(anatomy, prepare_anatomy))
+    assert out.status == "succeeded", out.message
+    first = out.solutions[0]
+    assert first.found_at_s <= 1.0
+    assert first.cost.min_clearance_mm >= problem.needle.clearance_mm - 1e-9
+
+
+_PREPARED: dict[str, Any] = {}
+
+
+def _prepared(anatomy: Anatomy, prepare: Any) -> Any:
+    if anatomy.content_hash not in _PREPARED:
+        _PREPARED[anatomy.content_hash] = prepare(anatomy)
+    return _PREPARED[anatomy.content_hash]
