@@ -104,11 +104,16 @@ def test_bvh_distances_equal_brute_force_with_and_without_the_skipped_part(
     ):
         for q in pts:
             brute = segments_mesh_distances(tri_set, np.array([q, q]))[0]
-            got = exact_distance_mm(
-                bvh.triangles, bvh.triangle_part, skip, apply_skip, bvh.field_root, bvh.node_lo,
-                bvh.node_hi, bvh.node_a, bvh.node_b, bvh.node_count, field, q[0], q[1], q[2], cap,
-            )  # fmt: skip
-            assert got == pytest.approx(min(brute, cap), abs=1e-9)
+            # a hint (any triangle, even a far or skipped one) never changes the answer
+            for hint in (-1, int(rng.integers(len(bvh.triangles)))):
+                got, nearest = exact_distance_mm(
+                    bvh.triangles, bvh.triangle_part, skip, apply_skip, bvh.field_range,
+                    bvh.field_root,
+                    bvh.node_lo, bvh.node_hi, bvh.node_a, bvh.node_b, bvh.node_count, field,
+                    q[0], q[1], q[2], cap, hint,
+                )  # fmt: skip
+                assert got == pytest.approx(min(brute, cap), abs=1e-9)
+                assert (nearest >= 0) == (brute < cap)
 
 
 def test_prepared_anatomy_survives_its_storage_format(phantom: Anatomy) -> None:

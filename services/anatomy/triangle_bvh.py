@@ -222,6 +222,7 @@ def exact_distance_mm(
     triangle_part: IntArray,
     part_skip: npt.NDArray[np.uint8],
     apply_skip: bool,
+    field_range: IntArray,
     field_root: IntArray,
     node_lo: FloatArray,
     node_hi: FloatArray,
@@ -233,14 +234,29 @@ def exact_distance_mm(
     y: float,
     z: float,
     cap_mm: float,
-) -> float:
-    """Exact distance from (x, y, z) to the nearest triangle of ``field``, or ``cap_mm`` if none
-    is closer. With ``apply_skip``, parts with ``part_skip[part] != 0`` are left out (the exempt
-    entry structure)."""
+    hint: int,
+) -> tuple[float, int]:
+    """(exact distance from (x, y, z) to the nearest triangle of ``field``, that triangle), or
+    (``cap_mm``, -1) if none is closer. With ``apply_skip``, parts with ``part_skip[part] != 0``
+    are left out (the exempt entry structure). ``hint``: a triangle of ``field`` likely to be
+    near (the previous query's along a path; -1 if none): its distance starts the search, so
+    the descent skips more of the tree."""
     best = cap_mm * cap_mm
+    nearest = -1
     root = field_root[field]
     if root < 0:
-        return cap_mm
+        return cap_mm, -1
+    usable = field_range[field, 0] <= hint < field_range[field, 1]
+    if usable and not (apply_skip and part_skip[triangle_part[hint]] != 0):
+        d2 = point_triangle_dist2(
+            x, y, z,
+            triangles[hint, 0, 0], triangles[hint, 0, 1], triangles[hint, 0, 2],
+            triangles[hint, 1, 0], triangles[hint, 1, 1], triangles[hint, 1, 2],
+            triangles[hint, 2, 0], triangles[hint, 2, 1], triangles[hint, 2, 2],
+        )  # fmt: skip
+        if d2 < best:
+            best = d2
+            nearest = hint
     stack = np.empty(_STACK, dtype=np.int32)
     stack_d2 = np.empty(_STACK)
     stack[0] = root
@@ -265,6 +281,7 @@ def exact_distance_mm(
                 )  # fmt: skip
                 if d2 < best:
                     best = d2
+                    nearest = t
             continue
         a = node_a[node]
         b = node_b[node]
@@ -282,4 +299,6 @@ def exact_distance_mm(
             stack[top] = a
             stack_d2[top] = da
             top += 1
-    return min(math.sqrt(best), cap_mm)
+    if nearest < 0:
+        return cap_mm, -1
+    return min(math.sqrt(best), cap_mm), nearest

@@ -72,7 +72,8 @@ class MeshArrays(NamedTuple):
     triangles: np.ndarray  # (T, 3, 3) float64, in the hierarchy's leaf order
     triangle_part: np.ndarray  # (T,) int32
     part_skip: np.ndarray  # (P,) uint8: 1 = exempt near the insertion site
-    field_root: np.ndarray  # (F,) int32, see services.anatomy.triangle_bvh
+    field_range: np.ndarray  # (F, 2) int32, see services.anatomy.triangle_bvh
+    field_root: np.ndarray  # (F,) int32
     node_lo: np.ndarray  # (N, 3) float64
     node_hi: np.ndarray  # (N, 3) float64
     node_a: np.ndarray  # (N,) int32
@@ -90,6 +91,7 @@ def empty_mesh_arrays() -> MeshArrays:
         triangles=np.zeros((0, 3, 3)),
         triangle_part=np.zeros(0, dtype=np.int32),
         part_skip=np.zeros(0, dtype=np.uint8),
+        field_range=np.zeros((0, 2), dtype=np.int32),
         field_root=np.zeros(0, dtype=np.int32),
         node_lo=np.zeros((0, 3)),
         node_hi=np.zeros((0, 3)),
@@ -101,15 +103,24 @@ def empty_mesh_arrays() -> MeshArrays:
 
 @njit(cache=True, nogil=True)
 def exact_margin_mm(
-    mesh: MeshArrays, field: int, x: float, y: float, z: float, required_mm: float, skip: bool
-) -> float:
-    """Exact distance minus ``required_mm`` (capped at :data:`EXACT_REACH_MM`)."""
-    d = exact_distance_mm(
-        mesh.triangles, mesh.triangle_part, mesh.part_skip, skip, mesh.field_root, mesh.node_lo,
+    mesh: MeshArrays,
+    field: int,
+    x: float,
+    y: float,
+    z: float,
+    required_mm: float,
+    skip: bool,
+    hint: int,
+) -> tuple[float, int]:
+    """(exact distance minus ``required_mm``, capped at :data:`EXACT_REACH_MM`; the nearest
+    triangle, the next query's hint)."""
+    d, nearest = exact_distance_mm(
+        mesh.triangles, mesh.triangle_part, mesh.part_skip, skip, mesh.field_range,
+        mesh.field_root, mesh.node_lo,
         mesh.node_hi, mesh.node_a, mesh.node_b, mesh.node_count, field, x, y, z,
-        required_mm + EXACT_REACH_MM,
+        required_mm + EXACT_REACH_MM, hint,
     )  # fmt: skip
-    return d - required_mm
+    return d - required_mm, nearest
 
 
 @njit(cache=True, nogil=True)
@@ -138,6 +149,7 @@ def mesh_arc_clear(
         exempt = mesh.meta[g, M_EXEMPT]
         exact_in_exemption = mesh.meta[g, M_EXEMPT_MODE] == EXEMPT_EXACT
         values = mesh.values[g]
+        hint = -1
         s = 0.0
         while True:
             s_entry = s_from_entry_at_end + length - s
@@ -149,13 +161,13 @@ def mesh_arc_clear(
             q[1] = py + uy * a + ny * b
             q[2] = pz + uz * a + nz * b
             if exempt_here:
-                v = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, True)
+                v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, True, hint)
                 if v < EXACT_TOLERANCE_MM:
                     return False
             else:
                 v = grid_lower_bound_mm(values, mesh.origin_mm, spacing, q) - req
                 if v < GRID_STEP_MIN_MM:
-                    v = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, False)
+                    v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, False, hint)
                     if v < EXACT_TOLERANCE_MM:
                         return False
             if s >= length:

@@ -114,6 +114,7 @@ class MeshFields:
             triangles=index.triangles,
             triangle_part=index.triangle_part,
             part_skip=skip,
+            field_range=index.field_range,
             field_root=index.field_root,
             node_lo=index.node_lo,
             node_hi=index.node_hi,
