@@ -82,10 +82,18 @@ def _init_worker(scene_path: str, grid_cache: str) -> None:
     problem, anatomy, _ = load_scene(
         Path(scene_path), time_limit_s=None, objective=None, parameter_set=None, seed=None
     )
-    from services.stores.prepared import LocalPreparedCache
+    import inspect
 
-    prepared = LocalPreparedCache(grid_cache, 8 * 1024**3).get_or_prepare(anatomy)
-    _WORKER.update(problem=problem, anatomy=anatomy, prepared=prepared, scene=scene_path)
+    from services.planning.anytime import run_anytime
+
+    if "prepared" in inspect.signature(run_anytime).parameters:
+        from services.stores.prepared import LocalPreparedCache
+
+        prepared = LocalPreparedCache(grid_cache, 8 * 1024**3).get_or_prepare(anatomy)
+        geometry = {"prepared": prepared}
+    else:  # versions before the upload-time preparation: a grid cache directory
+        geometry = {"grid_cache_dir": grid_cache}
+    _WORKER.update(problem=problem, anatomy=anatomy, geometry=geometry, scene=scene_path)
 
 
 def _run_one(task: tuple[int, int, str, float]) -> dict[str, Any]:
@@ -99,7 +107,7 @@ def _run_one(task: tuple[int, int, str, float]) -> dict[str, Any]:
     t0 = time.monotonic()
     row: dict[str, Any] = {"phantom": phantom_seed, "run": run, "objective": objective}
     try:
-        out = run_anytime(problem, _WORKER["anatomy"], prepared=_WORKER["prepared"])
+        out = run_anytime(problem, _WORKER["anatomy"], **_WORKER["geometry"])
     except InvalidProblemError as exc:
         row.update(status="invalid", message=exc.message, solutions=[], wall_s=0.0)
         return row
@@ -107,6 +115,7 @@ def _run_one(task: tuple[int, int, str, float]) -> dict[str, Any]:
         status=out.status,
         wall_s=time.monotonic() - t0,
         iterations=out.progress.iterations,
+        search_s=out.progress.elapsed_s,
         restarts=out.progress.restarts,
         # timeline of improvements: (found_at_s, peak force mN/mm, length mm)
         solutions=[
@@ -153,6 +162,9 @@ def summarize(rows: list[dict[str, Any]], time_limit: float) -> str:
             lines.append(
                 f"  {obj} planner: success {len(ok)}/{len(got)}; first solution {_q(first)} s"
             )
+            rates = [r["iterations"] / r["search_s"] for r in got if r.get("search_s")]
+            if rates:
+                lines.append(f"    iterations/s per run: {_q(rates)}")
             finals = [r["solutions"][-1] for r in ok]
             if finals:
                 if obj == "force" or all(f[1] is not None for f in finals):
