@@ -377,7 +377,7 @@ def main() -> None:
         default=8_000_000,
         help="upload-time preparation with this grid size (the default setting); 0 = one grid",
     )
-    ap.add_argument("--band-mm", type=float, default=3.0)
+    ap.add_argument("--band-mm", type=float, default=2.0, help="exact band (the preparation's 2)")
     ap.add_argument("--triangles", type=int, default=300_000)
     ap.add_argument("--samples", type=int, default=4000, help="points for the error measurement")
     ap.add_argument(

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.anatomy.ingest import Anatomy, Part
-from services.anatomy.sdf import DEFAULT_BAND_MM, DistanceGrid, build_distance_grid, default_bounds
+from services.anatomy.sdf import DistanceGrid, build_distance_grid, default_bounds
 from services.anatomy.triangle_bvh import TriangleBvh, build_triangle_bvh
 
 __all__ = [
@@ -52,7 +52,10 @@ class PreparationParameters:
     grid_nodes: int = 8_000_000
     """About this many nodes over the anatomy's extent (4 bytes each per field)."""
     min_spacing_mm: float = 0.4
-    band_mm: float = DEFAULT_BAND_MM
+    band_mm: float = 2.0
+    """Exact grid values within this distance of a surface, certified bounds beyond. Past
+    the needle's required distance (1.5 mm for the usual needle) the exact triangle layer
+    decides anyway, so a band just above it is enough; the build cost grows with its cube."""
 
     def spacing_mm(self, lo: np.ndarray, hi: np.ndarray) -> float:
         volume = float(np.prod(hi - lo))
