@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import fcl
 import numpy as np
@@ -13,7 +12,7 @@ import trimesh
 from numba import njit
 
 from services.anatomy import sdf
-from services.anatomy.ingest import Anatomy, Structure, load_mesh
+from services.anatomy.ingest import Structure, load_mesh
 from services.anatomy.kernels import (
     arc_point,
     spheres_arc_min_clearance,
@@ -312,27 +311,6 @@ def test_fh_distance_transform_matches_scipy() -> None:
         sdf._edt_axis(grid, axis)
     ref = scipy.ndimage.distance_transform_edt(~seeds) ** 2
     np.testing.assert_allclose(grid, ref, atol=1e-3)
-
-
-def test_cache_roundtrip_key_and_corruption(tmp_path: Path) -> None:
-    mesh = trimesh.creation.box(bounds=[[0, 0, 0], [4, 4, 4]])
-    anatomy = Anatomy.from_structures([structure(mesh, "box")])
-    bounds = ((-3.0,) * 3, (7.0,) * 3)
-    g1 = sdf.get_or_build_grid(anatomy, cache_dir=tmp_path, spacing_mm=1.0, bounds_mm=bounds)  # type: ignore[arg-type]
-    files = list(tmp_path.glob("sdf-*.npz"))
-    assert len(files) == 1
-    g2 = sdf.get_or_build_grid(anatomy, cache_dir=tmp_path, spacing_mm=1.0, bounds_mm=bounds)  # type: ignore[arg-type]
-    np.testing.assert_array_equal(g1.obstacle_mm, g2.obstacle_mm)
-    assert g2.build_seconds == g1.build_seconds  # loaded, not rebuilt
-    assert g2.content_hash == anatomy.content_hash
-    sdf.get_or_build_grid(anatomy, cache_dir=tmp_path, spacing_mm=0.5, bounds_mm=bounds)  # type: ignore[arg-type]
-    assert len(list(tmp_path.glob("sdf-*.npz"))) == 2
-    files[0].write_bytes(b"not a zip file")
-    key = sdf.grid_cache_key(anatomy.content_hash, 1.0, bounds)  # type: ignore[arg-type]
-    assert sdf.load_grid(tmp_path, key) is None
-    g3 = sdf.get_or_build_grid(anatomy, cache_dir=tmp_path, spacing_mm=1.0, bounds_mm=bounds)  # type: ignore[arg-type]
-    np.testing.assert_array_equal(g1.obstacle_mm, g3.obstacle_mm)
-    assert sdf.load_grid(tmp_path, key) is not None
 
 
 def test_kept_apart_entry_structure_has_its_own_field() -> None:

@@ -1,4 +1,4 @@
-"""Signed-distance grids: built once per anatomy, cached on disk, looked up from numba code.
+"""Signed-distance grids: built once per anatomy (see prepared.py), looked up from numba code.
 
 Conventions (mm):
 
@@ -29,16 +29,11 @@ certified lower/upper bounds.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
-import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -858,138 +853,6 @@ def build_distance_grid(
         build_seconds=time.perf_counter() - started,
         notes=tuple(notes),
     )
-
-
-# --------------------------------------------------------------------------------------
-# on-disk cache
-
-
-def grid_cache_key(
-    content_hash: str,
-    spacing_mm: float,
-    bounds_mm: Bounds,
-    band_mm: float = DEFAULT_BAND_MM,
-    separate_structures: Sequence[str] = (),
-) -> str:
-    """Cache key: anatomy content hash + grid parameters + format version."""
-    payload = json.dumps(
-        {
-            "v": GRID_FORMAT_VERSION,
-            "anatomy": content_hash,
-            "spacing_mm": float(spacing_mm),
-            "bounds_mm": [[float(x) for x in b] for b in bounds_mm],
-            "band_mm": float(band_mm),
-            "separate": sorted(separate_structures),
-        },
-        sort_keys=True,
-    )
-    return hashlib.sha256(payload.encode()).hexdigest()
-
-
-def _cache_path(directory: Path, key: str) -> Path:
-    return directory / f"sdf-{key[:40]}.npz"
-
-
-def save_grid(grid: DistanceGrid, directory: str | os.PathLike[str], key: str) -> Path:
-    """Write the grid atomically (temp file + rename) so readers never see half a file."""
-    folder = Path(directory)
-    folder.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "v": GRID_FORMAT_VERSION,
-        "key": key,
-        "content_hash": grid.content_hash,
-        "spacing_mm": grid.spacing_mm,
-        "band_mm": grid.band_mm,
-        "obstacle_names": list(grid.obstacle_names),
-        "boundary_names": list(grid.boundary_names),
-        "structures": sorted(grid.structure_mm),
-        "build_seconds": grid.build_seconds,
-        "notes": list(grid.notes),
-    }
-    arrays: dict[str, npt.NDArray[np.generic]] = {
-        "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
-        "origin_mm": grid.origin_mm,
-        "obstacle_mm": grid.obstacle_mm,
-    }
-    if grid.boundary_mm is not None:
-        arrays["boundary_mm"] = grid.boundary_mm
-    for i, name in enumerate(sorted(grid.structure_mm)):
-        arrays[f"structure_{i}"] = grid.structure_mm[name]
-    target = _cache_path(folder, key)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".sdf-", suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)  # type: ignore[arg-type]
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
-
-
-def load_grid(directory: str | os.PathLike[str], key: str) -> DistanceGrid | None:
-    """The cached grid for ``key``, or None if absent, stale or unreadable."""
-    path = _cache_path(Path(directory), key)
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(bytes(data["meta"]).decode())
-            if meta.get("v") != GRID_FORMAT_VERSION or meta.get("key") != key:
-                return None
-            structures = {
-                name: np.ascontiguousarray(data[f"structure_{i}"], dtype=np.float32)
-                for i, name in enumerate(meta["structures"])
-            }
-            boundary = (
-                np.ascontiguousarray(data["boundary_mm"], dtype=np.float32)
-                if "boundary_mm" in data.files
-                else None
-            )
-            return DistanceGrid(
-                origin_mm=np.asarray(data["origin_mm"], dtype=np.float64),
-                spacing_mm=float(meta["spacing_mm"]),
-                obstacle_mm=np.ascontiguousarray(data["obstacle_mm"], dtype=np.float32),
-                boundary_mm=boundary,
-                structure_mm=structures,
-                band_mm=float(meta["band_mm"]),
-                content_hash=str(meta["content_hash"]),
-                obstacle_names=tuple(meta["obstacle_names"]),
-                boundary_names=tuple(meta["boundary_names"]),
-                build_seconds=float(meta["build_seconds"]),
-                notes=tuple(meta["notes"]),
-            )
-    except (OSError, ValueError, KeyError, json.JSONDecodeError):
-        log.warning("distance grid cache file %s unreadable; rebuilding", path.name)
-        return None
-
-
-def get_or_build_grid(
-    anatomy: Anatomy,
-    *,
-    cache_dir: str | os.PathLike[str],
-    spacing_mm: float,
-    bounds_mm: Bounds | None = None,
-    band_mm: float = DEFAULT_BAND_MM,
-    separate_structures: Sequence[str] = (),
-) -> DistanceGrid:
-    """Load the grid from ``cache_dir`` or build and store it."""
-    bounds = bounds_mm if bounds_mm is not None else default_bounds(anatomy)
-    key = grid_cache_key(anatomy.content_hash, spacing_mm, bounds, band_mm, separate_structures)
-    cached = load_grid(cache_dir, key)
-    if cached is not None:
-        return cached
-    grid = build_distance_grid(
-        anatomy,
-        bounds_mm=bounds,
-        spacing_mm=spacing_mm,
-        band_mm=band_mm,
-        separate_structures=separate_structures,
-    )
-    save_grid(grid, cache_dir, key)
-    return grid
 
 
 def warm_up() -> float:
