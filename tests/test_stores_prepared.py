@@ -1,4 +1,4 @@
-"""Prepared-anatomy storage against a real Redis: chunks, checksums, LRU, deletion with the anatomy."""
+"""Prepared-anatomy storage on a real Redis: chunks, checksums, LRU, deletion with the anatomy."""
 
 from __future__ import annotations
 
