@@ -66,7 +66,7 @@ def _child(anatomy_id: str) -> dict[str, float]:
     problem = PlanningProblem.model_validate({**data, "time_limit_s": 2.0})
     first: list[float] = []
     t0 = time.perf_counter()
-    anatomy, prepared, source = tasks_planning.load_geometry("default", anatomy_id)
+    anatomy, prepared, certifier, source = tasks_planning.load_geometry("default", anatomy_id)
     t_load = time.perf_counter()
     assert source == "stored", source
 
@@ -74,7 +74,9 @@ def _child(anatomy_id: str) -> dict[str, float]:
         if not first:
             first.append(time.perf_counter())
 
-    out = run_anytime(problem, anatomy, prepared=prepared, on_solution=on_solution)
+    out = run_anytime(
+        problem, anatomy, prepared=prepared, certifier=certifier, on_solution=on_solution
+    )
     assert first, out.message
     found = out.solutions[0].found_at_s
     return {

@@ -70,11 +70,14 @@ def prepared_store() -> PreparedStore:
     )
 
 
-def load_geometry(tenant: str, anatomy_id: str) -> tuple[Any, Any, str]:
-    """(anatomy, its preparation, where the preparation came from). The stored preparation
-    (local copy, else the shared one) is fetched while the meshes are parsed; it is built and
-    stored here only when neither copy exists (an anatomy prepared by an older version)."""
+def load_geometry(tenant: str, anatomy_id: str) -> tuple[Any, Any, Any, str]:
+    """(anatomy, its preparation, its exact checker, where the preparation came from). The
+    stored preparation (local copy, else the shared one) is fetched while the meshes are
+    parsed and the checker built; it is built and stored here only when neither copy exists
+    (an anatomy prepared by an older version)."""
     from concurrent.futures import ThreadPoolExecutor
+
+    from services.anatomy.certify import Certifier
 
     store = AnatomyStore(worker_redis(), worker_redis(binary=True))
     rec = store.get(tenant, anatomy_id)
@@ -86,11 +89,12 @@ def load_geometry(tenant: str, anatomy_id: str) -> tuple[Any, Any, str]:
     with ThreadPoolExecutor(max_workers=1) as pool:
         stored = pool.submit(fields.get, tenant, anatomy_id, key)
         anatomy = _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
+        certifier = Certifier(anatomy)
         prepared = stored.result()
     if prepared is not None:
-        return anatomy, prepared, "stored"
+        return anatomy, prepared, certifier, "stored"
     prepared = _build_and_store(tenant, anatomy_id, anatomy, key, fields)
-    return anatomy, prepared, "missing, rebuilt"
+    return anatomy, prepared, certifier, "missing, rebuilt"
 
 
 def _build_and_store(
@@ -281,11 +285,11 @@ class PlanJob:
         try:
             problem = PlanningProblem.model_validate_json(plan.problem_json)
             problem = problem.model_copy(update={"time_limit_s": remaining_s})
-            anatomy = prepared = None
+            anatomy = prepared = certifier = None
             loaded = ""
             if plan.anatomy_id:
                 t_load = time.monotonic()
-                anatomy, prepared, source = load_geometry(self.tenant, plan.anatomy_id)
+                anatomy, prepared, certifier, source = load_geometry(self.tenant, plan.anatomy_id)
                 loaded = f"; {source} preparation loaded in {time.monotonic() - t_load:.2f} s"
             outcome = run_anytime(
                 problem,
@@ -295,6 +299,7 @@ class PlanJob:
                 should_cancel=self.flags.should_stop,
                 initial_cost_bound=started.best_cost if started.best_cost is not None else math.inf,
                 prepared=prepared,
+                certifier=certifier,
             )
         except InvalidProblemError as exc:
             finish("failed", f"the problem cannot be planned: {exc.message}")

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 
 from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
+from services.anatomy.certify import Certifier
 from services.anatomy.prepared import PreparedAnatomy
 from services.planning import rgrrt
 from services.planning.meshes import MeshFields
@@ -94,18 +95,20 @@ def run_anytime(
     should_cancel: Callable[[], bool] | None = None,
     initial_cost_bound: float = math.inf,
     prepared: PreparedAnatomy | None = None,
+    certifier: Certifier | None = None,
 ) -> PlanOutcome:
     """Plan until the time limit; report each strictly improved certified solution.
 
     The time limit (and ``found_at_s``) counts from the end of preparation: ``prepared`` is
     the anatomy's stored preparation (:mod:`services.anatomy.prepared`, built at upload); when
     it is not given it is built here first, which takes seconds and is not search time.
+    ``certifier``: the anatomy's exact checker when the caller has built it already.
     Raises :class:`InvalidProblemError` for scenes that cannot be planned.
     """
     t_prep = time.monotonic()
     mesh_fields: MeshFields | None = None
     if anatomy is not None and len(anatomy.structures) > 0:
-        mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared)
+        mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared, certifier=certifier)
     prep = prepare(problem, mesh_fields)
     t0 = time.monotonic()
     if mesh_fields is not None:

@@ -15,8 +15,8 @@ exact triangle hierarchy (:mod:`services.anatomy.triangle_bvh`) instead. Hence:
 Fields (one per row of ``MeshArrays.meta`` and ``MeshArrays.values``): ``FIELD_OBSTACLES``
 (every obstacle, merged) and, when the anatomy has one, ``FIELD_BOUNDARY`` (distance inside
 the boundary surface). Near the insertion site (arc length from the entry below the row's
-exemption length) the boundary is not checked and the obstacles are checked exactly without
-the exempt entry structure (``MeshArrays.part_skip``).
+exemption length) the boundary is not checked, and where the merged grid is not decisive the
+obstacles are checked exactly without the exempt entry structure (``MeshArrays.part_skip``).
 
 :class:`MeshArrays` is the one layout of these arrays; :mod:`services.planning.meshes` fills
 it, the kernels in :mod:`services.planning.rgrrt` and :mod:`services.planning.polish` read it.
@@ -160,16 +160,13 @@ def mesh_arc_clear(
             q[0] = px + ux * a + nx * b
             q[1] = py + uy * a + ny * b
             q[2] = pz + uz * a + nz * b
-            if exempt_here:
-                v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, True, hint)
+            # the grid bounds the distance to every part of the field, the exempt ones
+            # included, so where it is decisive it is decisive without them too
+            v = grid_lower_bound_mm(values, mesh.origin_mm, spacing, q) - req
+            if v < GRID_STEP_MIN_MM:
+                v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, exempt_here, hint)
                 if v < EXACT_TOLERANCE_MM:
                     return False
-            else:
-                v = grid_lower_bound_mm(values, mesh.origin_mm, spacing, q) - req
-                if v < GRID_STEP_MIN_MM:
-                    v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, False, hint)
-                    if v < EXACT_TOLERANCE_MM:
-                        return False
             if s >= length:
                 break
             s = min(length, s + v)

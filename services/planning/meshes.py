@@ -61,9 +61,15 @@ class MeshFields:
 
     @staticmethod
     def build(
-        anatomy: Anatomy, problem: PlanningProblem, *, prepared: PreparedAnatomy | None = None
+        anatomy: Anatomy,
+        problem: PlanningProblem,
+        *,
+        prepared: PreparedAnatomy | None = None,
+        certifier: Certifier | None = None,
     ) -> MeshFields:
-        """``prepared``: the anatomy's stored preparation (built here when not given)."""
+        """``prepared``: the anatomy's stored preparation (built here when not given);
+        ``certifier``: its exact checker, when the caller built it already (e.g. while the
+        preparation was being fetched)."""
         t0 = time.monotonic()
         entry = problem.insertion.entry_structure
         names = {s.name for s in anatomy.structures}
@@ -76,7 +82,8 @@ class MeshFields:
             prepared = prepare_anatomy(anatomy)
         elif prepared.content_hash != anatomy.content_hash:
             raise ValueError("the prepared fields belong to another anatomy")
-        certifier = Certifier(anatomy)
+        if certifier is None:
+            certifier = Certifier(anatomy)
         return MeshFields(anatomy, prepared, certifier, entry, time.monotonic() - t0)
 
     # ------------------------------------------------------------------ search arrays
