@@ -302,3 +302,147 @@ def exact_distance_mm(
     if nearest < 0:
         return cap_mm, -1
     return min(math.sqrt(best), cap_mm), nearest
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _seg_seg_dist2(
+    px: float, py: float, pz: float, qx: float, qy: float, qz: float,
+    rx: float, ry: float, rz: float, sx: float, sy: float, sz: float,
+) -> float:  # fmt: skip
+    """Squared distance between segments pq and rs (closest-point parametrisation)."""
+    d1x, d1y, d1z = qx - px, qy - py, qz - pz
+    d2x, d2y, d2z = sx - rx, sy - ry, sz - rz
+    wx, wy, wz = px - rx, py - ry, pz - rz
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * wx + d2y * wy + d2z * wz
+    if a <= 1e-300 and e <= 1e-300:
+        return wx * wx + wy * wy + wz * wz
+    if a <= 1e-300:
+        s = 0.0
+        t = min(max(f / e, 0.0), 1.0)
+    else:
+        c = d1x * wx + d1y * wy + d1z * wz
+        if e <= 1e-300:
+            t = 0.0
+            s = min(max(-c / a, 0.0), 1.0)
+        else:
+            b = d1x * d2x + d1y * d2y + d1z * d2z
+            denom = a * e - b * b
+            s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 0.0 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t = 0.0
+                s = min(max(-c / a, 0.0), 1.0)
+            elif t > 1.0:
+                t = 1.0
+                s = min(max((b - c) / a, 0.0), 1.0)
+    dx = wx + d1x * s - d2x * t
+    dy = wy + d1y * s - d2y * t
+    dz = wz + d1z * s - d2z * t
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True)
+def _seg_tri_dist2(
+    px: float, py: float, pz: float, qx: float, qy: float, qz: float,
+    triangles: FloatArray, t: int,
+) -> float:  # fmt: skip
+    """Squared distance between segment pq and solid triangle t (0 if they cross): the closest
+    pair is an endpoint and the triangle, or the segment and a triangle edge, unless the
+    segment pierces the triangle."""
+    ax, ay, az = triangles[t, 0, 0], triangles[t, 0, 1], triangles[t, 0, 2]
+    bx, by, bz = triangles[t, 1, 0], triangles[t, 1, 1], triangles[t, 1, 2]
+    cx, cy, cz = triangles[t, 2, 0], triangles[t, 2, 1], triangles[t, 2, 2]
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    vx, vy, vz = cx - ax, cy - ay, cz - az
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    dp = nx * (px - ax) + ny * (py - ay) + nz * (pz - az)
+    dq = nx * (qx - ax) + ny * (qy - ay) + nz * (qz - az)
+    if (dp <= 0.0 <= dq) or (dq <= 0.0 <= dp):
+        denom = dp - dq
+        h = 0.5 if denom == 0.0 else dp / denom
+        xx = px + (qx - px) * h
+        xy = py + (qy - py) * h
+        xz = pz + (qz - pz) * h
+        # the crossing point inside all three edges (same side as the normal)
+        e0 = (
+            nx * ((by - ay) * (xz - az) - (bz - az) * (xy - ay))
+            + ny * ((bz - az) * (xx - ax) - (bx - ax) * (xz - az))
+            + nz * ((bx - ax) * (xy - ay) - (by - ay) * (xx - ax))
+        )
+        e1 = (
+            nx * ((cy - by) * (xz - bz) - (cz - bz) * (xy - by))
+            + ny * ((cz - bz) * (xx - bx) - (cx - bx) * (xz - bz))
+            + nz * ((cx - bx) * (xy - by) - (cy - by) * (xx - bx))
+        )
+        e2 = (
+            nx * ((ay - cy) * (xz - cz) - (az - cz) * (xy - cy))
+            + ny * ((az - cz) * (xx - cx) - (ax - cx) * (xz - cz))
+            + nz * ((ax - cx) * (xy - cy) - (ay - cy) * (xx - cx))
+        )
+        if e0 >= 0.0 and e1 >= 0.0 and e2 >= 0.0:
+            return 0.0
+    best = point_triangle_dist2(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+    best = min(best, point_triangle_dist2(qx, qy, qz, ax, ay, az, bx, by, bz, cx, cy, cz))
+    best = min(best, _seg_seg_dist2(px, py, pz, qx, qy, qz, ax, ay, az, bx, by, bz))
+    best = min(best, _seg_seg_dist2(px, py, pz, qx, qy, qz, bx, by, bz, cx, cy, cz))
+    best = min(best, _seg_seg_dist2(px, py, pz, qx, qy, qz, cx, cy, cz, ax, ay, az))
+    return best
+
+
+@njit(cache=True, nogil=True)
+def exact_segment_distance_mm(
+    triangles: FloatArray,
+    triangle_part: IntArray,
+    part_skip: npt.NDArray[np.uint8],
+    apply_skip: bool,
+    field_root: IntArray,
+    node_lo: FloatArray,
+    node_hi: FloatArray,
+    node_a: IntArray,
+    node_b: IntArray,
+    node_count: IntArray,
+    field: int,
+    px: float,
+    py: float,
+    pz: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    cap_mm: float,
+) -> float:
+    """Exact distance from segment pq to the nearest triangle of ``field``, or ``cap_mm`` if
+    none is closer (skipping as :func:`exact_distance_mm`). A box is no closer to the segment
+    than to its midpoint minus half its length, which prunes the descent."""
+    root = field_root[field]
+    if root < 0:
+        return cap_mm
+    mx, my, mz = 0.5 * (px + qx), 0.5 * (py + qy), 0.5 * (pz + qz)
+    half = 0.5 * math.sqrt((qx - px) ** 2 + (qy - py) ** 2 + (qz - pz) ** 2)
+    best = cap_mm * cap_mm
+    stack = np.empty(_STACK, dtype=np.int32)
+    stack[0] = root
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        lb = math.sqrt(_box_d2(node_lo, node_hi, node, mx, my, mz)) - half
+        if lb > 0.0 and lb * lb >= best:
+            continue
+        count = node_count[node]
+        if count > 0:
+            first = node_a[node]
+            for t in range(first, first + count):
+                if apply_skip and part_skip[triangle_part[t]] != 0:
+                    continue
+                d2 = _seg_tri_dist2(px, py, pz, qx, qy, qz, triangles, t)
+                if d2 < best:
+                    best = d2
+            continue
+        stack[top] = node_a[node]
+        stack[top + 1] = node_b[node]
+        top += 2
+    return min(math.sqrt(best), cap_mm)
