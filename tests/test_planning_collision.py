@@ -20,11 +20,7 @@ from schemas.planning import InsertionSite, PlanningProblem, Target, Workspace
 from services.anatomy.ingest import Anatomy, load_mesh
 from services.anatomy.kernels import segments_mesh_distances, winding_number
 from services.anatomy.prepared import PreparationParameters, from_bytes, prepare_anatomy, to_bytes
-from services.anatomy.triangle_bvh import (
-    build_triangle_bvh,
-    exact_distance_mm,
-    exact_segment_distance_mm,
-)
+from services.anatomy.triangle_bvh import build_triangle_bvh, exact_distance_mm
 from services.planning import rgrrt
 from services.planning.collision import EXACT_TOLERANCE_MM, empty_mesh_arrays
 from services.planning.meshes import MeshFields
@@ -118,15 +114,6 @@ def test_bvh_distances_equal_brute_force_with_and_without_the_skipped_part(
                 )  # fmt: skip
                 assert got == pytest.approx(min(brute, cap), abs=1e-9)
                 assert (nearest >= 0) == (brute < cap)
-            # segments (the capsule proof of grazing arc pieces) against brute force too
-            r = q + rng.normal(scale=1.5, size=3)
-            brute_seg = segments_mesh_distances(tri_set, np.array([q, r]))[0]
-            got_seg = exact_segment_distance_mm(
-                bvh.triangles, bvh.triangle_part, skip, apply_skip, bvh.field_root, bvh.node_lo,
-                bvh.node_hi, bvh.node_a, bvh.node_b, bvh.node_count, field, q[0], q[1], q[2],
-                r[0], r[1], r[2], cap,
-            )  # fmt: skip
-            assert got_seg == pytest.approx(min(brute_seg, cap), abs=1e-9)
 
 
 def test_prepared_anatomy_survives_its_storage_format(phantom: Anatomy) -> None:

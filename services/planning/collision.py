@@ -31,7 +31,7 @@ from numba import njit
 
 from services.anatomy.prepared import FIELD_BOUNDARY, FIELD_OBSTACLES
 from services.anatomy.sdf import grid_lower_bound_mm
-from services.anatomy.triangle_bvh import exact_distance_mm, exact_segment_distance_mm
+from services.anatomy.triangle_bvh import exact_distance_mm
 from services.planning.arcs import _offsets
 
 __all__ = [
@@ -60,10 +60,6 @@ EXACT_TOLERANCE_MM = 0.005
 only within 0.01 mm of the requirement)."""
 EXACT_REACH_MM = 1.0
 """Exact queries look this far beyond the required distance (the step they can prove)."""
-CAPSULE_BELOW_MM = 0.3
-"""Where the exact margin is below this, the next piece of the arc is proved by its chord."""
-CAPSULE_MM = 1.0
-"""Length of that piece (its chord is within 0.0025 mm of the arc at kappa 0.02 /mm)."""
 
 
 class MeshArrays(NamedTuple):
@@ -171,19 +167,6 @@ def mesh_arc_clear(
                 v, hint = exact_margin_mm(mesh, g, q[0], q[1], q[2], req, exempt_here, hint)
                 if v < EXACT_TOLERANCE_MM:
                     return False
-                piece = min(CAPSULE_MM, length - s)
-                if v < CAPSULE_BELOW_MM and piece > v:
-                    # grazing: prove the next piece at once by its chord (the arc lies within
-                    # |k| piece^2 / 8 of it) instead of in steps as small as the margin
-                    a, b = _offsets(k, s + piece)
-                    d = exact_segment_distance_mm(
-                        mesh.triangles, mesh.triangle_part, mesh.part_skip, exempt_here,
-                        mesh.field_root, mesh.node_lo, mesh.node_hi, mesh.node_a, mesh.node_b,
-                        mesh.node_count, g, q[0], q[1], q[2], px + ux * a + nx * b,
-                        py + uy * a + ny * b, pz + uz * a + nz * b, req + 1.0,
-                    )  # fmt: skip
-                    if d - abs(k) * piece * piece / 8.0 >= req:
-                        v = piece
             if s >= length:
                 break
             s = min(length, s + v)
