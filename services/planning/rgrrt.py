@@ -59,6 +59,7 @@ P_GOAL_RADIUS = 18  # radius of the near-entry sampling ball used by half the go
 P_INFORMED = 19  # 1: sample the ellipsoid |x-root| + |x-e| <= c_max (length objective)
 P_MIN_EDGE = 20  # shortest edge added (mm)
 P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
+# 22, 23: free (mesh geometry is passed as services.planning.collision.MeshArrays)
 P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
 P_CELL = 25  # cell size (mm) of the node grid used for neighbour queries in large trees
 P_GUIDE_BIAS = 26  # fraction of samples drawn near the best plan so far (after the first one)
