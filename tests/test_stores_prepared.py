@@ -94,8 +94,11 @@ def test_shared_copy_in_chunks_checked_and_deleted_with_the_anatomy(
     other = PreparedStore(raw, LocalPreparedCache(tmp_path / "b", 10**9), keys)
     got = other.get("hospital", rec.id, "k")
     assert got is not None and got.content_hash == anatomy.content_hash
-    assert (tmp_path / "b").exists() and other.local is not None
-    assert other.local.owners() == {owner_of("hospital", rec.id)}
+    assert other.local is not None
+    deadline = time.monotonic() + 10  # the local copy is written in the background
+    while other.local.owners() != {owner_of("hospital", rec.id)}:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
     # a damaged chunk fails the checksum: no copy rather than a wrong one
     third = PreparedStore(raw, None, keys)
     raw.hset(shared, "k:c1", b"x" * 100_000)

@@ -3,7 +3,8 @@
 A prepared anatomy (:mod:`services.anatomy.prepared`) is built once, by the anatomy's
 preparation task, and read by every plan on every worker. The shared copy is in Redis,
 next to the anatomy's meshes (one hash per anatomy, ``<anatomy key>:prepared``, deleted in
-the same script that deletes the anatomy), split into chunks so no single value is large.
+the same script that deletes the anatomy), split into chunks so no single value is large, with
+a manifest (size, CRC-32 against torn or damaged copies) written last.
 Each machine keeps a local copy on disk, least recently used evicted past a byte budget
 (``CAPSTAN_PREPARED_CACHE_MAX_BYTES``); a worker sweeps the local copies of deleted
 anatomies (:meth:`LocalPreparedCache.sweep`).
@@ -15,11 +16,12 @@ Owners: a local file is named after its owner (``<tenant>.<anatomy id>``, or
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import os
 import tempfile
+import threading
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -167,11 +169,7 @@ class PreparedStore:
         chunks = [data[i : i + CHUNK_BYTES] for i in range(0, len(data), CHUNK_BYTES)] or [b""]
         for i, chunk in enumerate(chunks):
             self.rb.hset(key, f"{params_key}:c{i}", chunk)
-        manifest = {
-            "chunks": len(chunks),
-            "bytes": len(data),
-            "sha256": hashlib.sha256(data).hexdigest(),
-        }
+        manifest = {"chunks": len(chunks), "bytes": len(data), "crc32": zlib.crc32(data)}
         self.rb.hset(key, f"{params_key}:manifest", json.dumps(manifest).encode())
         if self.local is not None:
             self.local.put(owner_of(tenant, anatomy_id), params_key, data)
@@ -186,7 +184,7 @@ class PreparedStore:
         if any(p is None for p in parts):
             return None
         data = b"".join(parts)
-        if hashlib.sha256(data).hexdigest() != manifest["sha256"]:
+        if len(data) != manifest["bytes"] or zlib.crc32(data) != manifest.get("crc32"):
             log.warning("shared prepared anatomy %s fails its checksum", anatomy_id)
             return None
         return data
@@ -209,7 +207,10 @@ class PreparedStore:
         except PreparedFormatError:
             return None
         if self.local is not None:
-            self.local.put(owner, params_key, data)
+            # off the plan's critical path: the copy only speeds up the next plan here
+            threading.Thread(
+                target=self.local.put, args=(owner, params_key, data), daemon=True
+            ).start()
         return prepared
 
     def delete(self, tenant: str, anatomy_id: str) -> None:
