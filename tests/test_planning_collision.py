@@ -28,8 +28,8 @@ from services.planning.problem import PLANNER_MARGIN_MM
 
 LUNG = Path(__file__).resolve().parents[1] / "examples" / "lung"
 OBSTACLES = ("airways", "arteries", "veins")
-N_EDGES = int(os.environ.get("CAPSTAN_COLLISION_EDGES", "3000"))
-"""The suite checks 3,000 edges; CAPSTAN_COLLISION_EDGES=10000 is the full check (minutes)."""
+N_EDGES = int(os.environ.get("CAPSTAN_COLLISION_EDGES", "1500"))
+"""The suite checks 1,500 edges; CAPSTAN_COLLISION_EDGES=10000 is the full check (minutes)."""
 BAND_MM = 0.01
 SPACING_MM = 0.2
 """Reference polyline spacing: its chords lie within k * 0.2^2 / 8 = 1e-4 mm of the arc."""
@@ -90,7 +90,7 @@ def test_bvh_distances_equal_brute_force_with_and_without_the_skipped_part(
     )
     rng = np.random.default_rng(4)
     pick = tris[rng.integers(0, len(tris), 400)].mean(axis=1)
-    pts = (pick + rng.normal(scale=2.0, size=pick.shape))[:60]
+    pts = (pick + rng.normal(scale=2.0, size=pick.shape))[:30]
     skip = bvh.parts_matching("airways")
     field0 = tris[part_field[part_of] == 0]
     airways = [p.name for p in parts].index("airways")

@@ -19,8 +19,10 @@ from __future__ import annotations
 import io
 import json
 import math
+import threading
 import time
 import zipfile
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,7 @@ __all__ = [
     "PreparedAnatomy",
     "from_bytes",
     "prepare_anatomy",
+    "prepare_anatomy_memo",
     "to_bytes",
 ]
 
@@ -112,6 +115,32 @@ def prepare_anatomy(
     )
     index = _index_of(anatomy.parts())
     return PreparedAnatomy(anatomy.content_hash, grid, index, time.perf_counter() - started)
+
+
+_MEMO: OrderedDict[str, PreparedAnatomy] = OrderedDict()
+_MEMO_ENTRIES = 2
+_MEMO_LOCK = threading.Lock()
+
+
+def prepare_anatomy_memo(
+    anatomy: Anatomy, parameters: PreparationParameters | None = None
+) -> PreparedAnatomy:
+    """:func:`prepare_anatomy`, remembered for the last two anatomies of this process (by
+    content hash and parameters: a preparation is a pure function of both). For callers that
+    plan one anatomy repeatedly without a stored preparation (tests, scripts)."""
+    params = parameters or PreparationParameters()
+    key = params.key(anatomy.content_hash)
+    with _MEMO_LOCK:
+        hit = _MEMO.get(key)
+        if hit is not None:
+            _MEMO.move_to_end(key)
+            return hit
+    prepared = prepare_anatomy(anatomy, params)
+    with _MEMO_LOCK:
+        _MEMO[key] = prepared
+        while len(_MEMO) > _MEMO_ENTRIES:
+            _MEMO.popitem(last=False)
+    return prepared
 
 
 # --------------------------------------------------------------------------------------

@@ -112,7 +112,7 @@ def run_anytime(
     prep = prepare(problem, mesh_fields)
     t0 = time.monotonic()
     if mesh_fields is not None:
-        # distance grids are built once per anatomy (then cached): not part of the search time
+        # the anatomy's preparation (stored at upload, or built once here): not search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
     if problem.objective == "force" and problem.options.max_detour is not None:
         outcome = _run_detour_capped(

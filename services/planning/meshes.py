@@ -21,7 +21,7 @@ import numpy as np
 from schemas.planning import PlanningProblem
 from services.anatomy.certify import Certifier
 from services.anatomy.ingest import Anatomy
-from services.anatomy.prepared import PreparedAnatomy, prepare_anatomy
+from services.anatomy.prepared import PreparedAnatomy, prepare_anatomy_memo
 from services.planning.collision import (
     EXEMPT_EXACT,
     EXEMPT_SKIP,
@@ -79,7 +79,7 @@ class MeshFields:
                 f"({', '.join(sorted(names))})"
             )
         if prepared is None:
-            prepared = prepare_anatomy(anatomy)
+            prepared = prepare_anatomy_memo(anatomy)
         elif prepared.content_hash != anatomy.content_hash:
             raise ValueError("the prepared fields belong to another anatomy")
         if certifier is None:
