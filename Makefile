@@ -25,8 +25,8 @@ browsers:
 demo: $(STAMP)
 	$(BIN)/capstan demo
 
-## Installs and runs the whole test suite (what CI runs through .ci/run).
-test: $(STAMP) browsers
+## Installs, lints (ruff + mypy) and runs the whole test suite (what CI runs through .ci/run).
+test: $(STAMP) browsers lint
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
