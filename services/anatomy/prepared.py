@@ -54,8 +54,7 @@ class PreparationParameters:
 
     grid_nodes: int = 8_000_000
     """About this many nodes over the anatomy's extent (4 bytes each per field)."""
-    min_spacing_mm: float = 0.6
-    """Small anatomies need no finer grid: within a cell of a surface the exact layer decides."""
+    min_spacing_mm: float = 0.4
     band_mm: float = 2.0
     """Exact grid values within this distance of a surface, certified bounds beyond. Past
     the needle's required distance (1.5 mm for the usual needle) the exact triangle layer

@@ -98,7 +98,6 @@ def warmup_meshes() -> float:
     from schemas.planning import InsertionSite, PlanningProblem, Target, Workspace
     from services.anatomy.ingest import Anatomy, load_mesh
     from services.anatomy.kernels import winding_number
-    from services.anatomy.prepared import PreparationParameters, prepare_anatomy
     from services.planning.meshes import MeshFields
     from services.planning.problem import prepare
     from services.planning.search import RgRrtSearch
@@ -124,10 +123,7 @@ def warmup_meshes() -> float:
         load_mesh(stl(obstacle), "o.stl", role="obstacle", structure="o", max_triangles=10_000),
         load_mesh(stl(boundary), "b.stl", role="boundary", structure="b", max_triangles=10_000),
     ]
-    tiny = Anatomy.from_structures(structures)
-    # a coarse grid compiles the same kernels (same array types) in a fraction of the time
-    prepared = prepare_anatomy(tiny, PreparationParameters(grid_nodes=100_000))
-    fields = MeshFields.build(tiny, problem, prepared=prepared)
+    fields = MeshFields.build(Anatomy.from_structures(structures), problem)
     RgRrtSearch(prepare(problem, fields), 0).step(200)
     # containment tests of certification and the API (writable C arrays, unlike the grid's)
     triangles = np.array(obstacle.triangles, dtype=np.float64)  # a writable copy
