@@ -78,6 +78,19 @@ def point_triangle_dist2(
     return h * h / nn
 
 
+@njit(cache=True, inline="always")
+def point_to_triangle_dist2(
+    triangles: FloatArray, t: int, px: float, py: float, pz: float
+) -> float:
+    """:func:`point_triangle_dist2` against triangle ``t`` of a (T, 3, 3) array."""
+    return point_triangle_dist2(
+        px, py, pz,
+        triangles[t, 0, 0], triangles[t, 0, 1], triangles[t, 0, 2],
+        triangles[t, 1, 0], triangles[t, 1, 1], triangles[t, 1, 2],
+        triangles[t, 2, 0], triangles[t, 2, 1], triangles[t, 2, 2],
+    )  # fmt: skip
+
+
 @njit(cache=True, parallel=True)
 def unsigned_distances(triangles: FloatArray, points: FloatArray) -> FloatArray:
     """Brute-force exact distance from each point to the nearest triangle (tests, small M)."""
@@ -87,12 +100,7 @@ def unsigned_distances(triangles: FloatArray, points: FloatArray) -> FloatArray:
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         best = np.inf
         for t in range(triangles.shape[0]):
-            d2 = point_triangle_dist2(
-                px, py, pz,
-                triangles[t, 0, 0], triangles[t, 0, 1], triangles[t, 0, 2],
-                triangles[t, 1, 0], triangles[t, 1, 1], triangles[t, 1, 2],
-                triangles[t, 2, 0], triangles[t, 2, 1], triangles[t, 2, 2],
-            )  # fmt: skip
+            d2 = point_to_triangle_dist2(triangles, t, px, py, pz)
             if d2 < best:
                 best = d2
         out[i] = math.sqrt(best)

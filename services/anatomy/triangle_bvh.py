@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from services.anatomy.kernels import point_triangle_dist2
+from services.anatomy.kernels import point_to_triangle_dist2
 
 __all__ = ["LEAF_SIZE", "TriangleBvh", "build_triangle_bvh", "exact_distance_mm"]
 
@@ -248,12 +248,7 @@ def exact_distance_mm(
         return cap_mm, -1
     usable = field_range[field, 0] <= hint < field_range[field, 1]
     if usable and not (apply_skip and part_skip[triangle_part[hint]] != 0):
-        d2 = point_triangle_dist2(
-            x, y, z,
-            triangles[hint, 0, 0], triangles[hint, 0, 1], triangles[hint, 0, 2],
-            triangles[hint, 1, 0], triangles[hint, 1, 1], triangles[hint, 1, 2],
-            triangles[hint, 2, 0], triangles[hint, 2, 1], triangles[hint, 2, 2],
-        )  # fmt: skip
+        d2 = point_to_triangle_dist2(triangles, hint, x, y, z)
         if d2 < best:
             best = d2
             nearest = hint
@@ -273,12 +268,7 @@ def exact_distance_mm(
             for t in range(first, first + count):
                 if apply_skip and part_skip[triangle_part[t]] != 0:
                     continue
-                d2 = point_triangle_dist2(
-                    x, y, z,
-                    triangles[t, 0, 0], triangles[t, 0, 1], triangles[t, 0, 2],
-                    triangles[t, 1, 0], triangles[t, 1, 1], triangles[t, 1, 2],
-                    triangles[t, 2, 0], triangles[t, 2, 1], triangles[t, 2, 2],
-                )  # fmt: skip
+                d2 = point_to_triangle_dist2(triangles, t, x, y, z)
                 if d2 < best:
                     best = d2
                     nearest = t
