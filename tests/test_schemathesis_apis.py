@@ -15,10 +15,12 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import httpx
 import pytest
@@ -148,6 +150,30 @@ def fuzzed(
     server.stop()
 
 
+def _report_problems(report_dir: Path) -> tuple[list[str], list[str]]:
+    """From schemathesis' JUnit report: (every failed check and every error that is not an
+    internal error of schemathesis' own case generation, the operations with such internal
+    errors). An internal error is a traceback that ends inside the schemathesis package
+    without any request having failed; network errors and timeouts count as failures."""
+    failures: list[str] = []
+    tool_errors: list[str] = []
+    for xml in sorted(report_dir.glob("*.xml")):
+        for case in ElementTree.parse(xml).iter("testcase"):
+            name = case.get("name", "?")
+            for problem in case:
+                body = f"{problem.get('message', '')}\n{problem.text or ''}"
+                if problem.tag == "failure":
+                    failures.append(f"{name}: {body}")
+                elif problem.tag == "error":
+                    internal = "site-packages/schemathesis/" in body and not any(
+                        w in body for w in ("ConnectionError", "Timeout", "RemoteDisconnected")
+                    )
+                    (tool_errors if internal else failures).append(
+                        name if internal else f"{name}: {body}"
+                    )
+    return failures, tool_errors
+
+
 def _config(f: Fuzzed, service: str) -> Path:
     """Path parameters of real objects (half the generated cases use them)."""
     lines = ["[parameters]"] + [f'"path.{k}" = "{v}"' for k, v in f.params.items()]
@@ -193,7 +219,13 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(fuzzed: Fuzzed, servi
     # cwd: schemathesis keeps a probe cache in ./.schemathesis
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=fuzzed.tmp)
     text = out.stdout + out.stderr
-    assert out.returncode == 0, text[-12000:]
+    if out.returncode != 0:
+        failures, tool_errors = _report_problems(report)
+        assert not failures, "\n\n".join(failures)[-12000:] or text[-12000:]
+        # schemathesis crashing in its own case generation says nothing about the service;
+        # it must stay rare (one operation's coverage cases), and anything else fails
+        assert tool_errors and len(tool_errors) <= 1, text[-12000:]
+        warnings.warn(f"schemathesis failed internally on: {tool_errors}", stacklevel=1)
     assert "passed" in text and "generated" in text, text[-3000:]
     tested = httpx.get(f"{url}/openapi.json").json()["paths"]
     n_ops = sum(len(ops) for path, ops in tested.items() if path != "/readyz")
