@@ -101,14 +101,16 @@ class InsertionSite(_Model):
 
     The entry point is ``position_mm`` or any of ``candidates_mm`` (a patch on the skin) — the
     planner chooses. ``direction`` with ``max_angle_deg`` bounds the insertion direction (the
-    tangent at s = 0); ``None`` leaves it free. ``entry_structure`` names an anatomy structure
+    tangent at s = 0); ``None`` leaves it free. ``max_angle_deg: 0`` fixes the insertion pose
+    exactly (a robot's or a bronchoscope's needle guide): every plan's first tangent equals
+    ``direction`` to within 1e-9. ``entry_structure`` names an anatomy structure
     the needle may touch or pass through during its first ``exemption_length_mm`` (issue 8);
     every other structure keeps full clearance everywhere.
     """
 
     position_mm: Vec3
     direction: UnitVec3 | None = None
-    max_angle_deg: float = Field(default=30.0, gt=0.0, le=90.0)
+    max_angle_deg: float = Field(default=30.0, ge=0.0, le=90.0)
     candidates_mm: list[Vec3] = Field(default_factory=list, max_length=10_000)
     entry_structure: str | None = Field(default=None, max_length=200)
     exemption_length_mm: float = Field(default=5.0, ge=0.0, le=100.0)

@@ -132,7 +132,11 @@ def check_solution(
     start = np.array(segs[0].start_position_mm)
     if min(float(np.linalg.norm(start - e)) for e in entries) > 1e-6:
         bad.append("does not start at an insertion point")
-    if problem.insertion.direction is not None:
+    if problem.insertion.direction is not None and problem.insertion.max_angle_deg == 0.0:
+        gap = float(np.linalg.norm(np.array(segs[0].start_tangent) - problem.insertion.direction))
+        if gap > 1e-9:
+            bad.append(f"first tangent {gap:.3g} off the fixed insertion direction")
+    elif problem.insertion.direction is not None:
         ang = math.degrees(
             math.acos(min(1.0, float(np.dot(segs[0].start_tangent, problem.insertion.direction))))
         )

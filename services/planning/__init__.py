@@ -54,6 +54,12 @@ def warmup(*, meshes: bool = True) -> float:
         prep = prepare(problem)
         search = RgRrtSearch(prep, 0)
         search.step(200)
+        # the two-arc connection to a fixed insertion pose, as try_root calls it
+        if search.n < search.F.shape[1]:
+            rgrrt.pose_connect(
+                search.F, 0, search.n, prep.entries, prep.spheres_eff, prep.mesh, prep.prm,
+                prep.fparams, search.rng, -1,
+            )  # fmt: skip
         # compile the polishing kernels (the chain need not be valid for that)
         polish_chain(
             search.F[:, 0].copy(), 0.5 * (prep.root + prep.entries[0])[None, :],

@@ -114,6 +114,16 @@ def _sphere_clearances(spheres: np.ndarray, p: np.ndarray) -> np.ndarray:
 def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) -> PreparedProblem:
     """Validate semantics and build the planner's arrays (meshes: see services.planning.meshes)."""
     needle = problem.needle
+    ins = problem.insertion
+    if (
+        ins.direction is not None
+        and ins.max_angle_deg == 0.0
+        and (problem.options.algorithm != "rg-rrt")
+    ):
+        raise InvalidProblemError(
+            f"algorithm {problem.options.algorithm!r} joins insertion points by single arcs and "
+            "cannot meet an exact insertion pose (insertion.max_angle_deg 0); use 'rg-rrt'"
+        )
     req = needle.required_centreline_distance_mm
     kmax = needle.kappa_max_per_mm
     root = np.array(problem.target.position_mm, dtype=np.float64)
@@ -180,7 +190,6 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
             notes.append(f"{len(bad)} insertion candidate(s) unusable: " + "; ".join(bad))
             entries = entries[np.array(mask)]
 
-    ins = problem.insertion
     prm = np.zeros(rgrrt.N_PRM)
     prm[rgrrt.P_KMAX] = kmax
     prm[rgrrt.P_MAX_LEN] = needle.max_length_mm
@@ -194,6 +203,9 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
         prm[rgrrt.P_HAS_DIR] = 1.0
         prm[rgrrt.P_DIR : rgrrt.P_DIR + 3] = ins.direction
         prm[rgrrt.P_COS_MAX] = math.cos(math.radians(ins.max_angle_deg))
+        prm[rgrrt.P_EXACT_DIR] = 1.0 if ins.max_angle_deg == 0.0 else 0.0
+        narrow = ins.max_angle_deg <= rgrrt.POSE_CONNECT_MAX_DEG
+        prm[rgrrt.P_POSE_CONNECT] = 1.0 if narrow else 0.0
     prm[rgrrt.P_ROOT_FREE] = 1.0 if approach is None else 0.0
     prm[rgrrt.P_GOAL_RADIUS] = GOAL_RADIUS_MM
     informed = problem.objective == "length" and problem.options.informed_sampling

@@ -59,12 +59,27 @@ P_GOAL_RADIUS = 18  # radius of the near-entry sampling ball used by half the go
 P_INFORMED = 19  # 1: sample the ellipsoid |x-root| + |x-e| <= c_max (length objective)
 P_MIN_EDGE = 20  # shortest edge added (mm)
 P_LB_ENTRIES = 21  # 1: use min_e |x - e| as an admissible completion bound
-# 22, 23: free (mesh geometry is passed as services.planning.collision.MeshArrays)
+P_POSE_CONNECT = 22  # 1: also join nodes to the insertion pose by two arcs (see pose_connect)
+P_EXACT_DIR = 23  # 1: the insertion tangent must equal the direction (max_angle_deg = 0)
 P_PARENT_RADIUS = 24  # choose-parent radius (mm) once a cost bound exists; 0 = off
 P_CELL = 25  # cell size (mm) of the node grid used for neighbour queries in large trees
 P_GUIDE_BIAS = 26  # fraction of samples drawn near the best plan so far (after the first one)
 P_GUIDE_SIGMA = 27  # their spread (mm, per axis)
 N_PRM = 32
+
+EXACT_DIR_TOL = 5e-10
+"""An exact insertion pose is met when the plan's first tangent is within this many radians
+of the direction: half the 1e-9 the certifier allows, so that rounding in the path's
+reconstruction never turns an accepted connection into a refused plan."""
+POSE_CONNECT_MAX_DEG = 10.0
+"""Direction cones up to this half-angle (and the exact pose) also try two-arc connections
+to the insertion pose: a single arc from a node meets a narrow cone only by chance, a wide
+one often enough that the extra collision checks would cost more than they find."""
+POSE_CONNECT_ENTRY_SAMPLE = 16
+"""With more insertion candidates than this, a two-arc connection considers this many drawn
+at random (each costs one biarc construction per new node)."""
+POSE_CONNECT_TRIES = 4
+"""Collision-checked two-arc connections per node, cheapest first."""
 
 GRID_MIN_NODES = 1500
 """Below this tree size a linear scan beats walking grid cells (the same node up to float32
@@ -608,6 +623,22 @@ def _chain_cost(
     return nr, nn, fsr, fsn, pk, cost
 
 
+@njit(cache=True, nogil=True, inline="always")
+def direction_ok(tx: float, ty: float, tz: float, prm: np.ndarray) -> bool:
+    """The forward tangent t at an insertion point meets the insertion direction rule: within
+    the cone, or (exact pose) parallel to the direction to within :data:`EXACT_DIR_TOL`."""
+    dx = prm[P_DIR]
+    dy = prm[P_DIR + 1]
+    dz = prm[P_DIR + 2]
+    dot = tx * dx + ty * dy + tz * dz
+    if prm[P_EXACT_DIR] != 0.0:
+        cx = ty * dz - tz * dy
+        cy = tz * dx - tx * dz
+        cz = tx * dy - ty * dx
+        return dot > 0.0 and cx * cx + cy * cy + cz * cz <= EXACT_DIR_TOL * EXACT_DIR_TOL
+    return dot >= prm[P_COS_MAX]
+
+
 @njit(cache=True, nogil=True)
 def try_connect(
     F: np.ndarray,
@@ -656,7 +687,7 @@ def try_connect(
                 tx = -(ux * c + nx * s)
                 ty = -(uy * c + ny * s)
                 tz = -(uz * c + nz * s)
-                if tx * prm[P_DIR] + ty * prm[P_DIR + 1] + tz * prm[P_DIR + 2] < prm[P_COS_MAX]:
+                if not direction_ok(tx, ty, tz, prm):
                     continue
             cost = _chain_cost(F, j, k, length, fparams, prm)[5]
             if cost > cmax:
@@ -683,6 +714,227 @@ def try_connect(
             return cand_e, cand_c
         if tried >= 16:
             return best_e, best_c
+
+
+@njit(cache=True, nogil=True, inline="always")
+def biarc_junction(
+    ex: float,
+    ey: float,
+    ez: float,
+    dx: float,
+    dy: float,
+    dz: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    tx: float,
+    ty: float,
+    tz: float,
+) -> tuple[bool, float, float, float]:
+    """Junction m of the equal-parameter biarc from (e, d) to (q, t) (forward unit tangents).
+
+    With control points c0 = e + a d and c1 = q - a t and |c1 - c0| = 2a, the triangles
+    (e, c0, m) and (m, c1, q) are isosceles for m = (c0 + c1) / 2, so the arc leaving e along d
+    through m arrives along c1 - c0, and the arc through m and q tangent to t at q leaves m
+    along that same direction: two arcs with one common tangent at m. ``a`` is the positive
+    root of 2(1 - d.t) a^2 + 2 v.(d + t) a - v.v = 0 (v = q - e), written in the form that stays
+    finite as d -> t. False when there is none (d = t, both pointing away from q).
+    """
+    vx = qx - ex
+    vy = qy - ey
+    vz = qz - ez
+    vv = vx * vx + vy * vy + vz * vz
+    vs = vx * (dx + tx) + vy * (dy + ty) + vz * (dz + tz)
+    one_minus_c = max(0.0, 1.0 - (dx * tx + dy * ty + dz * tz))
+    den = vs + math.sqrt(vs * vs + 2.0 * one_minus_c * vv)
+    if not (den > 0.0 and vv > 0.0):
+        return False, 0.0, 0.0, 0.0
+    a = vv / den
+    mx = 0.5 * ((ex + a * dx) + (qx - a * tx))
+    my = 0.5 * ((ey + a * dy) + (qy - a * ty))
+    mz = 0.5 * ((ez + a * dz) + (qz - a * tz))
+    return True, mx, my, mz
+
+
+@njit(cache=True, nogil=True)
+def _pose_direction(
+    F: np.ndarray, j: int, ex: float, ey: float, ez: float, root_free: bool, prm: np.ndarray
+) -> tuple[bool, float, float, float]:
+    """The insertion tangent a two-arc connection from entry e toward node j starts along: the
+    direction itself for an exact pose; for a cone, the point of the cone's rim nearest to the
+    tangent a single arc from node j would arrive with (a tangent inside the cone needs no
+    second arc: :func:`try_connect` serves it). The rim is approached from inside by 1e-9 rad
+    so that rounding never puts the tangent outside."""
+    Dx = prm[P_DIR]
+    Dy = prm[P_DIR + 1]
+    Dz = prm[P_DIR + 2]
+    if prm[P_EXACT_DIR] != 0.0:
+        return True, Dx, Dy, Dz
+    k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
+    if math.isfinite(k):
+        th = k * length
+        sx = -(ux * math.cos(th) + nx * math.sin(th))
+        sy = -(uy * math.cos(th) + ny * math.sin(th))
+        sz = -(uz * math.cos(th) + nz * math.sin(th))
+    else:  # no single arc at all: lean toward the node
+        sx = F[PX, j] - ex
+        sy = F[PY, j] - ey
+        sz = F[PZ, j] - ez
+    norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+    if norm == 0.0:
+        return False, 0.0, 0.0, 0.0
+    sx /= norm
+    sy /= norm
+    sz /= norm
+    along = sx * Dx + sy * Dy + sz * Dz
+    if along >= prm[P_COS_MAX]:
+        return False, 0.0, 0.0, 0.0
+    wx = sx - along * Dx
+    wy = sy - along * Dy
+    wz = sz - along * Dz
+    w = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if w < 1e-12:  # straight behind: no nearest rim point
+        return False, 0.0, 0.0, 0.0
+    half = max(0.0, math.acos(min(1.0, prm[P_COS_MAX])) - 1e-9)
+    c = math.cos(half)
+    s = math.sin(half) / w
+    return True, Dx * c + wx * s, Dy * c + wy * s, Dz * c + wz * s
+
+
+@njit(cache=True, nogil=True)
+def _pose_candidate(
+    F: np.ndarray,
+    j: int,
+    n: int,
+    e: int,
+    entries: np.ndarray,
+    prm: np.ndarray,
+    fparams: np.ndarray,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
+    """Two arcs from entry e to node j: writes their junction into column n as a node whose
+    parent is j and returns (cost of the whole connection; the backward arc j -> junction as
+    k, length, u, nb; the junction -> entry arc's length and curvature). Cost inf if a rule of
+    growth (curvature, reachability, length, direction, cost bound) fails.
+
+    From a free-heading root the connection is the single arc from (e, d) to the target, split
+    at its middle: its first half is then the root's own edge (curved, like
+    :func:`_root_arc`'s)."""
+    inf = math.inf
+    root_free = prm[P_ROOT_FREE] != 0.0
+    kmax = prm[P_KMAX]
+    ex = entries[e, 0]
+    ey = entries[e, 1]
+    ez = entries[e, 2]
+    ok, dx, dy, dz = _pose_direction(F, j, ex, ey, ez, root_free, prm)
+    if not ok:
+        return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    qx = F[PX, j]
+    qy = F[PY, j]
+    qz = F[PZ, j]
+    if root_free and j == 0:
+        k, length, phi, nx, ny, nz, _dist = arc_to_point(ex, ey, ez, dx, dy, dz, qx, qy, qz)
+        if not (phi < 0.5 * math.pi and k <= kmax):
+            return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        th = k * length
+        c = math.cos(th)
+        s = math.sin(th)
+        # backward tangent at the target, and the bend toward the same centre of curvature
+        ux = -(dx * c + nx * s)
+        uy = -(dy * c + ny * s)
+        uz = -(dz * c + nz * s)
+        nbx = nx * c - dx * s
+        nby = ny * c - dy * s
+        nbz = nz * c - dz * s
+        k2 = k
+        l2 = 0.5 * length
+    else:
+        ok, mx, my, mz = biarc_junction(
+            ex, ey, ez, dx, dy, dz, qx, qy, qz, -F[UX, j], -F[UY, j], -F[UZ, j]
+        )
+        if not ok:
+            return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        k2, l2, ux, uy, uz, nbx, nby, nbz = _edge(F, j, mx, my, mz, False)
+    if not (k2 <= kmax and l2 > 1e-9):
+        return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    a, b = _offsets(k2, l2)
+    plen = F[PLEN, j] + l2
+    nr, nn, fsr, fsn, pk, cost2 = _chain_cost(F, j, k2, l2, fparams, prm)
+    write_node(
+        F, n, qx + ux * a + nbx * b, qy + uy * a + nby * b, qz + uz * a + nbz * b,
+        ux, uy, uz, nbx, nby, nbz, k2, l2, plen, cost2, nr, nn, fsr, fsn, pk,
+    )  # fmt: skip
+    k1, l1, u1x, u1y, u1z, n1x, n1y, n1z = _edge(F, n, ex, ey, ez, False)
+    if not (k1 <= kmax and l1 > 0.0) or plen + l1 > prm[P_MAX_LEN]:
+        return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    th = k1 * l1
+    c = math.cos(th)
+    s = math.sin(th)
+    if not direction_ok(-(u1x * c + n1x * s), -(u1y * c + n1y * s), -(u1z * c + n1z * s), prm):
+        return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    cost = _chain_cost(F, n, k1, l1, fparams, prm)[5]
+    if cost > prm[P_CMAX]:
+        return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return cost, k2, l2, ux, uy, uz, nbx, nby, nbz, l1, k1
+
+
+@njit(cache=True, nogil=True)
+def pose_connect(
+    F: np.ndarray,
+    j: int,
+    n: int,
+    entries: np.ndarray,
+    spheres: np.ndarray,
+    mesh: MeshArrays,
+    prm: np.ndarray,
+    fparams: np.ndarray,
+    rng: np.ndarray,
+    only_entry: int,
+) -> tuple[int, float]:
+    """Join node j to an insertion point by two arcs whose first tangent meets the direction
+    rule (:func:`direction_ok`): the connection a fixed insertion pose or a narrow cone needs,
+    since one arc from a node fixes the tangent it arrives with.
+
+    The second arc ends at node j along j's own tangent, so the pieces extend the backward
+    chain like any edge (force state O(1) each). Cheapest admissible entry first, at most
+    :data:`POSE_CONNECT_TRIES` collision checks. On success column n holds the junction (a node
+    whose parent is j; the caller links it into the tree) and the result is (entry, cost);
+    otherwise (-1, inf) and column n is scratch. Needs n < capacity.
+    """
+    ne = entries.shape[0]
+    m = 1 if only_entry >= 0 else min(ne, POSE_CONNECT_ENTRY_SAMPLE)
+    cand = np.empty(m, dtype=np.int64)
+    costs = np.empty(m)
+    for i in range(m):
+        if only_entry >= 0:
+            e = only_entry
+        elif ne > POSE_CONNECT_ENTRY_SAMPLE:
+            e = min(ne - 1, int(uniform(rng) * ne))
+        else:
+            e = i
+        cand[i] = e
+        costs[i] = _pose_candidate(F, j, n, e, entries, prm, fparams)[0]
+    for _try in range(min(m, POSE_CONNECT_TRIES)):
+        i = int(np.argmin(costs))
+        if not math.isfinite(costs[i]):
+            break
+        costs[i] = math.inf
+        e = cand[i]
+        cost, k2, l2, ux, uy, uz, nbx, nby, nbz, l1, k1 = _pose_candidate(
+            F, j, n, e, entries, prm, fparams
+        )
+        ex = entries[e, 0]
+        ey = entries[e, 1]
+        ez = entries[e, 2]
+        k1, l1b, u1x, u1y, u1z, n1x, n1y, n1z = _edge(F, n, ex, ey, ez, False)
+        if arc_free(
+            F[PX, n], F[PY, n], F[PZ, n], u1x, u1y, u1z, n1x, n1y, n1z, k1, l1b, ex, ey, ez, 0.0,
+            spheres, mesh, prm,
+        ) and arc_free(
+            F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k2, l2,
+            F[PX, n], F[PY, n], F[PZ, n], l1, spheres, mesh, prm,
+        ):  # fmt: skip
+            return e, cost
+    return -1, math.inf
 
 
 MAX_PARENT_CANDIDATES = 8
@@ -994,6 +1246,25 @@ def write_node(
         F[ENZ, n] = 0.0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _link(
+    F: np.ndarray,
+    parent: np.ndarray,
+    n: int,
+    j: int,
+    prm: np.ndarray,
+    dims: np.ndarray,
+    head: np.ndarray,
+    nxt: np.ndarray,
+    G: np.ndarray,
+) -> None:
+    """Make the node written in column n a child of j: parent link, scan mirror, cell list."""
+    parent[n] = j
+    for r in range(MIRROR_ROWS):
+        G[r, n] = F[r, n]
+    grid_insert(F, n, prm, dims, head, nxt)
+
+
 @njit(cache=True, nogil=True)
 def grow(
     F: np.ndarray,
@@ -1031,6 +1302,7 @@ def grow(
     max_step = prm[P_MAX_STEP]
     min_edge = prm[P_MIN_EDGE]
     root_free = prm[P_ROOT_FREE] != 0.0
+    pose = prm[P_POSE_CONNECT] != 0.0
     is_length = prm[P_OBJECTIVE] == OBJ_LENGTH and prm[P_INFORMED] != 0.0  # completion bound
     root = np.empty(3)
     root[0] = F[PX, 0]
@@ -1075,9 +1347,17 @@ def grow(
             continue
         if goal_e >= 0:
             e, _c = try_connect(F, j, entries, spheres, mesh, prm, fparams, goal_e)
+            node = j
+            if e < 0 and pose and n < cap:
+                work += check_work
+                e, _c = pose_connect(F, j, n, entries, spheres, mesh, prm, fparams, rng, goal_e)
+                if e >= 0:
+                    _link(F, parent, n, j, prm, dims, head, nxt, G)
+                    node = n
+                    n += 1
             if e >= 0:
                 out[0] = ST_SOLUTION
-                out[2] = j
+                out[2] = node
                 out[3] = e
                 break
             continue
@@ -1131,12 +1411,15 @@ def grow(
             F, n, qx, qy, qz, ux, uy, uz, nbx, nby, nbz, k, length, plen, cost, nr, nn, fsr,
             fsn, pk,
         )  # fmt: skip
-        parent[n] = j
-        for r in range(MIRROR_ROWS):
-            G[r, n] = F[r, n]
-        grid_insert(F, n, prm, dims, head, nxt)
+        _link(F, parent, n, j, prm, dims, head, nxt, G)
         n += 1
         e, _c = try_connect(F, n - 1, entries, spheres, mesh, prm, fparams, -1)
+        if e < 0 and pose and n < cap:
+            work += check_work
+            e, _c = pose_connect(F, n - 1, n, entries, spheres, mesh, prm, fparams, rng, -1)
+            if e >= 0:
+                _link(F, parent, n, n - 1, prm, dims, head, nxt, G)
+                n += 1
         if e >= 0:
             out[0] = ST_SOLUTION
             out[2] = n - 1

@@ -146,9 +146,20 @@ class RgRrtSearch:
         e, cost = rgrrt.try_connect(
             self.F, 0, p.entries, p.spheres_eff, p.mesh, p.prm, p.fparams, -1
         )
+        if e >= 0:
+            return self._extract(0, int(e), float(cost))
+        if p.prm[rgrrt.P_POSE_CONNECT] == 0.0 or self.n >= self.F.shape[1]:
+            return None
+        e, cost = rgrrt.pose_connect(
+            self.F, 0, self.n, p.entries, p.spheres_eff, p.mesh, p.prm, p.fparams, self.rng, -1
+        )
         if e < 0:
             return None
-        return self._extract(0, int(e), float(cost))
+        node = self.n
+        self.parent[node] = 0
+        rgrrt.grid_insert(self.F, node, p.prm, self.dims, self.head, self.nxt)
+        self.n += 1
+        return self._extract(node, int(e), float(cost))
 
     def step(self, n_iterations: int, max_work: int = 1 << 62) -> FoundPlan | None:
         """Run up to n_iterations sampled tip positions (or max_work work units, see

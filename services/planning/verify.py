@@ -23,6 +23,8 @@ __all__ = ["Certificate", "StructureClearanceResult", "certify_plan", "sphere_ar
 
 POS_TOL_MM = 1e-6
 DIR_TOL = 1e-6
+EXACT_POSE_TOL = 1e-9
+"""A fixed insertion pose (max_angle_deg 0): largest |first tangent - direction| certified."""
 REL_COST_TOL = 1e-9
 
 
@@ -134,7 +136,14 @@ def certify_plan(
     angle: float | None = None
     if ins.direction is not None:
         angle = _angle_deg(segments[0].tangent, np.array(ins.direction))
-        if angle > ins.max_angle_deg + 1e-9:
+        if ins.max_angle_deg == 0.0:
+            gap = float(np.linalg.norm(segments[0].tangent - np.array(ins.direction)))
+            if gap > EXACT_POSE_TOL:
+                reasons.append(
+                    f"first tangent differs from the fixed insertion direction by {gap:.3g} "
+                    f"(allowed {EXACT_POSE_TOL:g})"
+                )
+        elif angle > ins.max_angle_deg + 1e-9:
             reasons.append(
                 f"insertion angle {angle:.3f} deg exceeds max_angle_deg {ins.max_angle_deg:g}"
             )
