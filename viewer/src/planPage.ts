@@ -137,8 +137,14 @@ export class PlanPage {
     v.addMarker(scene.target.position_mm, 0x2fbf71, r * 1.6, "target");
     v.addMarker(scene.insertion.position_mm, 0x3b82f6, r * 1.6, "insertion");
     for (const c of scene.insertion.candidates_mm.slice(0, 500)) v.addMarker(c, 0x93c5fd, r * 0.8, "candidate");
-    v.fit(scene.workspace.min_mm, scene.workspace.max_mm);
     const notes: string[] = [];
+    const dir = scene.insertion.direction;
+    if (dir) {
+      const span = Math.max(...scene.workspace.max_mm.map((hi, i) => hi - scene.workspace.min_mm[i]));
+      v.addArrow(scene.insertion.position_mm, dir, 0.12 * span, 0x3b82f6, "insertion direction");
+      notes.push(scene.insertion.max_angle_deg === 0 ? "insertion pose fixed: every path starts along the arrow" : `insertion within ${scene.insertion.max_angle_deg}° of the arrow`);
+    }
+    v.fit(scene.workspace.min_mm, scene.workspace.max_mm);
     if (scene.anatomy && !scene.anatomy.available) notes.push("anatomy deleted: meshes not shown");
     this.el.note.textContent = notes.join(" · ");
   }

@@ -185,6 +185,14 @@ export class SceneView {
     this.requestRender();
   }
 
+  /** An arrow from ``origin`` along the unit ``direction`` (the insertion direction). */
+  addArrow(origin: Vec3, direction: Vec3, length: number, colourHex: number, name: string): void {
+    const arrow = new THREE.ArrowHelper(new THREE.Vector3(...direction).normalize(), new THREE.Vector3(...origin), length, colourHex, 0.25 * length, 0.12 * length);
+    arrow.name = name;
+    this.scene.add(arrow);
+    this.requestRender();
+  }
+
   addBox(min: Vec3, max: Vec3): void {
     const box = new THREE.Box3(new THREE.Vector3(...min), new THREE.Vector3(...max));
     const helper = new THREE.Box3Helper(box, new THREE.Color(0xe6e9ee));

@@ -62,7 +62,7 @@ export interface Scene {
   workspace: { min_mm: Vec3; max_mm: Vec3 };
   spheres: { center_mm: Vec3; radius_mm: number; name?: string | null }[];
   target: { position_mm: Vec3; approach_direction: Vec3 | null };
-  insertion: { position_mm: Vec3; direction: Vec3 | null; candidates_mm: Vec3[]; entry_structure?: string | null };
+  insertion: { position_mm: Vec3; direction: Vec3 | null; max_angle_deg: number; candidates_mm: Vec3[]; entry_structure?: string | null };
   needle: { outer_diameter_mm: number; kappa_max_per_mm: number };
   shear_force_mN_per_mm: number | null;
   anatomy: { id: string; available: boolean; status?: string | null; structures: StructureLink[] } | null;
