@@ -52,7 +52,8 @@ def test_biarc_meets_both_poses_with_one_common_tangent_and_the_closed_form_curv
         t = _unit(rng.normal(size=3))
         if rng.uniform() < 0.2:  # nearly parallel end tangents: the stable branch
             t = _unit(d + 1e-7 * rng.normal(size=3))
-        ok, mx, my, mz = rgrrt.biarc_junction(*e, *d, *q, *t)
+        ratio = float(rng.choice([1.0, 0.05, 0.3, 3.0, 20.0]))
+        ok, mx, my, mz = rgrrt.biarc_junction(*e, *d, *q, *t, ratio)
         if not ok:
             assert abs(float(np.dot(d, t)) - 1.0) < 1e-6
             continue
@@ -71,6 +72,15 @@ def test_biarc_meets_both_poses_with_one_common_tangent_and_the_closed_form_curv
             p = goal
         # the second arc, started along the first one's end tangent, arrives along t
         assert np.linalg.norm(tan - t) < 1e-6
+        # and the shape is the one asked for: the arcs' control legs b / a = ratio, where an
+        # arc's leg is its chord / (2 cos(half its turning angle))
+        halves = [math.cos(0.5 * a.curvature_per_mm * a.length_mm) for a in arcs]
+        if min(halves) > 1e-3:  # legs of arcs turning nearly half a circle are ill-conditioned
+            legs = [
+                float(np.linalg.norm(c)) / (2.0 * h)
+                for c, h in zip((m - e, q - m), halves, strict=True)
+            ]
+            assert legs[1] / legs[0] == pytest.approx(ratio, rel=1e-6)
         checked += 1
     assert checked > 300
 

@@ -80,6 +80,10 @@ POSE_CONNECT_ENTRY_SAMPLE = 16
 at random (each costs one biarc construction per new node)."""
 POSE_CONNECT_TRIES = 4
 """Collision-checked two-arc connections per node, cheapest first."""
+POSE_RATIOS = (1.0, 4.0, 0.25, 16.0, 0.0625)
+"""Biarc shapes tried per node and entry (second arc's share over the first's, see
+:func:`biarc_junction`); the cheapest admissible one is kept. Near-optimal plans from a fixed
+pose turn first and then run nearly straight, which only the lopsided shapes can follow."""
 
 GRID_MIN_NODES = 1500
 """Below this tree size a linear scan beats walking grid cells (the same node up to float32
@@ -730,29 +734,38 @@ def biarc_junction(
     tx: float,
     ty: float,
     tz: float,
+    ratio: float,
 ) -> tuple[bool, float, float, float]:
-    """Junction m of the equal-parameter biarc from (e, d) to (q, t) (forward unit tangents).
+    """Junction m of a biarc from (e, d) to (q, t) (forward unit tangents); ``ratio`` = b / a.
 
-    With control points c0 = e + a d and c1 = q - a t and |c1 - c0| = 2a, the triangles
-    (e, c0, m) and (m, c1, q) are isosceles for m = (c0 + c1) / 2, so the arc leaving e along d
-    through m arrives along c1 - c0, and the arc through m and q tangent to t at q leaves m
-    along that same direction: two arcs with one common tangent at m. ``a`` is the positive
-    root of 2(1 - d.t) a^2 + 2 v.(d + t) a - v.v = 0 (v = q - e), written in the form that stays
-    finite as d -> t. False when there is none (d = t, both pointing away from q).
+    With control points c0 = e + a d and c1 = q - b t, |c1 - c0| = a + b and m the point of
+    the segment c0 c1 at distance a from c0, the triangles (e, c0, m) and (m, c1, q) are
+    isosceles, so the arc leaving e along d through m arrives along c1 - c0, and the arc
+    through m and q tangent to t at q leaves m along that same direction: two arcs with one
+    common tangent at m. ``a`` is the positive root of
+    2 r (1 - d.t) a^2 + 2 v.(d + r t) a - v.v = 0 (v = q - e, r = ratio), written in the form
+    that stays finite as d -> t. A large ratio makes the first arc short and the second long
+    and flat (turn, then run nearly straight); ratio 1 is the symmetric biarc. False when no
+    positive root exists (d = t, both pointing away from q).
     """
     vx = qx - ex
     vy = qy - ey
     vz = qz - ez
     vv = vx * vx + vy * vy + vz * vz
-    vs = vx * (dx + tx) + vy * (dy + ty) + vz * (dz + tz)
+    vs = vx * (dx + ratio * tx) + vy * (dy + ratio * ty) + vz * (dz + ratio * tz)
     one_minus_c = max(0.0, 1.0 - (dx * tx + dy * ty + dz * tz))
-    den = vs + math.sqrt(vs * vs + 2.0 * one_minus_c * vv)
+    den = vs + math.sqrt(vs * vs + 2.0 * ratio * one_minus_c * vv)
     if not (den > 0.0 and vv > 0.0):
         return False, 0.0, 0.0, 0.0
     a = vv / den
-    mx = 0.5 * ((ex + a * dx) + (qx - a * tx))
-    my = 0.5 * ((ey + a * dy) + (qy - a * ty))
-    mz = 0.5 * ((ez + a * dz) + (qz - a * tz))
+    b = ratio * a
+    c0x = ex + a * dx
+    c0y = ey + a * dy
+    c0z = ez + a * dz
+    w = 1.0 / (1.0 + ratio)
+    mx = c0x + w * ((qx - b * tx) - c0x)
+    my = c0y + w * ((qy - b * ty) - c0y)
+    mz = c0z + w * ((qz - b * tz) - c0z)
     return True, mx, my, mz
 
 
@@ -807,6 +820,7 @@ def _pose_candidate(
     j: int,
     n: int,
     e: int,
+    ratio: float,
     entries: np.ndarray,
     prm: np.ndarray,
     fparams: np.ndarray,
@@ -849,7 +863,7 @@ def _pose_candidate(
         l2 = 0.5 * length
     else:
         ok, mx, my, mz = biarc_junction(
-            ex, ey, ez, dx, dy, dz, qx, qy, qz, -F[UX, j], -F[UY, j], -F[UZ, j]
+            ex, ey, ez, dx, dy, dz, qx, qy, qz, -F[UX, j], -F[UY, j], -F[UZ, j], ratio
         )
         if not ok:
             return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -895,14 +909,17 @@ def pose_connect(
     since one arc from a node fixes the tangent it arrives with.
 
     The second arc ends at node j along j's own tangent, so the pieces extend the backward
-    chain like any edge (force state O(1) each). Cheapest admissible entry first, at most
+    chain like any edge (force state O(1) each). Each entry takes its cheapest biarc shape
+    (:data:`POSE_RATIOS`); cheapest admissible entry first, at most
     :data:`POSE_CONNECT_TRIES` collision checks. On success column n holds the junction (a node
     whose parent is j; the caller links it into the tree) and the result is (entry, cost);
     otherwise (-1, inf) and column n is scratch. Needs n < capacity.
     """
     ne = entries.shape[0]
     m = 1 if only_entry >= 0 else min(ne, POSE_CONNECT_ENTRY_SAMPLE)
+    single = prm[P_ROOT_FREE] != 0.0 and j == 0  # one arc: the biarc's shape does not matter
     cand = np.empty(m, dtype=np.int64)
+    shape = np.empty(m)
     costs = np.empty(m)
     for i in range(m):
         if only_entry >= 0:
@@ -912,7 +929,15 @@ def pose_connect(
         else:
             e = i
         cand[i] = e
-        costs[i] = _pose_candidate(F, j, n, e, entries, prm, fparams)[0]
+        costs[i] = math.inf
+        shape[i] = 1.0
+        for ratio in POSE_RATIOS:
+            c = _pose_candidate(F, j, n, e, ratio, entries, prm, fparams)[0]
+            if c < costs[i]:
+                costs[i] = c
+                shape[i] = ratio
+            if single:
+                break
     for _try in range(min(m, POSE_CONNECT_TRIES)):
         i = int(np.argmin(costs))
         if not math.isfinite(costs[i]):
@@ -920,7 +945,7 @@ def pose_connect(
         costs[i] = math.inf
         e = cand[i]
         cost, k2, l2, ux, uy, uz, nbx, nby, nbz, l1, k1 = _pose_candidate(
-            F, j, n, e, entries, prm, fparams
+            F, j, n, e, shape[i], entries, prm, fparams
         )
         ex = entries[e, 0]
         ey = entries[e, 1]
