@@ -145,7 +145,7 @@ def _nan_to_none(values: np.ndarray) -> list[float | None]:
     return [None if math.isnan(v) else v for v in values.tolist()]
 
 
-class ForceProfileOut(BaseModel):
+class ForceProfileSamplesOut(BaseModel):
     """Dense samples base -> tip; each segment boundary appears twice (f_perp may jump).
 
     ``n_mN`` for a double model is the larger active chain, so
@@ -172,7 +172,7 @@ class ForceEvaluationOut(BaseModel):
     argmax_s_mm: float = Field(description="Smallest arc length where the peak is attained.")
     total_length_mm: float
     parameters: FrictionParameters
-    profile: ForceProfileOut
+    profile: ForceProfileSamplesOut
 
     @classmethod
     def from_evaluation(cls, ev: ForceEvaluation, model: FrictionModel) -> ForceEvaluationOut:
@@ -183,7 +183,7 @@ class ForceEvaluationOut(BaseModel):
             argmax_s_mm=ev.argmax_s_mm,
             total_length_mm=ev.total_length_mm,
             parameters=FrictionParameters.from_model(model),
-            profile=ForceProfileOut(
+            profile=ForceProfileSamplesOut(
                 s_mm=prof.s_mm.tolist(),
                 n_mN=prof.n_mN.tolist(),
                 normal_force_mN_per_mm=prof.normal_force_mN_per_mm.tolist(),

@@ -31,6 +31,8 @@ class ForceProfileRequest(BaseModel):
 
 
 class ForceProfileOut(ForceEvaluationOut):
+    """The evaluation of the posted path and the parameters it used (the response body)."""
+
     parameter_set: dict[str, object] | None = None
     """The exact registry version used (None for inline friction)."""
 

@@ -1,0 +1,130 @@
+"""The OpenAPI contract of both services, read from the live documents their app factories
+build, and checked against what the apps really answer (TestClient, private Redis).
+
+Client generators merge or index everything by name: a schema name that means two things, an
+operation without a stable short id, or a response declared with the wrong media type turns
+into a client that silently drops a model or parses an event stream as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+Doc = dict[str, Any]
+
+
+@pytest.fixture
+def apps(service_settings: None) -> Iterator[dict[str, TestClient]]:
+    from api.fitting_app import create_app as fitting_app
+    from api.planning_app import create_app as planning_app
+
+    with (
+        TestClient(planning_app(), raise_server_exceptions=False) as planning,
+        TestClient(fitting_app(), raise_server_exceptions=False) as fitting,
+    ):
+        yield {"planning": planning, "fitting": fitting}
+
+
+@pytest.fixture
+def docs(apps: dict[str, TestClient]) -> dict[str, Doc]:
+    out = {}
+    for service, client in apps.items():
+        r = client.get("/openapi.json")
+        assert r.status_code == 200, r.text
+        out[service] = r.json()
+    return out
+
+
+@pytest.fixture
+def auth(tenant: str, api_key: Callable[..., str]) -> dict[str, str]:
+    scopes = "plans:read,plans:write,anatomies:write,models:read,models:write"
+    return {"Authorization": "Bearer " + api_key(tenant, scopes)}
+
+
+def _operations(doc: Doc) -> Iterator[tuple[str, str, Doc]]:
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            yield path, method, op
+
+
+def _resolve(doc: Doc, ref: str) -> Doc:
+    assert ref.startswith("#/components/schemas/"), ref
+    schema: Doc = doc["components"]["schemas"][ref.rsplit("/", 1)[1]]
+    return schema
+
+
+def _refs(node: Any) -> Iterator[str]:
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k == "$ref" and isinstance(v, str):
+                yield v
+            else:
+                yield from _refs(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _refs(v)
+
+
+def _assert_conforms(doc: Doc, schema: Doc, value: Any, where: str) -> None:
+    """The object members of ``value`` are the ones ``schema`` declares, recursively through
+    ``$ref``s and ``anyOf``s (enough to catch a response documented with another model)."""
+    if "$ref" in schema:
+        _assert_conforms(doc, _resolve(doc, schema["$ref"]), value, where)
+        return
+    if "anyOf" in schema:
+        branches = [s for s in schema["anyOf"] if s.get("type") != "null"]
+        if value is not None and len(branches) == 1:
+            _assert_conforms(doc, branches[0], value, where)
+        return
+    if isinstance(value, dict) and "properties" in schema:
+        props = schema["properties"]
+        assert set(value) <= set(props), f"{where}: undeclared {sorted(set(value) - set(props))}"
+        missing = set(schema.get("required", ())) - set(value)
+        assert not missing, f"{where}: required but absent {sorted(missing)}"
+        for key, v in value.items():
+            _assert_conforms(doc, props[key], v, f"{where}.{key}")
+
+
+def test_schema_names_are_unique_across_both_services(docs: dict[str, Doc]) -> None:
+    definitions: dict[str, str] = {}
+    for service, doc in docs.items():
+        for name, schema in doc["components"]["schemas"].items():
+            # A name FastAPI had to disambiguate (module path prefix) keeps a clashing title.
+            assert schema.get("title", name) == name, (service, name, schema.get("title"))
+            text = json.dumps(schema, sort_keys=True)
+            assert definitions.setdefault(name, text) == text, (
+                f"{name} means two different schemas in the two services"
+            )
+        for ref in _refs(doc):
+            _resolve(doc, ref)
+
+
+def test_force_profile_200_references_the_schema_it_returns(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    doc = docs["planning"]
+    op = doc["paths"]["/v1/force-profiles"]["post"]
+    ok = op["responses"]["200"]["content"]
+    assert list(ok) == ["application/json"]
+    assert ok["application/json"]["schema"] == {"$ref": "#/components/schemas/ForceProfileOut"}
+    body = {
+        "path": {
+            "segments": [
+                {"length_mm": 40, "curvature_per_mm": 0},
+                {"length_mm": 30, "curvature_per_mm": 0.01},
+            ]
+        },
+        "parameter_set": "shear-double",
+    }
+    r = apps["planning"].post("/v1/force-profiles", json=body, headers=auth)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["parameter_set"] is not None and out["profile"]["n_rot_mN"] is not None
+    _assert_conforms(doc, ok["application/json"]["schema"], out, "response")
+    declared = _resolve(doc, "#/components/schemas/ForceProfileOut")["properties"]
+    assert set(out) == set(declared)
