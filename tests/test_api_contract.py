@@ -128,3 +128,48 @@ def test_force_profile_200_references_the_schema_it_returns(
     _assert_conforms(doc, ok["application/json"]["schema"], out, "response")
     declared = _resolve(doc, "#/components/schemas/ForceProfileOut")["properties"]
     assert set(out) == set(declared)
+
+
+def test_plan_events_declare_only_an_event_stream_with_its_events(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    from tests.badinput.support import sphere_scene, sse
+
+    doc = docs["planning"]
+    op = doc["paths"]["/v1/plans/{plan_id}/events"]["get"]
+    content = op["responses"]["200"]["content"]
+    assert list(content) == ["text/event-stream"]
+    stream = content["text/event-stream"]
+    assert stream["schema"]["type"] == "string" and stream["schema"]["description"]
+    branches = stream["itemSchema"]["oneOf"]
+    assert all(b.get("description") for b in branches)
+    by_event = {
+        b["properties"]["event"]["const"]: b["properties"]["data"]
+        for b in branches
+        if "event" in b["properties"]
+    }
+    assert set(by_event) == {"status", "progress", "solution"}
+    for data in by_event.values():
+        assert data["contentMediaType"] == "application/json"
+        for ref in _refs(data["contentSchema"]):
+            _resolve(doc, ref)
+    # No other media type may sneak back in for a success, e.g. through a response model.
+    for code, resp in op["responses"].items():
+        if code.startswith("2"):
+            assert set(resp.get("content", {})) == {"text/event-stream"}, code
+
+    client = apps["planning"]
+    r = client.post("/v1/plans", json=sphere_scene("length"), headers=auth)
+    assert r.status_code == 202, r.text
+    plan_id = r.json()["id"]
+    assert client.post(f"/v1/plans/{plan_id}/cancel", headers=auth).status_code == 202
+    events = list(sse(client, f"/v1/plans/{plan_id}/events", auth, timeout_s=10))
+    assert [e["event"] for e in events] == ["status", "status"]
+    for e in events:
+        assert e["id"]
+        _assert_conforms(doc, by_event[e["event"]]["contentSchema"], json.loads(e["data"]), "data")
+    assert json.loads(events[-1]["data"]) == {
+        "status": "cancelled",
+        "message": "cancelled before the job started",
+        "final": True,
+    }

@@ -43,6 +43,9 @@ _status_cache: dict[str, tuple[float, bytes]] = {}
 log = logging.getLogger("capstan.api.plans")
 
 
+PlanStatus = Literal["queued", "running", "succeeded", "no_solution", "failed", "cancelled"]
+
+
 class PlanRequest(PlanningProblem):
     """A planning problem (see the planner's schema) plus where its obstacles and force
     parameters come from. Either ``anatomy_id`` (meshes uploaded to /v1/anatomies) or inline
@@ -74,7 +77,7 @@ class BestCost(BaseModel):
 
 class PlanOut(BaseModel):
     id: str
-    status: Literal["queued", "running", "succeeded", "no_solution", "failed", "cancelled"]
+    status: PlanStatus
     message: str
     objective: Literal["force", "length"]
     created_at: float
@@ -503,6 +506,83 @@ async def cancel_plan(
 # ------------------------------------------------------------------------------------ SSE
 
 
+class PlanStatusEvent(BaseModel):
+    """`data` of a `status` event: the job changed state; `final: true` ends the stream."""
+
+    status: PlanStatus
+    message: str
+    final: bool
+
+
+class EventStreamResponse(StreamingResponse):
+    """An SSE body. As the route's ``response_class`` it makes ``text/event-stream`` the only
+    200 media type in the OpenAPI document: the JSON default would tell generated clients to
+    parse the stream as one JSON value."""
+
+    media_type = "text/event-stream"
+
+
+def _event_schema(event: str, data: dict[str, Any], description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "title": f"{event} event",
+        "description": description,
+        "required": ["id", "event", "data"],
+        "properties": {
+            "id": {
+                "type": "string",
+                "description": "Stream entry ID; send it back as Last-Event-ID to resume",
+            },
+            "event": {"type": "string", "const": event},
+            "data": {
+                "type": "string",
+                "contentMediaType": "application/json",
+                "contentSchema": data,
+            },
+        },
+    }
+
+
+EVENT_STREAM_CONTENT: dict[str, Any] = {
+    "schema": {
+        "type": "string",
+        "description": (
+            "A WHATWG Server-Sent Events stream: a `retry` line first, then `status`, "
+            "`progress` and `solution` events (each with `id`, `event` and one JSON `data` "
+            "line, described by `itemSchema`) and `:` comment heartbeats, up to the `status` "
+            "event with `final: true`."
+        ),
+    },
+    # One event of the stream (OpenAPI 3.2 itemSchema, as FastAPI writes for SSE routes).
+    "itemSchema": {
+        "oneOf": [
+            {
+                "type": "object",
+                "title": "retry",
+                "description": "Sent first: reconnect after this many milliseconds.",
+                "required": ["retry"],
+                "properties": {"retry": {"type": "integer", "minimum": 0}},
+            },
+            _event_schema(
+                "status",
+                PlanStatusEvent.model_json_schema(),
+                "The job's status changed; the last one has `final: true`.",
+            ),
+            _event_schema(
+                "progress",
+                {"$ref": "#/components/schemas/Progress"},
+                "Search progress: iterations, restarts, best costs so far.",
+            ),
+            _event_schema(
+                "solution",
+                {"$ref": "#/components/schemas/Solution"},
+                "An improved solution, as GET /v1/plans/{plan_id}/solutions lists it.",
+            ),
+        ]
+    },
+}
+
+
 def _sse(entry_id: str, event: str, data: str) -> bytes:
     return f"id: {entry_id}\nevent: {event}\ndata: {data}\n\n".encode()
 
@@ -559,8 +639,12 @@ async def _event_stream(
         "`?last_event_id=`) to resume without gaps or duplicates. Comment heartbeats keep idle "
         "connections open; the stream ends after the final `status` event (`final: true`)."
     ),
+    response_class=EventStreamResponse,
     responses={
-        200: {"content": {"text/event-stream": {}}},
+        200: {
+            "description": "The event stream",
+            "content": {"text/event-stream": EVENT_STREAM_CONTENT},
+        },
         **problem_responses(401, 403, 404, 422, 503),
     },
 )
@@ -572,7 +656,7 @@ async def plan_events(
     ] = None,
     last_event_id: Annotated[str | None, Query(max_length=45)] = None,
     principal: Principal = Depends(require("plans:read")),
-) -> StreamingResponse:
+) -> EventStreamResponse:
     await _load(request, principal.tenant, plan_id)
     last = last_event_id_header or last_event_id or "0-0"
     if not _STREAM_ID_RE.match(last):
@@ -587,8 +671,7 @@ async def plan_events(
                 }
             ],
         )
-    return StreamingResponse(
+    return EventStreamResponse(
         _event_stream(request, principal.tenant, plan_id, last),
-        media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
