@@ -224,17 +224,21 @@ class RequestContextMiddleware:
             structlog.contextvars.unbind_contextvars("request_id")
 
 
+HEALTH_TAG = {"name": "health", "description": "Liveness and readiness probes (no API key)."}
+
+
 def health_router(ready_queues: Sequence[str]) -> APIRouter:
     """``/healthz``: the process answers. ``/readyz``: Redis answers and a live worker
     consumes each of ``ready_queues`` (worker heartbeats, see services/stores/workers.py)."""
-    router = APIRouter(tags=["health"])
+    router = APIRouter(tags=[HEALTH_TAG["name"]])
 
-    @router.get("/healthz", summary="Liveness: the process is up")
+    @router.get("/healthz", summary="Liveness: the process is up", operation_id="getLiveness")
     async def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
     @router.get(
         "/readyz",
+        operation_id="getReadiness",
         summary="Readiness: Redis and a worker for each queue are reachable",
         responses=problem_responses(503),
     )
@@ -317,6 +321,10 @@ def _document_common_responses(app: FastAPI) -> None:
                 if (path, method) in authed:
                     extra += [401, 403, 429, 503]
                     op["security"] = [{"apiKey": []}]
+                else:
+                    # Said explicitly: probes and web pages answer without a key, and a
+                    # client must not send one it may not have.
+                    op["security"] = []
                 if "requestBody" in op:
                     extra += [400, 413, 422]
                 elif any(
@@ -354,10 +362,11 @@ def create_service_app(
     routers: Iterable[APIRouter],
     ready_queues: Sequence[str],
     settings: Settings | None = None,
-    openapi_tags: list[dict[str, str]] | None = None,
+    openapi_tags: Sequence[dict[str, str]] = (),
     startup_imports: Sequence[str] = (),
 ) -> FastAPI:
-    """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix."""
+    """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix and one
+    tag each, described in ``openapi_tags`` (the health probes' tag is added here)."""
     s = settings or get_settings()
     configure_logging(s.log_level)
 
@@ -386,7 +395,7 @@ def create_service_app(
         openapi_url="/openapi.json",
         docs_url="/docs",
         redoc_url=None,
-        openapi_tags=openapi_tags,
+        openapi_tags=[*openapi_tags, HEALTH_TAG],
     )
     app.state.settings = s
     app.state.keys = get_keys()

@@ -21,7 +21,7 @@ TAGS = [
     {"name": "datasets", "description": "Experimental runs (immutable once uploaded)."},
     {"name": "fits", "description": "Fit jobs on the `fitting` queue."},
     {"name": "parameter sets", "description": "Immutable versions, aliases, deprecation."},
-    {"name": "health", "description": "Liveness and readiness."},
+    # and the shared audit router's own tag, added in create_app (imported lazily)
 ]
 
 
@@ -37,6 +37,8 @@ def _routers() -> list[APIRouter]:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
+    from api.routers.audit import TAG as AUDIT_TAG
+
     return create_service_app(
         title="Capstan fitting API",
         description=DESCRIPTION,
@@ -44,5 +46,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         routers=_routers(),
         ready_queues=("fitting",),
         settings=settings,
-        openapi_tags=TAGS,
+        openapi_tags=[*TAGS, AUDIT_TAG],
     )

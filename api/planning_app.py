@@ -13,6 +13,14 @@ DESCRIPTION = (
     "RFC 9457 application/problem+json with a stable `type`."
 )
 
+TAGS = [
+    {"name": "anatomies", "description": "Meshes of a patient's structures, prepared once."},
+    {"name": "plans", "description": "Planning jobs on the `planning` queue and their results."},
+    {"name": "force model", "description": "The force model evaluated on a path of yours."},
+    {"name": "viewer", "description": "Web pages and the scene data they display."},
+    # and the shared audit router's own tag, added in create_app (imported lazily)
+]
+
 
 def _routers() -> list[APIRouter]:
     from api.routers import anatomies, audit, force_profiles, plans, viewer
@@ -21,6 +29,8 @@ def _routers() -> list[APIRouter]:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
+    from api.routers.audit import TAG as AUDIT_TAG
+
     return create_service_app(
         title="Capstan planning API",
         description=DESCRIPTION,
@@ -28,6 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         routers=_routers(),
         ready_queues=("planning",),
         settings=settings,
+        openapi_tags=[*TAGS, AUDIT_TAG],
         startup_imports=(
             "services.planning.problem",
             "services.forcemodel.evaluate",

@@ -9,6 +9,7 @@ into a client that silently drops a model or parses an event stream as JSON.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -173,3 +174,50 @@ def test_plan_events_declare_only_an_event_stream_with_its_events(
         "message": "cancelled before the job started",
         "final": True,
     }
+
+
+def test_operation_ids_are_short_stable_and_unique_across_both_services(
+    docs: dict[str, Doc],
+) -> None:
+    owner: dict[str, tuple[str, str]] = {}
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            op_id = op.get("operationId", "")
+            assert re.fullmatch(r"[a-z][a-zA-Z0-9]*", op_id), (service, method, path, op_id)
+            assert len(op_id) <= 30, (service, op_id)
+            # Both services mount the probes and the audit trail: the same operation may keep
+            # its id there, anything else is a clash.
+            assert owner.setdefault(op_id, (method, path)) == (method, path), (service, op_id)
+    assert {"getBestSolution", "listPlans", "listDatasets", "putAlias"} <= set(owner)
+
+
+def test_every_operation_has_one_declared_tag(docs: dict[str, Doc]) -> None:
+    for service, doc in docs.items():
+        declared = {t["name"]: t.get("description") for t in doc["tags"]}
+        assert all(declared.values()), (service, declared)
+        used = set()
+        for path, method, op in _operations(doc):
+            assert len(op.get("tags", ())) == 1, (service, method, path, op.get("tags"))
+            used.add(op["tags"][0])
+        assert used == set(declared), (service, used ^ set(declared))
+
+
+def _example_path(path: str) -> str:
+    return re.sub(r"\{[^}]+\}", "x1", path)
+
+
+def test_security_says_which_operations_need_a_key(
+    apps: dict[str, TestClient], docs: dict[str, Doc]
+) -> None:
+    public = set()
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            assert "security" in op, (service, method, path)
+            r = apps[service].request(method.upper(), _example_path(path))
+            if op["security"] == []:
+                public.add(path)
+                assert r.status_code != 401, (service, method, path, r.text)
+            else:
+                assert op["security"] == [{"apiKey": []}], (service, method, path)
+                assert r.status_code == 401, (service, method, path, r.status_code)
+    assert {"/healthz", "/readyz", "/v1/plans/{plan_id}/viewer"} <= public

@@ -133,6 +133,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
 
 @router.post(
     "",
+    operation_id="createAnatomy",
     status_code=201,
     response_model=AnatomyOut,
     summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name)",
@@ -196,6 +197,7 @@ def _not_found(anatomy_id: str) -> ProblemError:
 
 @router.get(
     "/{anatomy_id}",
+    operation_id="getAnatomy",
     response_model=AnatomyOut,
     summary="One anatomy (status processing/ready/failed)",
     responses=problem_responses(401, 403, 404, 503),
@@ -211,6 +213,7 @@ async def get_anatomy(
 
 @router.get(
     "",
+    operation_id="listAnatomies",
     response_model=AnatomyPage,
     summary="The tenant's anatomies, newest first (cursor pagination)",
     responses=problem_responses(401, 403, 422, 503),
@@ -240,6 +243,7 @@ async def list_anatomies(
 
 @router.delete(
     "/{anatomy_id}",
+    operation_id="deleteAnatomy",
     status_code=204,
     summary="Delete an anatomy (refused with 409 while a queued or running plan uses it)",
     responses=problem_responses(401, 403, 404, 409, 503),

@@ -16,7 +16,8 @@ from api.auth import Principal, require
 from api.deps import in_thread, keys_of, settings_of
 from api.problems import ProblemError, problem_responses
 
-router = APIRouter(prefix="/v1/audit", tags=["audit"])
+TAG = {"name": "audit", "description": "Who wrote what, when (admin keys, own tenant only)."}
+router = APIRouter(prefix="/v1/audit", tags=[TAG["name"]])
 
 _ENTRY_ID_RE = re.compile(r"^\d{1,20}-\d{1,20}$")
 _SCAN_FACTOR = 20
@@ -76,6 +77,7 @@ def _read_page(request: Request, tenant: str, after: str, limit: int) -> AuditPa
 
 @router.get(
     "",
+    operation_id="listAuditEntries",
     response_model=AuditPage,
     summary="Audit trail of the tenant's writes (who, action, resource, time); admin only",
     responses=problem_responses(401, 403, 422, 429, 503),

@@ -71,6 +71,7 @@ def _store(
 
 @router.post(
     "",
+    operation_id="createDataset",
     status_code=201,
     response_model=DatasetOut,
     summary="Upload a dataset as JSON",
@@ -99,6 +100,7 @@ def create_dataset(
 
 @router.post(
     "/csv",
+    operation_id="createDatasetFromCsv",
     status_code=201,
     response_model=DatasetOut,
     summary="Upload a dataset as CSV file(s)",
@@ -139,6 +141,7 @@ async def create_dataset_csv(
 
 @router.get(
     "",
+    operation_id="listDatasets",
     response_model=DatasetPage,
     summary="List datasets (newest first)",
     responses=problem_responses(401, 403, 422),
@@ -159,6 +162,7 @@ def list_datasets(
 
 @router.get(
     "/{dataset_id}",
+    operation_id="getDataset",
     response_model=DatasetOut,
     summary="Dataset metadata",
     responses=problem_responses(401, 403, 404),
@@ -174,6 +178,7 @@ def get_dataset(
 
 @router.get(
     "/{dataset_id}/content",
+    operation_id="getDatasetContent",
     response_model=DatasetIn,
     summary="The dataset's runs in the JSON upload format (canonical form)",
     responses=problem_responses(401, 403, 404),

@@ -36,6 +36,7 @@ def _field_problem(kind: str, field: str, message: str) -> ProblemError:
 
 @router.post(
     "",
+    operation_id="startFit",
     status_code=202,
     response_model=FitJobOut,
     summary="Start a fit",
@@ -102,6 +103,7 @@ def start_fit(
 
 @router.get(
     "",
+    operation_id="listFits",
     response_model=FitJobPage,
     summary="List fits (newest first)",
     responses=problem_responses(401, 403, 422),
@@ -122,6 +124,7 @@ def list_fits(
 
 @router.get(
     "/{fit_id}",
+    operation_id="getFit",
     response_model=FitJobOut,
     summary="A fit: status, progress, result, created parameter set",
     responses=problem_responses(401, 403, 404),
@@ -137,6 +140,7 @@ def get_fit(
 
 @router.post(
     "/{fit_id}/cancel",
+    operation_id="cancelFit",
     response_model=FitJobOut,
     summary="Cancel a queued or running fit (idempotent)",
     responses=problem_responses(401, 403, 404),

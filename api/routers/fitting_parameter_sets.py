@@ -47,6 +47,7 @@ def _page(page: Page) -> ParameterSetPage:
 
 @router.get(
     "/v1/parameter-sets",
+    operation_id="listParameterSets",
     response_model=ParameterSetPage,
     summary="List parameter-set versions (literature presets first, then yours)",
     responses=problem_responses(401, 403, 422),
@@ -75,6 +76,7 @@ def list_parameter_sets(
 
 @router.post(
     "/v1/parameter-sets",
+    operation_id="createParameterSet",
     status_code=201,
     response_model=ParameterSetOut,
     summary="Create a parameter set from hand-entered values",
@@ -106,6 +108,7 @@ def create_parameter_set(
 
 @router.get(
     "/v1/parameter-sets/resolve",
+    operation_id="resolveParameterSet",
     response_model=ParameterSetOut,
     summary="Resolve a reference to one immutable version",
     description="`ref`: an ID, `name/version`, an alias, or a name (its latest non-deprecated "
@@ -126,6 +129,7 @@ def resolve_parameter_set(
 
 @router.get(
     "/v1/parameter-sets/by-name/{name}/versions",
+    operation_id="listParameterSetVersions",
     response_model=ParameterSetPage,
     summary="Versions of one name, in version order",
     responses=problem_responses(401, 403, 422),
@@ -154,6 +158,7 @@ def list_name_versions(
 
 @router.get(
     "/v1/parameter-sets/by-name/{name}/versions/{version}",
+    operation_id="getParameterSetVersion",
     response_model=ParameterSetOut,
     summary="One version by name and version number",
     responses=problem_responses(401, 403, 404),
@@ -173,6 +178,7 @@ def get_by_name_version(
 
 @router.get(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="getParameterSet",
     response_model=ParameterSetOut,
     summary="One version by ID",
     responses=problem_responses(401, 403, 404),
@@ -198,6 +204,7 @@ def _immutable(pset_id: str) -> NoReturn:
 
 @router.put(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="replaceParameterSet",
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
@@ -208,6 +215,7 @@ def put_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE
 
 @router.patch(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="updateParameterSet",
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
@@ -218,6 +226,7 @@ def patch_parameter_set(pset_id: str, principal: Principal = Depends(require(WRI
 
 @router.delete(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="deleteParameterSet",
     summary="Not allowed: versions are never deleted (deprecate instead)",
     responses=problem_responses(405),
     status_code=405,
@@ -228,6 +237,7 @@ def delete_parameter_set(pset_id: str, principal: Principal = Depends(require(WR
 
 @router.post(
     "/v1/parameter-sets/{pset_id}/deprecate",
+    operation_id="deprecateParameterSet",
     response_model=ParameterSetOut,
     summary="Deprecate a version (idempotent; hides it from name resolution and listings)",
     responses=problem_responses(401, 403, 404, 409),
@@ -270,6 +280,7 @@ def _alias_response(out: AliasOut) -> Response:
 
 @router.get(
     "/v1/aliases",
+    operation_id="listAliases",
     response_model=list[AliasOut],
     summary="Aliases visible to you (yours override the shared ones)",
     responses=problem_responses(401, 403),
@@ -284,6 +295,7 @@ def list_aliases(request: Request, principal: Principal = Depends(require(READ))
 
 @router.get(
     "/v1/aliases/{alias}",
+    operation_id="getAlias",
     response_model=AliasOut,
     summary="Resolve an alias (ETag = current target ID, for If-Match)",
     responses=problem_responses(401, 403, 404),
@@ -309,6 +321,7 @@ def _etag_value(header: str) -> str:
 
 @router.put(
     "/v1/aliases/{alias}",
+    operation_id="putAlias",
     response_model=AliasOut,
     summary="Create or move an alias",
     description='Moving requires `If-Match: "<current target ID>"` (the alias\'s ETag); '

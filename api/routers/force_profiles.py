@@ -50,6 +50,7 @@ def _evaluate(req: ForceProfileRequest, friction: FrictionParameters) -> ForceEv
 
 @router.post(
     "",
+    operation_id="evaluateForceProfile",
     response_model=ForceProfileOut,
     summary="Evaluate the force model on a path (peak normal force, insertion force, profile)",
     responses=problem_responses(401, 403, 413, 422, 503),

@@ -224,6 +224,7 @@ def _precheck(problem: PlanningProblem, anatomy: ContainmentIndex | None) -> Non
 
 @router.post(
     "",
+    operation_id="submitPlan",
     status_code=202,
     response_model=PlanOut,
     summary="Submit a planning job (honours Idempotency-Key)",
@@ -360,6 +361,7 @@ async def _replay(
 
 @router.get(
     "",
+    operation_id="listPlans",
     response_model=PlanPage,
     summary="The tenant's plans, newest first (cursor pagination)",
     responses=problem_responses(401, 403, 422, 503),
@@ -394,6 +396,7 @@ async def list_plans(
 
 @router.get(
     "/{plan_id}",
+    operation_id="getPlan",
     response_model=PlanOut,
     summary="Status, timestamps, parameter-set version and progress of a plan",
     responses=problem_responses(401, 403, 404, 503),
@@ -430,6 +433,7 @@ def _json_page(items: list[str], next_cursor: str | None) -> Response:
 
 @router.get(
     "/{plan_id}/solutions",
+    operation_id="listSolutions",
     response_model=SolutionPage,
     summary="Improved solutions in the order found (cursor pagination)",
     responses=problem_responses(401, 403, 404, 422, 503),
@@ -465,6 +469,7 @@ async def list_solutions(
 
 @router.get(
     "/{plan_id}/solutions/best",
+    operation_id="getBestSolution",
     response_model=Solution,
     summary="The best solution so far (the last one found)",
     responses=problem_responses(401, 403, 404, 503),
@@ -483,6 +488,7 @@ async def best_solution(
 
 @router.post(
     "/{plan_id}/cancel",
+    operation_id="cancelPlan",
     status_code=202,
     response_model=PlanOut,
     summary="Cancel a plan (stops within 1 s; solutions found so far are kept)",
@@ -633,6 +639,7 @@ async def _event_stream(
 
 @router.get(
     "/{plan_id}/events",
+    operation_id="streamPlanEvents",
     summary="Server-Sent Events: status, progress and solution events; resumable",
     description=(
         "Each event's `id` is its Redis stream entry ID. Reconnect with `Last-Event-ID` (or "

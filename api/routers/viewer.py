@@ -112,6 +112,7 @@ def _page(
 
 @router.get(
     "/v1/plans/{plan_id}/viewer",
+    operation_id="getPlanViewer",
     response_class=HTMLResponse,
     summary="Live force heat-map viewer of a plan (web page; give the API key as #key=...)",
     responses=problem_responses(404, 503),
@@ -124,6 +125,7 @@ async def plan_viewer(plan_id: str) -> HTMLResponse:
 
 @router.get(
     "/v1/force-profiles/viewer",
+    operation_id="getForceProfileViewer",
     response_class=HTMLResponse,
     summary="Force heat-map of a path evaluated with POST /v1/force-profiles (web page)",
     responses=problem_responses(503),
@@ -187,6 +189,7 @@ def _mesh_link(anatomy_id: str, structure: str) -> str:
 
 @router.get(
     "/v1/plans/{plan_id}/scene",
+    operation_id="getPlanScene",
     response_model=SceneOut,
     summary="The scene a plan was posed in (for display): workspace, obstacles, target, entry",
     responses=problem_responses(401, 403, 404, 503),
@@ -319,6 +322,7 @@ def _display_stl(
 
 @router.get(
     "/v1/anatomies/{anatomy_id}/meshes/{structure:path}",
+    operation_id="getAnatomyMesh",
     summary="One structure of an anatomy as binary STL, simplified for display",
     description=(
         "For viewing only: above `max_triangles` the surface is simplified by vertex "
