@@ -8,6 +8,7 @@ text), and ``/healthz`` + ``/readyz``.
 
 from __future__ import annotations
 
+import difflib
 import gc
 import importlib
 import json
@@ -21,13 +22,14 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import structlog
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.problems import (
     PROBLEM_KINDS,
     PROBLEM_MEDIA_TYPE,
+    ProblemError,
     install_problem_handlers,
     is_outage,
     problem_response,
@@ -273,6 +275,52 @@ def health_router(ready_queues: Sequence[str]) -> APIRouter:
     return router
 
 
+_FAMILIAR_NAMES = {"cursor": "after", "next_cursor": "after", "page_token": "after"}
+"""Names other APIs page with, answered with a pointer to ours: every Capstan listing pages
+with ``after`` (the ``next_cursor`` of the previous page)."""
+
+
+def _declared_query_names(dependant: Any) -> frozenset[str]:
+    names = {field.alias for field in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _declared_query_names(sub)
+    return frozenset(names)
+
+
+async def reject_unknown_query_parameters(request: Request) -> None:
+    """422 for a query parameter the route does not declare, naming the ones it does.
+
+    Starlette ignores unknown query parameters, so a misspelt or foreign one (``cursor``
+    instead of ``after``) would silently answer page 1 forever instead of failing.
+    """
+    route = request.scope.get("route")
+    if route is None or not request.query_params:
+        return
+    # Per app (routes live as long as their app), computed on a route's first use.
+    cache: dict[int, frozenset[str]] = request.app.state.query_names
+    accepted = cache.get(id(route))
+    if accepted is None:
+        accepted = cache[id(route)] = _declared_query_names(route.dependant)
+    unknown = [name for name in dict.fromkeys(request.query_params) if name not in accepted]
+    if not unknown:
+        return
+    errors = []
+    for name in unknown:
+        shown = name if len(name) <= 40 else name[:40] + "..."
+        suggestion = _FAMILIAR_NAMES.get(name)
+        if suggestion not in accepted:
+            close = difflib.get_close_matches(name, sorted(accepted), n=1)
+            suggestion = close[0] if close else None
+        message = f"unknown query parameter {shown!r}"
+        if suggestion is not None:
+            message += f"; use {suggestion!r}"
+        errors.append({"field": f"query.{shown}", "message": message, "code": "extra_forbidden"})
+    listed = ", ".join(repr(n) for n in sorted(accepted))
+    takes = f"this route accepts {listed}" if accepted else "this route takes no query parameters"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    raise ProblemError("validation-error", f"{errors[0]['message']}{more}; {takes}", errors=errors)
+
+
 def _needs_key(dependant: Any) -> bool:
     from api.auth import authenticate
 
@@ -284,9 +332,10 @@ def _document_common_responses(app: FastAPI) -> None:
 
     Routes document their own specific errors; this adds what the shared machinery answers
     everywhere: 401/403/429 (API key, scope, rate limit) and 503 (Redis down) on every
-    authenticated route, 400/413/422 on every route with a body (unparseable, over the cap,
-    invalid), the Bearer security scheme, and problem+json (not FastAPI's default
-    ``application/json`` HTTPValidationError) as the only error media type.
+    authenticated route, 400/413 on every route with a body (unparseable, over the cap), 422
+    on every route (an invalid body or parameter, an unknown query parameter), the Bearer
+    security scheme, and problem+json (not FastAPI's default ``application/json``
+    HTTPValidationError) as the only error media type.
     """
     from fastapi.openapi.utils import get_openapi
     from fastapi.routing import APIRoute, iter_route_contexts
@@ -326,11 +375,8 @@ def _document_common_responses(app: FastAPI) -> None:
                     # client must not send one it may not have.
                     op["security"] = []
                 if "requestBody" in op:
-                    extra += [400, 413, 422]
-                elif any(
-                    p.get("in") in ("path", "query", "header") for p in op.get("parameters", [])
-                ):
-                    extra.append(422)
+                    extra += [400, 413]
+                extra.append(422)  # at least for a query parameter it does not declare
                 for code in extra:
                     responses.setdefault(str(code), problem(code))
                 for code, resp in responses.items():
@@ -395,9 +441,11 @@ def create_service_app(
         openapi_url="/openapi.json",
         docs_url="/docs",
         redoc_url=None,
+        dependencies=[Depends(reject_unknown_query_parameters)],
         openapi_tags=[*openapi_tags, HEALTH_TAG],
     )
     app.state.settings = s
+    app.state.query_names = {}
     app.state.keys = get_keys()
     app.state.redis = get_redis(s)
     app.state.redis_bin = get_redis(s, binary=True)

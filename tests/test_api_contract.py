@@ -16,6 +16,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from api.problems import PROBLEM_BASE
+
 Doc = dict[str, Any]
 
 
@@ -221,3 +223,73 @@ def test_security_says_which_operations_need_a_key(
                 assert op["security"] == [{"apiKey": []}], (service, method, path)
                 assert r.status_code == 401, (service, method, path, r.status_code)
     assert {"/healthz", "/readyz", "/v1/plans/{plan_id}/viewer"} <= public
+
+
+def _query_names(op: Doc) -> set[str]:
+    return {p["name"] for p in op.get("parameters", ()) if p["in"] == "query"}
+
+
+def test_every_listing_pages_with_after(docs: dict[str, Doc]) -> None:
+    listings = []
+    for service, doc in docs.items():
+        for path, _method, op in _operations(doc):
+            assert "cursor" not in _query_names(op), (service, path)
+            ok = op["responses"].get("200", {}).get("content", {}).get("application/json", {})
+            schema = ok.get("schema", {})
+            if "$ref" in schema and "next_cursor" in _resolve(doc, schema["$ref"])["properties"]:
+                listings.append((service, path))
+                assert "after" in _query_names(op), (service, path)
+    assert ("fitting", "/v1/datasets") in listings and ("planning", "/v1/plans") in listings
+    assert len(listings) >= 8, listings
+
+
+def test_fitting_api_pages_with_after_and_refuses_cursor(
+    apps: dict[str, TestClient], auth: dict[str, str]
+) -> None:
+    client = apps["fitting"]
+    seen: list[str] = []
+    params: dict[str, Any] = {"limit": 1}
+    for _ in range(50):
+        page = client.get("/v1/parameter-sets", params=params, headers=auth).json()
+        seen += [item["id"] for item in page["items"]]
+        if page["next_cursor"] is None:
+            break
+        params["after"] = page["next_cursor"]
+    assert len(seen) == len(set(seen)) >= 2  # the literature presets, one per page
+
+    first = client.get("/v1/parameter-sets", params={"limit": 1}, headers=auth).json()
+    r = client.get(
+        "/v1/parameter-sets", params={"limit": 1, "cursor": first["next_cursor"]}, headers=auth
+    )
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body = r.json()
+    assert body["type"] == PROBLEM_BASE + "validation-error"
+    assert "'cursor'" in body["detail"] and "use 'after'" in body["detail"], body
+    assert body["errors"] == [
+        {
+            "field": "query.cursor",
+            "message": "unknown query parameter 'cursor'; use 'after'",
+            "code": "extra_forbidden",
+        }
+    ]
+
+
+def test_every_route_refuses_an_unknown_query_parameter(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            assert "422" in op["responses"], (service, method, path)
+            url = _example_path(path) + "?limit=1&colour=blue&colour=red"
+            r = apps[service].request(method.upper(), url, headers=auth)
+            assert r.status_code == 422, (service, method, path, r.status_code, r.text)
+            assert r.headers["content-type"].startswith("application/problem+json")
+            body = r.json()
+            accepted = _query_names(op)
+            unknown = ["query.colour"] if "limit" in accepted else ["query.limit", "query.colour"]
+            assert [e["field"] for e in body["errors"]] == unknown, body
+            if accepted:
+                assert all(repr(name) in body["detail"] for name in accepted), body
+            else:
+                assert "takes no query parameters" in body["detail"], body

@@ -71,7 +71,7 @@ def test_dataset_upload_json_and_csv(client: TestClient, auth: dict[str, str]) -
     assert r.json()["content_sha256"] == meta["content_sha256"]  # same data, same hash
     page = client.get("/v1/datasets?limit=1", headers=auth).json()
     assert len(page["items"]) == 1 and page["next_cursor"]
-    page2 = client.get(f"/v1/datasets?limit=1&cursor={page['next_cursor']}", headers=auth).json()
+    page2 = client.get(f"/v1/datasets?limit=1&after={page['next_cursor']}", headers=auth).json()
     assert {page["items"][0]["id"], page2["items"][0]["id"]} == {meta["id"], r.json()["id"]}
 
 

@@ -148,15 +148,17 @@ async def create_dataset_csv(
 )
 def list_datasets(
     request: Request,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> DatasetPage:
     n = page_limit(request, limit)
     try:
-        items, nxt = datasets(request).list(principal.tenant, cursor=cursor, limit=n)
+        items, nxt = datasets(request).list(principal.tenant, cursor=after, limit=n)
     except InvalidCursorError as exc:
-        raise ProblemError("validation-error", f"query.cursor: {exc}") from None
+        raise ProblemError("validation-error", f"query.after: {exc}") from None
     return DatasetPage(items=items, next_cursor=nxt)
 
 

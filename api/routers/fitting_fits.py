@@ -110,15 +110,17 @@ def start_fit(
 )
 def list_fits(
     request: Request,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> FitJobPage:
     n = page_limit(request, limit)
     try:
-        items, nxt = fit_jobs(request).list(principal.tenant, cursor=cursor, limit=n)
+        items, nxt = fit_jobs(request).list(principal.tenant, cursor=after, limit=n)
     except InvalidCursorError as exc:
-        raise ProblemError("validation-error", f"query.cursor: {exc}") from None
+        raise ProblemError("validation-error", f"query.after: {exc}") from None
     return FitJobPage(items=items, next_cursor=nxt)
 
 

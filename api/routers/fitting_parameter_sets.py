@@ -56,7 +56,9 @@ def list_parameter_sets(
     request: Request,
     name: Annotated[str | None, Query(max_length=64)] = None,
     include_deprecated: bool = False,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> ParameterSetPage:
@@ -66,7 +68,7 @@ def list_parameter_sets(
             principal.tenant,
             name=name,
             include_deprecated=include_deprecated,
-            cursor=cursor,
+            cursor=after,
             limit=n,
         )
     except RegistryError as exc:
@@ -138,7 +140,9 @@ def list_name_versions(
     name: NamePath,
     request: Request,
     include_deprecated: bool = True,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> ParameterSetPage:
@@ -148,7 +152,7 @@ def list_name_versions(
             principal.tenant,
             name=name,
             include_deprecated=include_deprecated,
-            cursor=cursor,
+            cursor=after,
             limit=n,
         )
     except RegistryError as exc:
