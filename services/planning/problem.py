@@ -104,6 +104,12 @@ class PreparedProblem:
         return self.prm
 
 
+def _point_mm(p: np.ndarray) -> str:
+    """A point as plain numbers, ``(30.19, 1.5, 0)``: the repr of a tuple of numpy floats,
+    ``(np.float64(30.19), ...)``, would reach users verbatim in CLI and HTTP messages."""
+    return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
+
+
 def _sphere_clearances(spheres: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Centre distance minus (radius + required): negative = violates clearance."""
     if spheres.shape[0] == 0:
@@ -143,7 +149,7 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
     if clear_t.size and clear_t.min() < 0.0:
         i = int(np.argmin(clear_t))
         raise InvalidProblemError(
-            f"target {tuple(root)} is inside {names[i]} or closer to it than the required "
+            f"target {_point_mm(root)} is inside {names[i]} or closer to it than the required "
             f"{req:g} mm (needle radius + clearance)"
         )
     entries_all = np.array(problem.insertion.entry_points_mm(), dtype=np.float64).reshape(-1, 3)
@@ -155,17 +161,19 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
         c = _sphere_clearances(spheres, e)
         if c.size and c.min() < 0.0:
             ok.append(False)
-            reasons.append(f"entry {tuple(e)} is inside or too close to {names[int(np.argmin(c))]}")
+            reasons.append(
+                f"entry {_point_mm(e)} is inside or too close to {names[int(np.argmin(c))]}"
+            )
         elif not (np.all(e >= lo) and np.all(e <= hi)):
             ok.append(False)
-            reasons.append(f"entry {tuple(e)} lies outside the workspace")
+            reasons.append(f"entry {_point_mm(e)} lies outside the workspace")
         elif np.linalg.norm(e - root) < 1e-6:
             ok.append(False)
-            reasons.append(f"entry {tuple(e)} coincides with the target")
+            reasons.append(f"entry {_point_mm(e)} coincides with the target")
         elif np.linalg.norm(e - root) > needle.max_length_mm:
             ok.append(False)
             reasons.append(
-                f"entry {tuple(e)} is {np.linalg.norm(e - root):.1f} mm from the target, "
+                f"entry {_point_mm(e)} is {np.linalg.norm(e - root):.1f} mm from the target, "
                 f"beyond max_length_mm {needle.max_length_mm:g}"
             )
         else:
