@@ -371,8 +371,8 @@ def _document_common_responses(app: FastAPI) -> None:
                     extra += [401, 403, 429, 503]
                     op["security"] = [{"apiKey": []}]
                 else:
-                    # Said explicitly: probes and web pages answer without a key, and a
-                    # client must not send one it may not have.
+                    # Said explicitly, so that no generator or linter assumes a key: the
+                    # probes and the viewer's page shells answer without one.
                     op["security"] = []
                 if "requestBody" in op:
                     extra += [400, 413]
