@@ -71,6 +71,7 @@ def _store(
 
 @router.post(
     "",
+    operation_id="createDataset",
     status_code=201,
     response_model=DatasetOut,
     summary="Upload a dataset as JSON",
@@ -99,6 +100,7 @@ def create_dataset(
 
 @router.post(
     "/csv",
+    operation_id="createDatasetFromCsv",
     status_code=201,
     response_model=DatasetOut,
     summary="Upload a dataset as CSV file(s)",
@@ -139,26 +141,30 @@ async def create_dataset_csv(
 
 @router.get(
     "",
+    operation_id="listDatasets",
     response_model=DatasetPage,
     summary="List datasets (newest first)",
     responses=problem_responses(401, 403, 422),
 )
 def list_datasets(
     request: Request,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> DatasetPage:
     n = page_limit(request, limit)
     try:
-        items, nxt = datasets(request).list(principal.tenant, cursor=cursor, limit=n)
+        items, nxt = datasets(request).list(principal.tenant, cursor=after, limit=n)
     except InvalidCursorError as exc:
-        raise ProblemError("validation-error", f"query.cursor: {exc}") from None
+        raise ProblemError("validation-error", f"query.after: {exc}") from None
     return DatasetPage(items=items, next_cursor=nxt)
 
 
 @router.get(
     "/{dataset_id}",
+    operation_id="getDataset",
     response_model=DatasetOut,
     summary="Dataset metadata",
     responses=problem_responses(401, 403, 404),
@@ -174,6 +180,7 @@ def get_dataset(
 
 @router.get(
     "/{dataset_id}/content",
+    operation_id="getDatasetContent",
     response_model=DatasetIn,
     summary="The dataset's runs in the JSON upload format (canonical form)",
     responses=problem_responses(401, 403, 404),

@@ -36,6 +36,7 @@ def _field_problem(kind: str, field: str, message: str) -> ProblemError:
 
 @router.post(
     "",
+    operation_id="startFit",
     status_code=202,
     response_model=FitJobOut,
     summary="Start a fit",
@@ -102,26 +103,30 @@ def start_fit(
 
 @router.get(
     "",
+    operation_id="listFits",
     response_model=FitJobPage,
     summary="List fits (newest first)",
     responses=problem_responses(401, 403, 422),
 )
 def list_fits(
     request: Request,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> FitJobPage:
     n = page_limit(request, limit)
     try:
-        items, nxt = fit_jobs(request).list(principal.tenant, cursor=cursor, limit=n)
+        items, nxt = fit_jobs(request).list(principal.tenant, cursor=after, limit=n)
     except InvalidCursorError as exc:
-        raise ProblemError("validation-error", f"query.cursor: {exc}") from None
+        raise ProblemError("validation-error", f"query.after: {exc}") from None
     return FitJobPage(items=items, next_cursor=nxt)
 
 
 @router.get(
     "/{fit_id}",
+    operation_id="getFit",
     response_model=FitJobOut,
     summary="A fit: status, progress, result, created parameter set",
     responses=problem_responses(401, 403, 404),
@@ -137,6 +142,7 @@ def get_fit(
 
 @router.post(
     "/{fit_id}/cancel",
+    operation_id="cancelFit",
     response_model=FitJobOut,
     summary="Cancel a queued or running fit (idempotent)",
     responses=problem_responses(401, 403, 404),

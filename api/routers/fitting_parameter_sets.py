@@ -47,6 +47,7 @@ def _page(page: Page) -> ParameterSetPage:
 
 @router.get(
     "/v1/parameter-sets",
+    operation_id="listParameterSets",
     response_model=ParameterSetPage,
     summary="List parameter-set versions (literature presets first, then yours)",
     responses=problem_responses(401, 403, 422),
@@ -55,7 +56,9 @@ def list_parameter_sets(
     request: Request,
     name: Annotated[str | None, Query(max_length=64)] = None,
     include_deprecated: bool = False,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> ParameterSetPage:
@@ -65,7 +68,7 @@ def list_parameter_sets(
             principal.tenant,
             name=name,
             include_deprecated=include_deprecated,
-            cursor=cursor,
+            cursor=after,
             limit=n,
         )
     except RegistryError as exc:
@@ -75,6 +78,7 @@ def list_parameter_sets(
 
 @router.post(
     "/v1/parameter-sets",
+    operation_id="createParameterSet",
     status_code=201,
     response_model=ParameterSetOut,
     summary="Create a parameter set from hand-entered values",
@@ -106,6 +110,7 @@ def create_parameter_set(
 
 @router.get(
     "/v1/parameter-sets/resolve",
+    operation_id="resolveParameterSet",
     response_model=ParameterSetOut,
     summary="Resolve a reference to one immutable version",
     description="`ref`: an ID, `name/version`, an alias, or a name (its latest non-deprecated "
@@ -126,6 +131,7 @@ def resolve_parameter_set(
 
 @router.get(
     "/v1/parameter-sets/by-name/{name}/versions",
+    operation_id="listParameterSetVersions",
     response_model=ParameterSetPage,
     summary="Versions of one name, in version order",
     responses=problem_responses(401, 403, 422),
@@ -134,7 +140,9 @@ def list_name_versions(
     name: NamePath,
     request: Request,
     include_deprecated: bool = True,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    after: Annotated[
+        str | None, Query(max_length=200, description="next_cursor of the previous page")
+    ] = None,
     limit: Annotated[int | None, Query()] = None,
     principal: Principal = Depends(require(READ)),
 ) -> ParameterSetPage:
@@ -144,7 +152,7 @@ def list_name_versions(
             principal.tenant,
             name=name,
             include_deprecated=include_deprecated,
-            cursor=cursor,
+            cursor=after,
             limit=n,
         )
     except RegistryError as exc:
@@ -154,6 +162,7 @@ def list_name_versions(
 
 @router.get(
     "/v1/parameter-sets/by-name/{name}/versions/{version}",
+    operation_id="getParameterSetVersion",
     response_model=ParameterSetOut,
     summary="One version by name and version number",
     responses=problem_responses(401, 403, 404),
@@ -173,6 +182,7 @@ def get_by_name_version(
 
 @router.get(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="getParameterSet",
     response_model=ParameterSetOut,
     summary="One version by ID",
     responses=problem_responses(401, 403, 404),
@@ -198,6 +208,7 @@ def _immutable(pset_id: str) -> NoReturn:
 
 @router.put(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="replaceParameterSet",
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
@@ -208,6 +219,7 @@ def put_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE
 
 @router.patch(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="updateParameterSet",
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
@@ -218,6 +230,7 @@ def patch_parameter_set(pset_id: str, principal: Principal = Depends(require(WRI
 
 @router.delete(
     "/v1/parameter-sets/{pset_id}",
+    operation_id="deleteParameterSet",
     summary="Not allowed: versions are never deleted (deprecate instead)",
     responses=problem_responses(405),
     status_code=405,
@@ -228,6 +241,7 @@ def delete_parameter_set(pset_id: str, principal: Principal = Depends(require(WR
 
 @router.post(
     "/v1/parameter-sets/{pset_id}/deprecate",
+    operation_id="deprecateParameterSet",
     response_model=ParameterSetOut,
     summary="Deprecate a version (idempotent; hides it from name resolution and listings)",
     responses=problem_responses(401, 403, 404, 409),
@@ -270,6 +284,7 @@ def _alias_response(out: AliasOut) -> Response:
 
 @router.get(
     "/v1/aliases",
+    operation_id="listAliases",
     response_model=list[AliasOut],
     summary="Aliases visible to you (yours override the shared ones)",
     responses=problem_responses(401, 403),
@@ -284,6 +299,7 @@ def list_aliases(request: Request, principal: Principal = Depends(require(READ))
 
 @router.get(
     "/v1/aliases/{alias}",
+    operation_id="getAlias",
     response_model=AliasOut,
     summary="Resolve an alias (ETag = current target ID, for If-Match)",
     responses=problem_responses(401, 403, 404),
@@ -309,6 +325,7 @@ def _etag_value(header: str) -> str:
 
 @router.put(
     "/v1/aliases/{alias}",
+    operation_id="putAlias",
     response_model=AliasOut,
     summary="Create or move an alias",
     description='Moving requires `If-Match: "<current target ID>"` (the alias\'s ETag); '

@@ -1,0 +1,295 @@
+"""The OpenAPI contract of both services, read from the live documents their app factories
+build, and checked against what the apps really answer (TestClient, private Redis).
+
+Client generators merge or index everything by name: a schema name that means two things, an
+operation without a stable short id, or a response declared with the wrong media type turns
+into a client that silently drops a model or parses an event stream as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api.problems import PROBLEM_BASE
+
+Doc = dict[str, Any]
+
+
+@pytest.fixture
+def apps(service_settings: None) -> Iterator[dict[str, TestClient]]:
+    from api.fitting_app import create_app as fitting_app
+    from api.planning_app import create_app as planning_app
+
+    with (
+        TestClient(planning_app(), raise_server_exceptions=False) as planning,
+        TestClient(fitting_app(), raise_server_exceptions=False) as fitting,
+    ):
+        yield {"planning": planning, "fitting": fitting}
+
+
+@pytest.fixture
+def docs(apps: dict[str, TestClient]) -> dict[str, Doc]:
+    out = {}
+    for service, client in apps.items():
+        r = client.get("/openapi.json")
+        assert r.status_code == 200, r.text
+        out[service] = r.json()
+    return out
+
+
+@pytest.fixture
+def auth(tenant: str, api_key: Callable[..., str]) -> dict[str, str]:
+    scopes = "plans:read,plans:write,anatomies:write,models:read,models:write"
+    return {"Authorization": "Bearer " + api_key(tenant, scopes)}
+
+
+def _operations(doc: Doc) -> Iterator[tuple[str, str, Doc]]:
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            yield path, method, op
+
+
+def _resolve(doc: Doc, ref: str) -> Doc:
+    assert ref.startswith("#/components/schemas/"), ref
+    schema: Doc = doc["components"]["schemas"][ref.rsplit("/", 1)[1]]
+    return schema
+
+
+def _refs(node: Any) -> Iterator[str]:
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k == "$ref" and isinstance(v, str):
+                yield v
+            else:
+                yield from _refs(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _refs(v)
+
+
+def _assert_conforms(doc: Doc, schema: Doc, value: Any, where: str) -> None:
+    """The object members of ``value`` are the ones ``schema`` declares, recursively through
+    ``$ref``s and ``anyOf``s (enough to catch a response documented with another model)."""
+    if "$ref" in schema:
+        _assert_conforms(doc, _resolve(doc, schema["$ref"]), value, where)
+        return
+    if "anyOf" in schema:
+        branches = [s for s in schema["anyOf"] if s.get("type") != "null"]
+        if value is not None and len(branches) == 1:
+            _assert_conforms(doc, branches[0], value, where)
+        return
+    if isinstance(value, dict) and "properties" in schema:
+        props = schema["properties"]
+        assert set(value) <= set(props), f"{where}: undeclared {sorted(set(value) - set(props))}"
+        missing = set(schema.get("required", ())) - set(value)
+        assert not missing, f"{where}: required but absent {sorted(missing)}"
+        for key, v in value.items():
+            _assert_conforms(doc, props[key], v, f"{where}.{key}")
+
+
+def test_schema_names_are_unique_across_both_services(docs: dict[str, Doc]) -> None:
+    definitions: dict[str, str] = {}
+    for service, doc in docs.items():
+        for name, schema in doc["components"]["schemas"].items():
+            # A name FastAPI had to disambiguate (module path prefix) keeps a clashing title.
+            assert schema.get("title", name) == name, (service, name, schema.get("title"))
+            text = json.dumps(schema, sort_keys=True)
+            assert definitions.setdefault(name, text) == text, (
+                f"{name} means two different schemas in the two services"
+            )
+        for ref in _refs(doc):
+            _resolve(doc, ref)
+
+
+def test_force_profile_200_references_the_schema_it_returns(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    doc = docs["planning"]
+    op = doc["paths"]["/v1/force-profiles"]["post"]
+    ok = op["responses"]["200"]["content"]
+    assert list(ok) == ["application/json"]
+    assert ok["application/json"]["schema"] == {"$ref": "#/components/schemas/ForceProfileOut"}
+    body = {
+        "path": {
+            "segments": [
+                {"length_mm": 40, "curvature_per_mm": 0},
+                {"length_mm": 30, "curvature_per_mm": 0.01},
+            ]
+        },
+        "parameter_set": "shear-double",
+    }
+    r = apps["planning"].post("/v1/force-profiles", json=body, headers=auth)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["parameter_set"] is not None and out["profile"]["n_rot_mN"] is not None
+    _assert_conforms(doc, ok["application/json"]["schema"], out, "response")
+    declared = _resolve(doc, "#/components/schemas/ForceProfileOut")["properties"]
+    assert set(out) == set(declared)
+
+
+def test_plan_events_declare_only_an_event_stream_with_its_events(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    from tests.badinput.support import sphere_scene, sse
+
+    doc = docs["planning"]
+    op = doc["paths"]["/v1/plans/{plan_id}/events"]["get"]
+    content = op["responses"]["200"]["content"]
+    assert list(content) == ["text/event-stream"]
+    stream = content["text/event-stream"]
+    assert stream["schema"]["type"] == "string" and stream["schema"]["description"]
+    branches = stream["itemSchema"]["oneOf"]
+    assert all(b.get("description") for b in branches)
+    by_event = {
+        b["properties"]["event"]["const"]: b["properties"]["data"]
+        for b in branches
+        if "event" in b["properties"]
+    }
+    assert set(by_event) == {"status", "progress", "solution"}
+    for data in by_event.values():
+        assert data["contentMediaType"] == "application/json"
+        for ref in _refs(data["contentSchema"]):
+            _resolve(doc, ref)
+    # No other media type may sneak back in for a success, e.g. through a response model.
+    for code, resp in op["responses"].items():
+        if code.startswith("2"):
+            assert set(resp.get("content", {})) == {"text/event-stream"}, code
+
+    client = apps["planning"]
+    r = client.post("/v1/plans", json=sphere_scene("length"), headers=auth)
+    assert r.status_code == 202, r.text
+    plan_id = r.json()["id"]
+    assert client.post(f"/v1/plans/{plan_id}/cancel", headers=auth).status_code == 202
+    events = list(sse(client, f"/v1/plans/{plan_id}/events", auth, timeout_s=10))
+    assert [e["event"] for e in events] == ["status", "status"]
+    for e in events:
+        assert e["id"]
+        _assert_conforms(doc, by_event[e["event"]]["contentSchema"], json.loads(e["data"]), "data")
+    assert json.loads(events[-1]["data"]) == {
+        "status": "cancelled",
+        "message": "cancelled before the job started",
+        "final": True,
+    }
+
+
+def test_operation_ids_are_short_stable_and_unique_across_both_services(
+    docs: dict[str, Doc],
+) -> None:
+    owner: dict[str, tuple[str, str]] = {}
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            op_id = op.get("operationId", "")
+            assert re.fullmatch(r"[a-z][a-zA-Z0-9]*", op_id), (service, method, path, op_id)
+            assert len(op_id) <= 30, (service, op_id)
+            # Both services mount the probes and the audit trail: the same operation may keep
+            # its id there, anything else is a clash.
+            assert owner.setdefault(op_id, (method, path)) == (method, path), (service, op_id)
+    assert {"getBestSolution", "listPlans", "listDatasets", "putAlias"} <= set(owner)
+
+
+def test_every_operation_has_one_declared_tag(docs: dict[str, Doc]) -> None:
+    for service, doc in docs.items():
+        declared = {t["name"]: t.get("description") for t in doc["tags"]}
+        assert all(declared.values()), (service, declared)
+        used = set()
+        for path, method, op in _operations(doc):
+            assert len(op.get("tags", ())) == 1, (service, method, path, op.get("tags"))
+            used.add(op["tags"][0])
+        assert used == set(declared), (service, used ^ set(declared))
+
+
+def _example_path(path: str) -> str:
+    return re.sub(r"\{[^}]+\}", "x1", path)
+
+
+def test_security_says_which_operations_need_a_key(
+    apps: dict[str, TestClient], docs: dict[str, Doc]
+) -> None:
+    public = set()
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            assert "security" in op, (service, method, path)
+            r = apps[service].request(method.upper(), _example_path(path))
+            if op["security"] == []:
+                public.add(path)
+                assert r.status_code != 401, (service, method, path, r.text)
+            else:
+                assert op["security"] == [{"apiKey": []}], (service, method, path)
+                assert r.status_code == 401, (service, method, path, r.status_code)
+    assert {"/healthz", "/readyz", "/v1/plans/{plan_id}/viewer"} <= public
+
+
+def _query_names(op: Doc) -> set[str]:
+    return {p["name"] for p in op.get("parameters", ()) if p["in"] == "query"}
+
+
+def test_every_listing_pages_with_after(docs: dict[str, Doc]) -> None:
+    listings = []
+    for service, doc in docs.items():
+        for path, _method, op in _operations(doc):
+            assert "cursor" not in _query_names(op), (service, path)
+            ok = op["responses"].get("200", {}).get("content", {}).get("application/json", {})
+            schema = ok.get("schema", {})
+            if "$ref" in schema and "next_cursor" in _resolve(doc, schema["$ref"])["properties"]:
+                listings.append((service, path))
+                assert "after" in _query_names(op), (service, path)
+    assert ("fitting", "/v1/datasets") in listings and ("planning", "/v1/plans") in listings
+    assert len(listings) >= 8, listings
+
+
+def test_fitting_api_pages_with_after_and_refuses_cursor(
+    apps: dict[str, TestClient], auth: dict[str, str]
+) -> None:
+    client = apps["fitting"]
+    seen: list[str] = []
+    params: dict[str, Any] = {"limit": 1}
+    for _ in range(50):
+        page = client.get("/v1/parameter-sets", params=params, headers=auth).json()
+        seen += [item["id"] for item in page["items"]]
+        if page["next_cursor"] is None:
+            break
+        params["after"] = page["next_cursor"]
+    assert len(seen) == len(set(seen)) >= 2  # the literature presets, one per page
+
+    first = client.get("/v1/parameter-sets", params={"limit": 1}, headers=auth).json()
+    r = client.get(
+        "/v1/parameter-sets", params={"limit": 1, "cursor": first["next_cursor"]}, headers=auth
+    )
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body = r.json()
+    assert body["type"] == PROBLEM_BASE + "validation-error"
+    assert "'cursor'" in body["detail"] and "use 'after'" in body["detail"], body
+    assert body["errors"] == [
+        {
+            "field": "query.cursor",
+            "message": "unknown query parameter 'cursor'; use 'after'",
+            "code": "extra_forbidden",
+        }
+    ]
+
+
+def test_every_route_refuses_an_unknown_query_parameter(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            assert "422" in op["responses"], (service, method, path)
+            url = _example_path(path) + "?limit=1&colour=blue&colour=red"
+            r = apps[service].request(method.upper(), url, headers=auth)
+            assert r.status_code == 422, (service, method, path, r.status_code, r.text)
+            assert r.headers["content-type"].startswith("application/problem+json")
+            body = r.json()
+            accepted = _query_names(op)
+            unknown = ["query.colour"] if "limit" in accepted else ["query.limit", "query.colour"]
+            assert [e["field"] for e in body["errors"]] == unknown, body
+            if accepted:
+                assert all(repr(name) in body["detail"] for name in accepted), body
+            else:
+                assert "takes no query parameters" in body["detail"], body
