@@ -257,6 +257,8 @@ class PlanJob:
             self.settings.max_job_attempts,
             self.settings.job_lease_s,
         )
+        if started.outcome == "leased":
+            log.info("plan %s runs elsewhere under a live lease: duplicate delivery", self.plan_id)
         if started.outcome != "run":
             return started.outcome
         self.attempt = started.attempt

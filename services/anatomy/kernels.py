@@ -19,7 +19,7 @@ FloatArray = npt.NDArray[np.float64]
 STRAIGHT_CURVATURE_PER_MM = 1e-9
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def point_triangle_dist2(
     px: float,
     py: float,
@@ -78,7 +78,7 @@ def point_triangle_dist2(
     return h * h / nn
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def point_to_triangle_dist2(
     triangles: FloatArray, t: int, px: float, py: float, pz: float
 ) -> float:
@@ -91,7 +91,7 @@ def point_to_triangle_dist2(
     )  # fmt: skip
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def unsigned_distances(triangles: FloatArray, points: FloatArray) -> FloatArray:
     """Brute-force exact distance from each point to the nearest triangle (tests, small M)."""
     n = points.shape[0]
@@ -107,7 +107,7 @@ def unsigned_distances(triangles: FloatArray, points: FloatArray) -> FloatArray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def winding_number(triangles: FloatArray, point: FloatArray) -> float:
     """Generalised winding number of a closed, outward-wound mesh around one point.
 
@@ -142,7 +142,7 @@ def winding_number(triangles: FloatArray, point: FloatArray) -> float:
     return total / (4.0 * math.pi)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def winding_numbers(triangles: FloatArray, points: FloatArray) -> FloatArray:
     """``winding_number`` for many points (parallel over points)."""
     n = points.shape[0]
@@ -152,7 +152,7 @@ def winding_numbers(triangles: FloatArray, points: FloatArray) -> FloatArray:
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def arc_point(
     start: FloatArray,
     tangent: FloatArray,
@@ -181,7 +181,7 @@ def arc_point(
 # analytic spheres (the random-sphere benchmark): exact and cheap
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def spheres_point_clearance(centres: FloatArray, radii: FloatArray, point: FloatArray) -> float:
     """Exact signed distance from a point to the nearest sphere surface (negative inside)."""
     best = np.inf
@@ -195,7 +195,7 @@ def spheres_point_clearance(centres: FloatArray, radii: FloatArray, point: Float
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _point_segment_dist(
     cx: float,
     cy: float,
@@ -218,7 +218,7 @@ def _point_segment_dist(
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def spheres_segment_clearance(
     centres: FloatArray, radii: FloatArray, a: FloatArray, b: FloatArray
 ) -> float:
@@ -236,7 +236,7 @@ def spheres_segment_clearance(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def spheres_polyline_min_clearance(
     centres: FloatArray, radii: FloatArray, points: FloatArray
 ) -> float:
@@ -251,7 +251,7 @@ def spheres_polyline_min_clearance(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def spheres_arc_min_clearance(
     centres: FloatArray,
     radii: FloatArray,
@@ -316,17 +316,17 @@ def spheres_arc_min_clearance(
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _clamp01(x: float) -> float:
     return min(max(x, 0.0), 1.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _dot(u: FloatArray, v: FloatArray) -> float:
     return float(u[0] * v[0] + u[1] * v[1] + u[2] * v[2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment_segment_dist2(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray) -> float:
     """Squared distance between segments p1q1 and p2q2 (closest-point parametrisation)."""
     d1 = q1 - p1
@@ -360,7 +360,7 @@ def segment_segment_dist2(p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: Fl
     return _dot(diff, diff)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment_triangle_dist2(a: FloatArray, b: FloatArray, tri: FloatArray) -> float:
     """Exact squared distance between segment ab and a solid triangle (0 if they cross)."""
     v0 = tri[0]
@@ -394,7 +394,7 @@ def segment_triangle_dist2(a: FloatArray, b: FloatArray, tri: FloatArray) -> flo
     return best
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def segments_mesh_distances(triangles: FloatArray, points: FloatArray) -> FloatArray:
     """Brute-force exact distance of each polyline segment to a triangle soup (tests)."""
     n = points.shape[0] - 1

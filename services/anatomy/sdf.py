@@ -66,7 +66,7 @@ SQRT3_HALF = math.sqrt(3.0) / 2.0
 # build kernels
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _band_dist2(
     triangles: FloatArray,
     origin: FloatArray,
@@ -100,7 +100,7 @@ def _band_dist2(
                         out[i, j, k] = d2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crossings(
     triangles: FloatArray,
     origin: FloatArray,
@@ -166,7 +166,7 @@ def _crossings(
                 delta[idx[0], idx[1], idx[2]] += step
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _accumulate_votes(
     delta: npt.NDArray[np.int16], axis: int, votes: npt.NDArray[np.uint8]
 ) -> None:
@@ -194,7 +194,7 @@ def _accumulate_votes(
                     votes[i, j, k] += 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _edt_line(f: FloatArray, out: FloatArray, v: npt.NDArray[np.int64], z: FloatArray) -> None:
     """1-D squared distance transform of sampled function f (Felzenszwalb-Huttenlocher)."""
     n = f.shape[0]
@@ -232,7 +232,7 @@ def _edt_line(f: FloatArray, out: FloatArray, v: npt.NDArray[np.int64], z: Float
         out[q] = (q - p) * (q - p) + f[p]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _edt_axis(g: Float32Grid, axis: int) -> None:
     """Squared EDT pass along one axis, in place (index units)."""
     nx, ny, nz = g.shape
@@ -267,7 +267,7 @@ def _edt_axis(g: Float32Grid, axis: int) -> None:
                 g[a, b, q] = val
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _compose_field(
     band2: Float32Grid,
     edt2: Float32Grid,
@@ -317,7 +317,7 @@ def _compose_field(
 # public lookups (numba; values are C-contiguous float32 grids)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cell(
     values: Float32Grid, origin: FloatArray, spacing: float, point: FloatArray
 ) -> tuple[int, int, int, float, float, float, float]:
@@ -335,7 +335,7 @@ def _cell(
     return i, j, k, qx - i, qy - j, qz - k, outside
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def trilinear_lookup(
     values: Float32Grid, origin: FloatArray, spacing: float, point: FloatArray
 ) -> float:
@@ -353,7 +353,7 @@ def trilinear_lookup(
     return c0 * (1 - tz) + c1 * tz - outside
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def grid_lower_bound_mm(
     values: Float32Grid, origin: FloatArray, spacing: float, point: FloatArray
 ) -> float:
@@ -411,7 +411,7 @@ def grid_lower_bound_mm(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def grid_clearance_mm(
     grid_values: Float32Grid, origin: FloatArray, spacing: float, point: FloatArray
 ) -> float:
@@ -419,7 +419,7 @@ def grid_clearance_mm(
     return grid_lower_bound_mm(grid_values, origin, spacing, point)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def grid_boundary_depth_mm(
     grid_values: Float32Grid, origin: FloatArray, spacing: float, point: FloatArray
 ) -> float:
@@ -427,7 +427,7 @@ def grid_boundary_depth_mm(
     return grid_lower_bound_mm(grid_values, origin, spacing, point)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _pair_bound(lb_a: float, lb_b: float, length_mm: float) -> float:
     """Lower bound on a path piece of given length joining points with bounds lb_a, lb_b."""
     if lb_a - lb_b >= length_mm:
@@ -437,7 +437,7 @@ def _pair_bound(lb_a: float, lb_b: float, length_mm: float) -> float:
     return 0.5 * (lb_a + lb_b - length_mm)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polyline_bound(
     values: Float32Grid,
     origin: FloatArray,
@@ -473,7 +473,7 @@ def _polyline_bound(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def polyline_min_clearance(
     values: Float32Grid,
     origin: FloatArray,
@@ -490,7 +490,7 @@ def polyline_min_clearance(
     return _polyline_bound(values, origin, spacing, points, step_mm, -math.inf)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def polyline_clear(
     values: Float32Grid,
     origin: FloatArray,
@@ -503,7 +503,7 @@ def polyline_clear(
     return not _polyline_bound(values, origin, spacing, points, step_mm, required_mm) < required_mm
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _arc_bound(
     values: Float32Grid,
     origin: FloatArray,
@@ -536,7 +536,7 @@ def _arc_bound(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def arc_min_clearance(
     values: Float32Grid,
     origin: FloatArray,
@@ -558,7 +558,7 @@ def arc_min_clearance(
     )  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def arc_clear(
     values: Float32Grid,
     origin: FloatArray,
@@ -645,7 +645,7 @@ class DistanceGrid:
         return total + (self.boundary_mm.nbytes if self.boundary_mm is not None else 0)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _lower_bounds(
     values: Float32Grid, origin: FloatArray, spacing: float, points: FloatArray
 ) -> FloatArray:
@@ -655,7 +655,7 @@ def _lower_bounds(
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def trilinear_many(
     values: Float32Grid, origin: FloatArray, spacing: float, points: FloatArray
 ) -> FloatArray:

@@ -79,7 +79,7 @@ class TriangleBvh:
         )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _build(
     centroids: FloatArray,
     lo_t: FloatArray,

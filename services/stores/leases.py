@@ -10,12 +10,43 @@ a late second delivery harmless.
 
 from __future__ import annotations
 
+import os
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import redis
 
 KeyFn = Callable[[str, str], str]
+
+
+def holder_id() -> str:
+    """Who holds a lease: ``host:pid`` of this process (a lease's value is
+    ``"<attempt> <holder>"``)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def lapsed_here(lease_value: str | None) -> bool:
+    """True if the lease was taken by a process on this host that no longer exists.
+
+    A delivery of a job whose lease is live is a duplicate and must not start a second run,
+    except when the holder is known dead: a prefork child killed mid-job is requeued by its
+    parent at once, long before the lease would lapse, and the next child on the same host can
+    see that the holder's process is gone. Holders on other hosts are trusted until their
+    lease lapses (the reaper then re-sends the job)."""
+    if not lease_value:
+        return False
+    _attempt, _, holder = lease_value.partition(" ")
+    host, _, pid = holder.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # exists, owned by another user
+        return False
+    return False
 
 
 @dataclass(frozen=True)

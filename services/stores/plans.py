@@ -24,7 +24,7 @@ from typing import Any
 import redis
 
 from services.stores.keys import RedisKeys, get_keys, is_valid_id
-from services.stores.leases import LeasedKind, reap_lapsed
+from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed
 from services.stores.pagination import index_member
 
 TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
@@ -82,13 +82,19 @@ return {'ok', xid}
 )
 
 # KEYS: job, events, active, anatomy_jobs(or ''), cancel, running
-# ARGV: plan_id, max_crashes, worker, now, lease_ms
+# ARGV: plan_id, max_crashes, worker, now, lease_ms, holder, lease value known dead (or '')
+# A running job whose lease is live belongs to another process: this delivery is a duplicate
+# ('leased', nothing changes), unless that exact lease was found dead (see leases.lapsed_here).
 _START = (
     _LUA_COMMON
     + """
 local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return {'missing'} end
 if TERMINAL[st] then return {'terminal', st} end
+if st == 'running' then
+  local lease = redis.call('GET', KEYS[1] .. ':lease')
+  if lease and lease ~= ARGV[7] then return {'leased'} end
+end
 local crashes = tonumber(redis.call('HGET', KEYS[1], 'crashes') or '0')
 if st == 'running' then
   crashes = crashes + 1
@@ -114,7 +120,7 @@ if not redis.call('HGET', KEYS[1], 'started_at') then
   redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
 end
 status_event(KEYS[2], 'running', 'attempt ' .. attempt, false)
-redis.call('SET', KEYS[1] .. ':lease', attempt, 'PX', tonumber(ARGV[5]))
+redis.call('SET', KEYS[1] .. ':lease', attempt .. ' ' .. ARGV[6], 'PX', tonumber(ARGV[5]))
 redis.call('SADD', KEYS[6], redis.call('HGET', KEYS[1], 'tenant') .. ' ' .. ARGV[1])
 return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') or '0',
         redis.call('HGET', KEYS[1], 'best_cost') or '', tostring(prior)}
@@ -452,10 +458,15 @@ class PlanStore:
         max_crashes: int,
         lease_s: float = 10.0,
     ) -> StartResult:
+        lease = self.r.get(self.k.plan_lease(tenant, plan_id))
+        dead = lease if isinstance(lease, str) and lapsed_here(lease) else ""
         res = self._start(
             keys=self._lifecycle_keys(tenant, plan_id, anatomy_id),
-            args=[plan_id, str(max_crashes), worker, repr(time.time()), str(int(lease_s * 1000))],
-        )
+            args=[
+                plan_id, str(max_crashes), worker, repr(time.time()), str(int(lease_s * 1000)),
+                holder_id(), dead,
+            ],
+        )  # fmt: skip
         if res[0] != "run":
             return StartResult(str(res[0]))
         return StartResult(
@@ -570,7 +581,8 @@ class PlanStore:
         pipe.exists(worker_drain_key)
         if renew_lease is not None:
             attempt_no, lease_s = renew_lease
-            pipe.set(k.plan_lease(tenant, plan_id), str(attempt_no), px=int(lease_s * 1000))
+            value = f"{attempt_no} {holder_id()}"
+            pipe.set(k.plan_lease(tenant, plan_id), value, px=int(lease_s * 1000))
         cancel, attempt, drain = pipe.execute()[:3]
         return bool(cancel), attempt, bool(drain)
 
