@@ -156,3 +156,21 @@ def test_a_lapsed_lease_or_a_dead_holder_here_is_taken_over_as_a_worker_loss(
     third = store.start(TENANT, plan_id, None, "w1@a", 3, lease_s=30.0)
     assert third.outcome == "run" and third.attempt == 3
     assert _job(client, plan_id)["crashes"] == "2"
+
+
+def test_fit_jobs_follow_the_same_lease_rule(redis_url: str) -> None:
+    from schemas.fitting import FitRequest
+    from services.stores.datasets import FitJobStore
+
+    client = redis.Redis.from_url(redis_url, decode_responses=True)
+    jobs = FitJobStore(client)
+    request = FitRequest(dataset_id="ds_x", method="force-single", parameter_set_name="lease-fit")
+    job = jobs.create(TENANT, request, created_by="test")
+    assert jobs.start_attempt(TENANT, job.id, 3, lease_s=30.0) == ("OK", "1")
+    assert jobs.start_attempt(TENANT, job.id, 3, lease_s=30.0) == ("LEASED", "")
+    assert jobs.renew_lease(TENANT, job.id, "1", 30.0)
+    key = get_keys().fit_lease(TENANT, job.id)
+    assert client.get(key) == f"1 {holder_id()}"
+    client.delete(key)  # lapsed: the reaper's re-send starts the next attempt
+    assert jobs.start_attempt(TENANT, job.id, 3, lease_s=30.0) == ("OK", "2")
+    client.close()

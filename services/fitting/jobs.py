@@ -59,6 +59,9 @@ def execute_fit_job(
         return "missing"
     if state == "TERMINAL":
         return value
+    if state == "LEASED":
+        log.info("fit %s runs elsewhere under a live lease: duplicate delivery", job_id)
+        return "leased"
     if state == "EXHAUSTED":
         jobs.fail(
             tenant,

@@ -30,7 +30,7 @@ from schemas.fitting import (
 )
 from services.fitting.runs import RunData
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, new_id
-from services.stores.leases import LeasedKind, reap_lapsed
+from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed
 from services.stores.pagination import index_member, page_ids
 
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -141,20 +141,26 @@ class DatasetStore:
 
 # ------------------------------------------------------------------------------ fit jobs
 
-# KEYS: 1 job hash, 2 lease, 3 running set. ARGV: 1 max attempts, 2 now, 3 lease ms, 4 member
-# -> {'TERMINAL', status} | {'EXHAUSTED', attempts} | {'OK', attempt}
+# KEYS: 1 job hash, 2 lease, 3 running set. ARGV: 1 max attempts, 2 now, 3 lease ms, 4 member,
+# 5 holder, 6 lease value known dead (or '')
+# -> {'TERMINAL', status} | {'EXHAUSTED', attempts} | {'LEASED', ''} | {'OK', attempt}
 # The lease (renewed by the running worker) lets the reaper re-send a fit whose whole worker
-# died (services/stores/leases.py) instead of waiting for the broker's visibility timeout.
+# died (services/stores/leases.py) instead of waiting for the broker's visibility timeout; a
+# delivery while it is live is a duplicate, unless that lease's holder is known dead.
 _START_LUA = """
 local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return {'MISSING', ''} end
 if st == 'succeeded' or st == 'failed' or st == 'cancelled' then return {'TERMINAL', st} end
+if st == 'running' then
+  local lease = redis.call('GET', KEYS[2])
+  if lease and lease ~= ARGV[6] then return {'LEASED', ''} end
+end
 local a = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
 -- deliveries handed back by a worker shutting down warm are not lost ones
 local handed = tonumber(redis.call('HGET', KEYS[1], 'handbacks') or '0')
 if a - handed > tonumber(ARGV[1]) then return {'EXHAUSTED', tostring(a)} end
 redis.call('HSET', KEYS[1], 'status', 'running', 'started_at', ARGV[2])
-redis.call('SET', KEYS[2], tostring(a), 'PX', tonumber(ARGV[3]))
+redis.call('SET', KEYS[2], tostring(a) .. ' ' .. ARGV[5], 'PX', tonumber(ARGV[3]))
 redis.call('SADD', KEYS[3], ARGV[4])
 return {'OK', tostring(a)}
 """
@@ -189,11 +195,11 @@ redis.call('SREM', KEYS[3], ARGV[4])
 return 'OK'
 """
 
-# KEYS: 1 job hash, 2 lease. ARGV: 1 attempt, 2 lease ms -> 1 renewed | 0 not ours any more
+# KEYS: 1 job hash, 2 lease. ARGV: 1 attempt, 2 lease ms, 3 holder -> 1 renewed | 0 not ours
 _RENEW_LUA = """
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
 if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 0 end
-redis.call('SET', KEYS[2], ARGV[1], 'PX', tonumber(ARGV[2]))
+redis.call('SET', KEYS[2], ARGV[1] .. ' ' .. ARGV[3], 'PX', tonumber(ARGV[2]))
 return 1
 """
 
@@ -284,19 +290,26 @@ class FitJobStore:
     def start_attempt(
         self, tenant: str, job_id: str, max_attempts: int, lease_s: float = 10.0
     ) -> tuple[str, str]:
-        """('OK', attempt) | ('TERMINAL', status) | ('EXHAUSTED', attempts) | ('MISSING', '').
+        """('OK', attempt) | ('TERMINAL', status) | ('EXHAUSTED', attempts) | ('MISSING', '')
+        | ('LEASED', ''): running elsewhere under a live lease, this delivery is a duplicate.
 
         A started attempt holds a lease of ``lease_s``; keep it with :meth:`renew_lease`."""
+        keys = self._lease_keys(tenant, job_id)
+        lease = self.r.get(keys[1])
+        dead = lease if isinstance(lease, str) and lapsed_here(lease) else ""
         status, value = self._start(
-            keys=self._lease_keys(tenant, job_id),
-            args=[max_attempts, f"{time.time():.6f}", int(lease_s * 1000), f"{tenant} {job_id}"],
-        )
+            keys=keys,
+            args=[
+                max_attempts, f"{time.time():.6f}", int(lease_s * 1000), f"{tenant} {job_id}",
+                holder_id(), dead,
+            ],
+        )  # fmt: skip
         return str(status), str(value)
 
     def renew_lease(self, tenant: str, job_id: str, attempt: str, lease_s: float) -> bool:
         """Extend the running attempt's lease; False once the attempt is finished or fenced."""
         keys = self._lease_keys(tenant, job_id)[:2]
-        return bool(self._renew(keys=keys, args=[attempt, int(lease_s * 1000)]))
+        return bool(self._renew(keys=keys, args=[attempt, int(lease_s * 1000), holder_id()]))
 
     def finish(self, tenant: str, job_id: str, attempt: str, status: str, **fields: str) -> str:
         args: list[str] = [attempt, status, f"{time.time():.6f}", f"{tenant} {job_id}"]
