@@ -91,8 +91,22 @@ def configure_logging(level: str = "info") -> None:
     stdlib.handlers = [handler]
     stdlib.propagate = False
     stdlib.setLevel(lvl)
+    _route_foreign_loggers(handler)
     # uvicorn's own access log would print raw query strings; ours replaces it.
     logging.getLogger("uvicorn.access").disabled = True
+
+
+def _route_foreign_loggers(handler: logging.Handler) -> None:
+    """Send uvicorn's error log and every library logging through the root logger to the same
+    redacting handler. uvicorn configures its ``uvicorn`` logger (parent of ``uvicorn.error``,
+    which logs "Exception in ASGI application" with the exception) with a plain formatter that
+    prints the exception's message; and a logger without handlers falls back to Python's
+    last-resort handler, which does the same. Levels stay as uvicorn's ``--log-level`` set them.
+    """
+    logging.getLogger("uvicorn").handlers = [handler]
+    root = logging.getLogger()
+    if handler not in root.handlers:
+        root.addHandler(handler)
 
 
 class BodyLimitMiddleware:
@@ -159,6 +173,44 @@ class BodyLimitMiddleware:
             headers={"Connection": "close"},
         )
         await resp(scope, receive, send)
+
+
+_NO_STORE_MEDIA_TYPES = (b"application/json", b"text/event-stream")
+
+
+class SecurityHeadersMiddleware:
+    """``X-Content-Type-Options: nosniff`` on every response; ``Cache-Control: no-store`` on
+    every JSON (problems included) and event-stream response.
+
+    API JSON carries patient-derived data (plans, anatomies, datasets, fits) and nothing on
+    the JSON routes benefits from a shared or browser cache, so the rule is by media type
+    rather than per route: a route added later cannot forget it. Other media types (the
+    viewer's content-hashed assets, display meshes) keep the caching their routes chose.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {k.lower() for k, _ in headers}
+                media_type = next((v for k, v in headers if k.lower() == b"content-type"), b"")
+                base = media_type.split(b";", 1)[0].strip().lower()
+                if base in _NO_STORE_MEDIA_TYPES or base.endswith(b"+json"):
+                    headers = [(k, v) for k, v in headers if k.lower() != b"cache-control"]
+                    headers.append((b"cache-control", b"no-store"))
+                if b"x-content-type-options" not in names:
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 class RequestContextMiddleware:
@@ -397,7 +449,10 @@ def create_service_app(
     for r in routers:
         app.include_router(r)
     _document_common_responses(app)
-    # Outermost first: request id wraps the body cap, so 413s carry an id too.
+    # Outermost first: request id wraps the body cap, so 413s carry an id too; the security
+    # headers wrap both, so every response (500s answered by the request-id layer included)
+    # gets them.
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
     app.add_middleware(RequestContextMiddleware)
+    app.add_middleware(SecurityHeadersMiddleware)
     return app

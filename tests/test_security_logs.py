@@ -14,13 +14,16 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 
 import httpx
 import pytest
 import redis
 import trimesh
+from fastapi import APIRouter, FastAPI
+from fastapi.responses import StreamingResponse
 
+from api.app_factory import create_service_app
 from schemas.fitting import DatasetIn, run_from_domain
 from services.fitting.synthetic import SynthConfig, simulate_dataset
 from services.forcemodel.presets import get_preset
@@ -226,3 +229,35 @@ def test_no_patient_data_in_any_log(
     upload = [ln for ln in access if ln["request_id"] == upload_request_id]
     assert upload and upload[0]["route"] == "/v1/anatomies" and upload[0]["status"] == 201
     assert not [ln for ln in outputs["planning API"].splitlines() if "Traceback" in ln]
+
+
+def create_failing_app() -> FastAPI:
+    """A service app (the real factory) with one route that fails after its response started:
+    the request-id layer cannot answer a problem any more, so uvicorn logs the exception."""
+    router = APIRouter()
+
+    @router.get("/v1/fails-mid-stream")
+    async def fails_mid_stream() -> StreamingResponse:
+        async def body() -> AsyncIterator[bytes]:
+            yield b"{"
+            raise RuntimeError(f"could not process {MARKER}")
+
+        return StreamingResponse(body(), media_type="application/json")
+
+    return create_service_app(
+        title="t", description="d", version="0", routers=[router], ready_queues=()
+    )
+
+
+def test_uvicorn_exception_log_is_redacted(start_api: Callable[..., ServiceProc]) -> None:
+    api = start_api("tests.test_security_logs:create_failing_app")
+    with httpx.Client(base_url=api.url, timeout=10) as c:
+        with pytest.raises(httpx.HTTPError):
+            c.get("/v1/fails-mid-stream").read()
+        assert c.get("/healthz").status_code == 200
+    wait_for(lambda: "Exception in ASGI application" in api.output(), 10, "uvicorn's log line")
+    out = api.output()
+    assert not _leaks(out), _leaks(out)
+    lines = [json.loads(ln) for ln in out.splitlines() if "Exception in ASGI" in ln]
+    assert lines and "RuntimeError (message withheld)" in lines[0]["exception"]
+    assert "Traceback" not in out

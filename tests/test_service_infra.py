@@ -254,3 +254,25 @@ def test_poolless_workers_warm_every_kernel_in_their_main_process() -> None:
     assert tasks_run_in_main_process(consumer("threads"))
     assert not tasks_run_in_main_process(consumer("prefork"))
     assert not tasks_run_in_main_process(SimpleNamespace())
+
+
+def test_security_headers_on_every_response(
+    service_settings: None, tenant: str, api_key: Callable[..., str]
+) -> None:
+    """JSON (results and problems alike) is never stored by a cache; nothing is sniffed."""
+    with _demo_app(Settings(max_body_bytes=2048)) as client:
+        writer = {"Authorization": "Bearer " + api_key(tenant, "plans:write,plans:read")}
+        responses = {
+            "result": client.post("/v1/echo", json={"time_limit_s": 1}, headers=writer),
+            "unauthorized": client.post("/v1/echo", json={"time_limit_s": 1}),
+            "invalid": client.post("/v1/echo", json={"time_limit_s": -1}, headers=writer),
+            "too large": client.post("/v1/echo", content=b"x" * 5000, headers=writer),
+            "unhandled": client.get("/v1/boom", headers=writer),
+            "unmatched": client.get("/v1/nowhere"),
+            "probe": client.get("/healthz"),
+        }
+        for why, r in responses.items():
+            assert r.headers["cache-control"] == "no-store", (why, r.headers)
+            assert r.headers["x-content-type-options"] == "nosniff", (why, r.headers)
+        assert responses["result"].status_code == 200
+        assert responses["unhandled"].status_code == 500

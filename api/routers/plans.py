@@ -590,5 +590,5 @@ async def plan_events(
     return StreamingResponse(
         _event_stream(request, principal.tenant, plan_id, last),
         media_type="text/event-stream",
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        headers={"X-Accel-Buffering": "no"},
     )
