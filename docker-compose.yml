@@ -11,6 +11,7 @@ x-capstan-env: &capstan-env
   CAPSTAN_MAX_BODY_BYTES: "67108864"
   CAPSTAN_MAX_QUEUED_JOBS_PER_TENANT: "200"
   CAPSTAN_RATE_LIMIT_PER_MINUTE: "1200"
+  CAPSTAN_AUTH_FAILURES_PER_MINUTE: "300"
 
 x-capstan-service: &capstan-service
   build: .

@@ -7,12 +7,15 @@ simply not found (404, never 403). ``/healthz`` is the only unauthenticated rout
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import NoReturn
 
 from fastapi import Depends, Request
+from redis.exceptions import RedisError
 
 from api.problems import ProblemError
 from services.settings import ALL_SCOPES, Settings
@@ -38,6 +41,7 @@ class Principal:
 # off, revocation takes effect within CAPSTAN_AUTH_CACHE_S.
 _verified: dict[tuple[str, str], tuple[Principal, float]] = {}
 _CACHE_MAX = 10_000
+_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="capstan"'}
 
 
 def _settings(request: Request) -> Settings:
@@ -45,8 +49,64 @@ def _settings(request: Request) -> Settings:
     return s
 
 
+def _retry_after_s(window: int) -> str:
+    return str(max(1, math.ceil((window + 1) * 60 - time.time())))
+
+
+def client_bucket(request: Request) -> str:
+    """Who a failed authentication is counted against: the client's address as the server
+    sees it (behind a proxy, run uvicorn with ``--proxy-headers`` so it is the real client),
+    an IPv6 client's /64 network (one host usually holds a whole /64)."""
+    host = request.client.host if request.client else ""
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return host[:64] or "unknown"
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.IPv6Network((ip, 64), strict=False))
+    return str(ip)
+
+
+async def _refuse(request: Request, message: str) -> NoReturn:
+    """401, or 429 once this client failed more than CAPSTAN_AUTH_FAILURES_PER_MINUTE times
+    this minute.
+
+    Failures are counted per client, never per key ID: key IDs are not secret (audit actor,
+    ``keys list``), so a counter under the key ID would let anyone lock its holder out. The
+    refusal only ever replaces a 401, so a correct key from the same address is still served.
+    Counting is best effort: if Redis refuses the write, the answer stays 401.
+    """
+    settings = _settings(request)
+    limit = settings.auth_failures_per_minute
+    if limit:
+        window = int(time.time() // 60)
+        key = request.app.state.keys.auth_failures(window)
+        try:
+            async with request.app.state.aredis.pipeline(transaction=False) as pipe:
+                pipe.hincrby(key, client_bucket(request), 1)
+                pipe.expire(key, 120)
+                failures, _ = await pipe.execute()
+        except RedisError:
+            failures = 0
+        if int(failures) > limit:
+            raise ProblemError(
+                "rate-limited",
+                f"more than {limit} failed authentications in this minute from this client; "
+                "check the API key",
+                headers={"Retry-After": _retry_after_s(window)},
+            )
+    raise ProblemError("unauthorized", message, headers=_CHALLENGE)
+
+
 async def authenticate(request: Request) -> Principal:
-    """Bearer API key -> Principal; 401 if missing/invalid/revoked, 429 past the rate limit."""
+    """Bearer API key -> Principal; 401 if missing/invalid/revoked, 429 past the rate limit.
+
+    The secret is verified before anything is counted against the key: only requests that
+    prove the secret spend the key's budget (CAPSTAN_RATE_LIMIT_PER_MINUTE). Failures are
+    limited per client by :func:`_refuse`.
+    """
     cached = getattr(request.state, "principal", None)
     if isinstance(cached, Principal):
         return cached
@@ -57,16 +117,14 @@ async def authenticate(request: Request) -> Principal:
         return p
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
-    challenge = {"WWW-Authenticate": 'Bearer realm="capstan"'}
     if scheme.lower() != "bearer" or not token.strip():
-        raise ProblemError(
-            "unauthorized",
+        await _refuse(
+            request,
             "send `Authorization: Bearer <API key>` (create one with `capstan keys create`)",
-            headers=challenge,
         )
     parsed = parse_token(token.strip())
     if parsed is None:
-        raise ProblemError("unauthorized", "the API key is malformed", headers=challenge)
+        await _refuse(request, "the API key is malformed")
     key_id, secret = parsed
     r = request.app.state.aredis
     k = request.app.state.keys
@@ -76,44 +134,39 @@ async def authenticate(request: Request) -> Principal:
     now = time.monotonic()
     cached_p = _verified.get((key_id, digest))
     principal = cached_p[0] if cached_p is not None and cached_p[1] > now else None
-    if principal is None or limit:
-        async with r.pipeline(transaction=False) as pipe:
-            if principal is None:
-                pipe.hgetall(k.api_key(key_id))
-            else:
-                # the rate limit costs a round trip anyway: re-check revocation in it for free
-                pipe.hmget(k.api_key(key_id), ["sha256", "revoked_at"])
-            if limit:
+    count = 0
+    if principal is None:
+        rec = ApiKeyStore.verify_fields(key_id, digest, await r.hgetall(k.api_key(key_id)))
+        if rec is None:
+            await _refuse(request, "the API key is unknown or revoked")
+        principal = Principal(rec.key_id, rec.tenant, rec.scopes)
+        if settings.auth_cache_s > 0:
+            if len(_verified) > _CACHE_MAX:
+                _verified.clear()
+            _verified[(key_id, digest)] = (principal, now + settings.auth_cache_s)
+        if limit:
+            async with r.pipeline(transaction=False) as pipe:
                 pipe.incr(k.rate_window(key_id, window))
                 pipe.expire(k.rate_window(key_id, window), 120)
-            results = await pipe.execute()
-        if principal is not None:
-            stored_sha, revoked_at = results[0]
-            if not is_live_match(stored_sha, revoked_at, digest):
-                _verified.pop((key_id, digest), None)
-                raise ProblemError(
-                    "unauthorized", "the API key is unknown or revoked", headers=challenge
-                )
-            results = results[1:]
-        else:
-            rec = ApiKeyStore.verify_fields(key_id, digest, results[0])
-            if rec is None:
-                raise ProblemError(
-                    "unauthorized", "the API key is unknown or revoked", headers=challenge
-                )
-            principal = Principal(rec.key_id, rec.tenant, rec.scopes)
-            if settings.auth_cache_s > 0:
-                if len(_verified) > _CACHE_MAX:
-                    _verified.clear()
-                _verified[(key_id, digest)] = (principal, now + settings.auth_cache_s)
-            results = results[1:]
-        if limit and int(results[0]) > limit:
-            retry = max(1, math.ceil((window + 1) * 60 - time.time()))
-            raise ProblemError(
-                "rate-limited",
-                f"more than {limit} requests in this minute for this API key",
-                headers={"Retry-After": str(retry)},
-            )
+                count, _ = await pipe.execute()
+    elif limit:
+        # The rate limit costs a round trip anyway: re-check revocation in it for free. The
+        # cache holds only (key ID, digest) pairs that were verified, so this counts only the
+        # holder of the right secret.
+        async with r.pipeline(transaction=False) as pipe:
+            pipe.hmget(k.api_key(key_id), ["sha256", "revoked_at"])
+            pipe.incr(k.rate_window(key_id, window))
+            pipe.expire(k.rate_window(key_id, window), 120)
+            (stored_sha, revoked_at), count, _ = await pipe.execute()
+        if not is_live_match(stored_sha, revoked_at, digest):
+            _verified.pop((key_id, digest), None)
+            await _refuse(request, "the API key is unknown or revoked")
+    if limit and int(count) > limit:
+        raise ProblemError(
+            "rate-limited",
+            f"more than {limit} requests in this minute for this API key",
+            headers={"Retry-After": _retry_after_s(window)},
+        )
     request.state.principal = principal
     return principal
 

@@ -73,13 +73,23 @@ class Settings(BaseSettings):
     page_limit_max: int = Field(default=500, ge=1)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
-    # --- Security (issue 6) --------------------------------------------------------------------
+    # --- Security ------------------------------------------------------------------------------
     auth_disabled: bool = Field(
         default=False,
         description="Development only: every request acts as `default_tenant` with all scopes.",
     )
     default_tenant: str = "default"
-    rate_limit_per_minute: int = Field(default=1200, ge=0, description="per API key; 0 = off")
+    rate_limit_per_minute: int = Field(
+        default=1200,
+        ge=0,
+        description="requests per verified API key (a wrong secret never counts); 0 = off",
+    )
+    auth_failures_per_minute: int = Field(
+        default=300,
+        ge=0,
+        description="failed authentications per client address (IPv6: per /64) before they "
+        "answer 429 instead of 401; a correct key from the same address is still served; 0 = off",
+    )
     auth_cache_s: float = Field(
         default=2.0,
         ge=0,

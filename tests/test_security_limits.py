@@ -1,6 +1,7 @@
 """Configured limits, enforced by real uvicorn processes: body cap (413, declared or chunked),
 triangles per anatomy, time limit per job (planning and fitting), queued jobs per tenant, and
-the per-key rate limit (429 + Retry-After). All set through CAPSTAN_* environment variables.
+the per-key rate limit (429 + Retry-After), the per-client limit of failed authentications
+(which never locks out the holder of a key). All set through CAPSTAN_* environment variables.
 
 No worker runs on this module's private Redis, so submitted jobs stay queued (that is what
 the queued-jobs cap counts).
@@ -9,6 +10,7 @@ the queued-jobs cap counts).
 from __future__ import annotations
 
 import io
+import secrets
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -16,12 +18,14 @@ from typing import Any
 
 import httpx
 import pytest
+import redis
 import trimesh
 
 from schemas.fitting import DatasetIn, run_from_domain
 from services.fitting.synthetic import SynthConfig, simulate_dataset
 from services.forcemodel.presets import get_preset
 from services.stores.embedded import EmbeddedRedis
+from services.stores.keys import RedisKeys
 from tests.badinput.support import (
     assert_problem,
     bearer,
@@ -40,6 +44,7 @@ LIMITS = {
     "CAPSTAN_FITTING_MAX_TIME_S": "20",
     "CAPSTAN_MAX_QUEUED_JOBS_PER_TENANT": "2",
     "CAPSTAN_RATE_LIMIT_PER_MINUTE": "30",
+    "CAPSTAN_AUTH_FAILURES_PER_MINUTE": "20",
 }
 IGNORE = ("capstan:rate:*",)
 
@@ -211,3 +216,44 @@ def test_rate_limit_per_key_429_with_retry_after(limited: Limited) -> None:
             assert abs(retry - (60 - time.time() % 60)) <= 2  # until the window ends
         assert p.get("/v1/plans", headers=k2).status_code == 200
         assert p.get("/healthz").status_code == 200  # probes are never limited
+
+
+def test_wrong_secrets_for_a_key_id_never_lock_its_holder_out(limited: Limited) -> None:
+    """Key IDs are public (audit actor, `keys list`): a flood of wrong secrets under a victim's
+    key ID is limited per client (429 after CAPSTAN_AUTH_FAILURES_PER_MINUTE), spends none of
+    the victim's budget, and adds no Redis keys however many key IDs it tries."""
+    rate = int(LIMITS["CAPSTAN_RATE_LIMIT_PER_MINUTE"])
+    fail = int(LIMITS["CAPSTAN_AUTH_FAILURES_PER_MINUTE"])
+    if time.time() % 60 > 40:  # keep the burst inside one fixed one-minute window
+        time.sleep(61 - time.time() % 60)
+    victim = make_key(limited.redis_url, "lockout")
+    key_id = victim.split("_", 3)[1] + "_" + victim.split("_", 3)[2]
+    wrong = bearer(f"cap_{key_id}_{'A' * 43}")
+    client = redis.Redis.from_url(limited.redis_url, decode_responses=True)
+    window = int(time.time() // 60)
+    already = int(client.hget(RedisKeys("capstan").auth_failures(window), "127.0.0.1") or 0)
+    keys_before = client.dbsize()
+    with (
+        httpx.Client(base_url=limited.planning, timeout=30) as p,
+        httpx.Client(base_url=limited.fitting, timeout=30) as f,
+    ):
+        codes = [p.get("/v1/plans", headers=wrong).status_code for _ in range(2 * rate)]
+        codes += [f.get("/v1/parameter-sets", headers=wrong).status_code for _ in range(rate)]
+        allowed = max(0, fail - already)
+        assert codes == [401] * allowed + [429] * (3 * rate - allowed), codes
+        body = assert_problem(p.get("/v1/plans", headers=wrong), 429, "rate-limited")
+        assert "failed authentications" in body["detail"]
+        assert 1 <= int(p.get("/v1/plans", headers=wrong).headers["retry-after"]) <= 60
+        # fresh key IDs, unknown secrets, no header at all: refused, and no key per request
+        for _ in range(50):
+            other = bearer(f"cap_key_{secrets.token_hex(12)}_{'B' * 43}")
+            assert p.get("/v1/plans", headers=other).status_code == 429
+        assert p.get("/v1/plans").status_code == 429
+        assert client.dbsize() <= keys_before + 1  # this minute's failure counter at most
+        # the victim, from the same address, still has its whole budget
+        assert [p.get("/v1/plans", headers=bearer(victim)).status_code for _ in range(rate)] == [
+            200
+        ] * rate
+        body = assert_problem(p.get("/v1/plans", headers=bearer(victim)), 429, "rate-limited")
+        assert "for this API key" in body["detail"]
+    client.close()

@@ -232,7 +232,15 @@ class RedisKeys:
         return f"{self.p}:apikeys"
 
     def rate_window(self, key_id: str, window: int) -> str:
+        """Counter (TTL two windows) of a verified key's requests in one minute."""
         return f"{self.p}:rate:{_rid(key_id)}:{int(window)}"
+
+    def auth_failures(self, window: int) -> str:
+        """Hash (TTL two windows) client address -> failed authentications in one minute.
+        One key per window whatever the number of clients or key IDs tried: unauthenticated
+        requests cannot add keys. Under ``rate:`` with the per-key counters (never a key ID:
+        those match ``key_...``)."""
+        return f"{self.p}:rate:authfail:{int(window)}"
 
     def audit(self) -> str:
         """Stream of every write: actor, tenant, action, resource, time."""
