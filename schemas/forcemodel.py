@@ -17,6 +17,11 @@ from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
 from services.forcemodel.path import SegmentPath
 
 MAX_SEGMENTS = 10_000
+MAX_PATH_LENGTH_MM = 5000.0
+"""Longest path (and so segment) evaluated: the planner's longest needle (Needle.max_length_mm)."""
+MAX_CURVATURE_PER_MM = 10.0
+"""Tightest bend evaluated (radius 0.1 mm), the planner's bound on kappa_max_per_mm; real
+steerable needles bend at most ~0.05 1/mm."""
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -29,8 +34,14 @@ class _Strict(BaseModel):
 class SegmentIn(_Strict):
     """One constant-curvature segment; a path lists them from the base to the tip."""
 
-    length_mm: PositiveFloat = Field(description="Arc length of the segment (mm), > 0.")
-    curvature_per_mm: NonNegativeFloat = Field(description="Curvature (1/mm), >= 0.")
+    length_mm: PositiveFloat = Field(
+        le=MAX_PATH_LENGTH_MM,
+        description=f"Arc length of the segment (mm), > 0 and <= {MAX_PATH_LENGTH_MM:g}.",
+    )
+    curvature_per_mm: NonNegativeFloat = Field(
+        le=MAX_CURVATURE_PER_MM,
+        description=f"Curvature (1/mm), >= 0 and <= {MAX_CURVATURE_PER_MM:g}.",
+    )
     mu: NonNegativeFloat | None = Field(
         default=None, description="Tissue friction coefficient override (single models)."
     )
@@ -43,12 +54,24 @@ class SegmentIn(_Strict):
 
 
 class PathIn(_Strict):
-    """A path as segments base -> tip. Optional per-segment fields: all segments or none."""
+    """A path as segments base -> tip. Optional per-segment fields: all segments or none.
+    The segments' lengths add up to at most ``MAX_PATH_LENGTH_MM``."""
 
-    segments: list[SegmentIn] = Field(min_length=1, max_length=MAX_SEGMENTS)
+    segments: list[SegmentIn] = Field(
+        min_length=1,
+        max_length=MAX_SEGMENTS,
+        description=f"1 to {MAX_SEGMENTS} segments, base -> tip, of total length at most "
+        f"{MAX_PATH_LENGTH_MM:g} mm.",
+    )
 
     @model_validator(mode="after")
     def _all_or_none(self) -> Self:
+        total_mm = math.fsum(seg.length_mm for seg in self.segments)
+        if total_mm > MAX_PATH_LENGTH_MM:
+            raise ValueError(
+                f"the segments' lengths add up to {total_mm:.6g} mm; a path may be at most "
+                f"{MAX_PATH_LENGTH_MM:g} mm long"
+            )
         for name in ("mu", "f_c_mN_per_mm", "spinning"):
             given = [getattr(seg, name) is not None for seg in self.segments]
             if any(given) and not all(given):

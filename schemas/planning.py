@@ -23,6 +23,8 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, FiniteFloat, 
 from schemas.forcemodel import FrictionParameters
 
 __all__ = [
+    "MAX_COORDINATE_MM",
+    "Coordinate",
     "Cost",
     "ForceProfile",
     "InsertionSite",
@@ -44,8 +46,22 @@ __all__ = [
     "Workspace",
 ]
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-"""A point or vector in mm (finite components)."""
+MAX_COORDINATE_MM = 1e5
+"""Largest coordinate magnitude accepted (100 m): far beyond any scanner's field of view, and
+small enough that every distance, extent and grid size derived from it stays a finite,
+exactly representable number."""
+
+Coordinate = Annotated[
+    FiniteFloat,
+    Field(
+        ge=-MAX_COORDINATE_MM,
+        le=MAX_COORDINATE_MM,
+        description=f"mm, finite, |x| <= {MAX_COORDINATE_MM:g}",
+    ),
+]
+
+Vec3 = tuple[Coordinate, Coordinate, Coordinate]
+"""A point or vector in mm (finite components, each of magnitude at most MAX_COORDINATE_MM)."""
 
 
 def _normalise(v: tuple[float, float, float]) -> tuple[float, float, float]:

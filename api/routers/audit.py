@@ -6,7 +6,6 @@ like every other resource: tenants stay confined even for administrators.
 
 from __future__ import annotations
 
-import re
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
@@ -15,10 +14,10 @@ from pydantic import BaseModel, Field
 from api.auth import Principal, require
 from api.deps import in_thread, keys_of, settings_of
 from api.problems import ProblemError, problem_responses
+from services.stores.pagination import is_stream_entry_id, stream_range_after
 
 router = APIRouter(prefix="/v1/audit", tags=["audit"])
 
-_ENTRY_ID_RE = re.compile(r"^\d{1,20}-\d{1,20}$")
 _SCAN_FACTOR = 20
 """Entries scanned per entry returned at most: the trail is shared, filtered by tenant."""
 
@@ -47,8 +46,8 @@ def _read_page(request: Request, tenant: str, after: str, limit: int) -> AuditPa
     budget = limit * _SCAN_FACTOR
     exhausted = False
     while len(items) < limit and budget > 0:
-        start = "-" if cursor == "0-0" else f"({cursor}"
-        batch = r.xrange(stream, min=start, count=min(budget, 500))
+        start = stream_range_after(cursor)
+        batch = [] if start is None else r.xrange(stream, min=start, count=min(budget, 500))
         if not batch:
             exhausted = True
             break
@@ -69,7 +68,7 @@ def _read_page(request: Request, tenant: str, after: str, limit: int) -> AuditPa
                 )
                 if len(items) == limit:
                     break
-    if not exhausted and not r.xrange(stream, min=f"({cursor}", count=1):
+    if not exhausted and not r.xrange(stream, min=stream_range_after(cursor), count=1):
         exhausted = True
     return AuditPage(items=items, next_cursor=None if exhausted else cursor)
 
@@ -92,7 +91,7 @@ async def read_audit(
     s = settings_of(request)
     n = min(limit or s.page_limit_default, s.page_limit_max)
     cursor = after or "0-0"
-    if not _ENTRY_ID_RE.match(cursor):
+    if not is_stream_entry_id(cursor):
         raise ProblemError(
             "validation-error",
             "query.after: use the next_cursor of a previous page (e.g. 1718000000000-0)",

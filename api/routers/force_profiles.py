@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -43,6 +46,22 @@ def _evaluate(req: ForceProfileRequest, friction: FrictionParameters) -> ForceEv
         ev = evaluate(req.path.to_domain(), model)
     except ValueError as exc:
         raise ProblemError("validation-error", f"body.path: {exc}") from None
+    # Friction grows exponentially with the angle the shaft turns through (capstan), so a
+    # long, tightly bent path within the schema's bounds can still exceed the float range.
+    if not (
+        math.isfinite(ev.max_normal_force_mN_per_mm)
+        and np.isfinite(ev.profile.n_mN).all()
+        and np.isfinite(ev.profile.normal_force_mN_per_mm).all()
+    ):
+        msg = (
+            "the modelled force overflows the floating-point range on this path (friction "
+            "grows exponentially with the total bend); shorten the path or bend it less"
+        )
+        raise ProblemError(
+            "validation-error",
+            f"body.path: {msg}",
+            errors=[{"field": "body.path", "message": msg, "code": "overflow"}],
+        )
     return ForceEvaluationOut.from_evaluation(ev, model)
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import re
 import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
@@ -31,12 +30,16 @@ from api.problems import ProblemError, field_errors, is_outage, problem_response
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.anatomy.containment import ContainmentCache, ContainmentIndex
 from services.stores.keys import is_valid_id, new_id
-from services.stores.pagination import InvalidCursorError, page_ids
+from services.stores.pagination import (
+    InvalidCursorError,
+    is_stream_entry_id,
+    page_ids,
+    parse_index_cursor,
+)
 from services.stores.plans import STATUS_FIELDS, TERMINAL, PlanRecord, record_from_fields
 
 router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
-_STREAM_ID_RE = re.compile(r"^\d{1,20}-\d{1,20}$")
 _BLOCK_MS = 1000
 _status_cache: dict[str, tuple[float, bytes]] = {}
 """Redis key of a plan -> (monotonic expiry, serialised PlanOut); see get_plan."""
@@ -445,13 +448,14 @@ async def list_solutions(
     n = min(limit or 20, s.page_limit_max)
     start = 0
     if after is not None:
-        if not after.isdigit():
+        try:
+            start = parse_index_cursor(after) + 1
+        except InvalidCursorError as exc:
             raise ProblemError(
                 "validation-error",
-                "query.after: cursor is not one this API returned",
+                f"query.after: {exc}",
                 errors=[{"field": "query.after", "message": "invalid cursor", "code": "cursor"}],
-            )
-        start = int(after) + 1
+            ) from None
     raw: list[str] = await request.app.state.aredis.lrange(
         keys_of(request).plan_solutions(principal.tenant, plan_id), start, start + n
     )
@@ -575,7 +579,7 @@ async def plan_events(
 ) -> StreamingResponse:
     await _load(request, principal.tenant, plan_id)
     last = last_event_id_header or last_event_id or "0-0"
-    if not _STREAM_ID_RE.match(last):
+    if not is_stream_entry_id(last):
         raise ProblemError(
             "validation-error",
             "Last-Event-ID must be an event id this stream sent (e.g. 1718000000000-0)",

@@ -3,6 +3,11 @@
 Members are ``<created µs, zero-padded>:<id>``, so lexical order is creation order and a
 cursor (the last member seen, base64url-encoded, opaque to clients) is exact: no gaps or
 repeats when items are added or deleted between pages.
+
+Also the parsing of the two other cursor kinds clients send back: list positions (a plan's
+solutions) and stream entry IDs (SSE ``Last-Event-ID``, the audit trail). Both are checked
+against the ranges Redis accepts, so a well-formed but out-of-range value is a client error
+here instead of a Redis error mid-request.
 """
 
 from __future__ import annotations
@@ -14,6 +19,10 @@ import re
 import redis
 
 _MEMBER_RE = re.compile(r"^\d{16}:[a-z]{2,4}_[0-9a-f]{16,40}$")
+_STREAM_ID_RE = re.compile(r"^(\d{1,20})-(\d{1,20})$")
+_UINT64_MAX = 2**64 - 1
+MAX_LIST_INDEX = 2**32 - 2
+"""Highest position in a Redis list (a list holds at most 2^32 - 1 elements)."""
 
 
 class InvalidCursorError(ValueError):
@@ -41,6 +50,33 @@ def decode_cursor(cursor: str) -> str:
     if not _MEMBER_RE.match(member):
         raise InvalidCursorError("cursor is not one this API returned")
     return member
+
+
+def parse_index_cursor(cursor: str) -> int:
+    """A list-position cursor (decimal, as returned in ``next_cursor``) -> the position."""
+    if not cursor.isascii() or not cursor.isdigit() or len(cursor) > 10:
+        raise InvalidCursorError("cursor is not one this API returned")
+    value = int(cursor)
+    if value > MAX_LIST_INDEX:
+        raise InvalidCursorError("cursor is not one this API returned")
+    return value
+
+
+def is_stream_entry_id(value: str) -> bool:
+    """``<ms>-<seq>`` with both parts within Redis's unsigned 64-bit range."""
+    m = _STREAM_ID_RE.match(value)
+    return m is not None and int(m[1]) <= _UINT64_MAX and int(m[2]) <= _UINT64_MAX
+
+
+def stream_range_after(entry_id: str) -> str | None:
+    """The XRANGE start that excludes ``entry_id`` ("0-0": from the first entry), or None
+    when no entry can follow it (the largest ID: Redis refuses an exclusive start there)."""
+    if entry_id == "0-0":
+        return "-"
+    m = _STREAM_ID_RE.match(entry_id)
+    if m is not None and int(m[1]) == int(m[2]) == _UINT64_MAX:
+        return None
+    return f"({entry_id}"
 
 
 def page_ids(
