@@ -182,7 +182,31 @@ def test_parameter_sets_and_aliases_over_http(client: TestClient, auth: dict[str
         headers={**auth, "If-Match": alias.headers["etag"]},
     )
     assert moved.status_code == 200, moved.text
-    assert moved.json()["target_id"] == v1["id"] and moved.headers["etag"] == f'"{v1["id"]}"'
+    assert moved.json()["target_id"] == v1["id"] and moved.headers["etag"] != alias.headers["etag"]
+    assert client.get("/v1/aliases/default", headers=auth).headers["etag"] == moved.headers["etag"]
+    # A -> B -> A: the target is A again, but a view read before the moves is stale
+    to_b = client.put(
+        "/v1/aliases/default",
+        json={"target": "shear-double/1"},
+        headers={**auth, "If-Match": moved.headers["etag"]},
+    )
+    assert to_b.status_code == 200, to_b.text
+    back = client.put(
+        "/v1/aliases/default",
+        json={"target": "ward-3/1"},
+        headers={**auth, "If-Match": to_b.headers["etag"]},
+    )
+    assert back.status_code == 200 and back.json()["target_id"] == v1["id"], back.text
+    p = _problem(
+        client.put(
+            "/v1/aliases/default",
+            json={"target": "shear-double/1"},
+            headers={**auth, "If-Match": moved.headers["etag"]},
+        ),
+        412,
+        "precondition-failed",
+    )
+    assert p["current_target_id"] == v1["id"]
     assert (
         client.get("/v1/parameter-sets/resolve?ref=default", headers=auth).json()["id"] == v1["id"]
     )

@@ -154,13 +154,22 @@ def test_aliases_move_only_with_the_current_target(reg: ParameterSetRegistry, te
         reg.move_alias(tenant, "default", "mine/1", if_match=None)  # exists (shared)
     assert e.value.current == shared_default.target_id
     with pytest.raises(AliasPreconditionFailedError):
-        reg.move_alias(tenant, "default", "mine/1", if_match=b.id)  # stale view
-    alias, target = reg.move_alias(tenant, "default", "mine/1", if_match=shared_default.target_id)
+        reg.move_alias(tenant, "default", "mine/1", if_match="s7")  # stale view
+    with pytest.raises(AliasPreconditionFailedError):  # a target ID is not an ETag
+        reg.move_alias(tenant, "default", "mine/1", if_match=shared_default.target_id)
+    alias, target = reg.move_alias(tenant, "default", "mine/1", if_match=shared_default.etag)
     assert (alias.tenant, target.id) == (tenant, a.id)
+    assert reg.get_alias("default", tenant) == alias
     assert reg.resolve("default", tenant) == a
     assert reg.resolve("default", "someone-else").ref == "shear-double/1"  # others unaffected
-    reg.move_alias(tenant, "default", b.id, if_match=a.id)
+    moved, _ = reg.move_alias(tenant, "default", b.id, if_match=alias.etag)
     assert reg.resolve("default", tenant) == b
+    back, _ = reg.move_alias(tenant, "default", a.id, if_match=moved.etag)
+    assert back.target_id == alias.target_id and back.etag != alias.etag
+    with pytest.raises(AliasPreconditionFailedError) as e:  # read before A -> B -> A: stale
+        reg.move_alias(tenant, "default", b.id, if_match=alias.etag)
+    assert (e.value.current, e.value.current_etag) == (a.id, back.etag)
+    assert reg.resolve("default", tenant) == a
     reg.move_alias(tenant, "stable", "mine/1", if_match=None)  # new alias: If-None-Match
     with pytest.raises(ParameterSetConflictError):
         reg.move_alias(tenant, "mine", "mine/1", if_match=None)  # would shadow a name
@@ -173,10 +182,10 @@ def test_aliases_move_only_with_the_current_target(reg: ParameterSetRegistry, te
 def test_deprecation(reg: ParameterSetRegistry, tenant: str) -> None:
     v1 = reg.create(tenant, "dep", MODEL, MANUAL, created_by="k")
     v2 = reg.create(tenant, "dep", MODEL, MANUAL, created_by="k")
-    reg.move_alias(tenant, "current", v2.id, if_match=None)
+    current, _ = reg.move_alias(tenant, "current", v2.id, if_match=None)
     with pytest.raises(ParameterSetConflictError, match="move it"):
         reg.deprecate(tenant, v2.id, actor="k")
-    reg.move_alias(tenant, "current", v1.id, if_match=v2.id)
+    current, _ = reg.move_alias(tenant, "current", v1.id, if_match=current.etag)
     d = reg.deprecate(tenant, v2.id, actor="k", reason="sensor miscalibrated")
     assert (
         d.deprecated
@@ -194,7 +203,7 @@ def test_deprecation(reg: ParameterSetRegistry, tenant: str) -> None:
         v2.id,
     ]
     with pytest.raises(ParameterSetConflictError):
-        reg.move_alias(tenant, "current", v2.id, if_match=v1.id)  # cannot target deprecated
+        reg.move_alias(tenant, "current", v2.id, if_match=current.etag)  # cannot target deprecated
     with pytest.raises(ParameterSetConflictError):
         reg.deprecate(tenant, reg.resolve("force-single", tenant).id, actor="k")
     reg.deprecate(tenant, reg.create(tenant, "gone", MODEL, MANUAL, created_by="k").id, actor="k")

@@ -62,7 +62,7 @@ def page_limit(request: Request, limit: int | None) -> int:
 def registry_problem(exc: RegistryError) -> ProblemError:
     """Registry errors -> problem+json (precondition failures carry the current ETag)."""
     if isinstance(exc, AliasPreconditionFailedError):
-        headers = {"ETag": f'"{exc.current}"'} if exc.current else None
+        headers = {"ETag": f'"{exc.current_etag}"'} if exc.current_etag else None
         return ProblemError(
             "precondition-failed", exc.message, headers=headers, current_target_id=exc.current
         )

@@ -264,8 +264,8 @@ def _alias_out(request: Request, alias: Alias, tenant: str) -> AliasOut:
     )
 
 
-def _alias_response(out: AliasOut) -> Response:
-    return JSONResponse(out.model_dump(mode="json"), headers={"ETag": f'"{out.target_id}"'})
+def _alias_response(out: AliasOut, alias: Alias) -> Response:
+    return JSONResponse(out.model_dump(mode="json"), headers={"ETag": f'"{alias.etag}"'})
 
 
 @router.get(
@@ -285,7 +285,7 @@ def list_aliases(request: Request, principal: Principal = Depends(require(READ))
 @router.get(
     "/v1/aliases/{alias}",
     response_model=AliasOut,
-    summary="Resolve an alias (ETag = current target ID, for If-Match)",
+    summary="Resolve an alias (its ETag, for If-Match, changes on every move)",
     responses=problem_responses(401, 403, 404),
 )
 def get_alias(
@@ -293,7 +293,7 @@ def get_alias(
 ) -> Response:
     try:
         a = registry(request).get_alias(alias, principal.tenant)
-        return _alias_response(_alias_out(request, a, principal.tenant))
+        return _alias_response(_alias_out(request, a, principal.tenant), a)
     except RegistryError as exc:
         raise registry_problem(exc) from None
 
@@ -303,7 +303,7 @@ def _etag_value(header: str) -> str:
     if value.startswith("W/"):
         raise ProblemError("precondition-failed", "If-Match needs a strong ETag (no W/)")
     if "," in value:
-        raise ProblemError("precondition-failed", "If-Match must name exactly one target")
+        raise ProblemError("precondition-failed", "If-Match must name exactly one ETag")
     return value.strip('"')
 
 
@@ -311,7 +311,8 @@ def _etag_value(header: str) -> str:
     "/v1/aliases/{alias}",
     response_model=AliasOut,
     summary="Create or move an alias",
-    description='Moving requires `If-Match: "<current target ID>"` (the alias\'s ETag); '
+    description="Moving requires `If-Match` with the alias's current ETag (a revision: it "
+    "changes on every move, so a view read before A -> B -> A is stale); "
     "creating a new alias requires `If-None-Match: *`. The target is any reference (ID, "
     "name/version, name) and must not be deprecated.",
     responses=problem_responses(401, 403, 404, 409, 412, 422, 428),
@@ -336,7 +337,7 @@ def put_alias(
         if expected == "*":
             raise ProblemError(
                 "precondition-required",
-                "If-Match must name the alias's current target ID (its ETag), not *",
+                "If-Match must name the alias's current ETag, not *",
             )
     try:
         a, _target = registry(request).move_alias(
@@ -346,4 +347,4 @@ def put_alias(
     except RegistryError as exc:
         raise registry_problem(exc) from None
     record_write(request, principal, "alias.move", f"{alias}->{out.target_id}")
-    return _alias_response(out)
+    return _alias_response(out, a)

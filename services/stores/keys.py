@@ -215,6 +215,10 @@ class RedisKeys:
         """String: the version ID an alias points to."""
         return f"{self._pscope(tenant)}:psetalias:{_name(alias)}"
 
+    def pset_alias_revision(self, tenant: str | None, alias: str) -> str:
+        """Counter: moves of the alias in this scope (its ETag; absent = never moved)."""
+        return f"{self._pscope(tenant)}:psetaliasrev:{_name(alias)}"
+
     def pset_aliases(self, tenant: str | None) -> str:
         """Set of alias names in the scope."""
         return f"{self._pscope(tenant)}:psetaliases"

@@ -27,7 +27,6 @@ import base64
 import dataclasses
 import hashlib
 import json
-import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -38,6 +37,7 @@ import redis
 from services.forcemodel.model import FrictionModel
 from services.forcemodel.presets import PRESETS
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, is_valid_name, new_id
+from services.stores.pagination import MAX_LIST_INDEX
 
 LITERATURE_REFERENCE = (
     "Bentley, Rucker, Reddy, Salzman, Kuntz: Safer Motion Planning of Steerable Needles via a "
@@ -79,13 +79,14 @@ class ParameterSetConflictError(RegistryError):
 
 
 class AliasPreconditionFailedError(RegistryError):
-    """The caller's If-Match does not name the alias's current target."""
+    """The caller's If-Match is not the alias's current revision tag (:attr:`Alias.etag`)."""
 
     kind = "precondition-failed"
 
-    def __init__(self, message: str, current: str | None) -> None:
+    def __init__(self, message: str, current: str | None, current_etag: str | None) -> None:
         super().__init__(message)
         self.current = current
+        self.current_etag = current_etag
 
 
 class RecordIntegrityError(RegistryError):
@@ -166,6 +167,14 @@ class Alias:
     name: str
     target_id: str
     tenant: str | None  # None: the shared alias (seen by tenants without their own)
+    revision: int = 0
+    """Moves of the alias in its scope: every move adds one, so a value never comes back."""
+
+    @property
+    def etag(self) -> str:
+        """What a mover must present (If-Match): scope and revision, not the target, so a
+        view read before A -> B -> A is stale although the target is A again."""
+        return f"{'t' if self.tenant is not None else 's'}{self.revision}"
 
 
 @dataclass(frozen=True)
@@ -210,22 +219,31 @@ return {'OK', ARGV[2]}
 """
 
 # KEYS: 1 alias key (scope being written), 2 aliases set, 3 target record, 4 target
-#       deprecation, 5 names set of the scope, 6 fallback alias key (shared) or same as 1
-# ARGV: 1 expected current target ('' = must not exist), 2 new target id, 3 alias name
+#       deprecation, 5 names set of the scope, 6 fallback alias key (shared) or same as 1,
+#       7 revision counter of 1, 8 revision counter of 6
+# ARGV: 1 expected current tag (Alias.etag; '' = must not exist), 2 new target id, 3 alias name
+# -> {status, current target, current tag} ({'OK', previous target, new tag} on success)
 _ALIAS_LUA = """
 local cur = redis.call('GET', KEYS[1])
-if not cur then cur = redis.call('GET', KEYS[6]) end
-if ARGV[1] == '' then
-  if cur then return {'PRECONDITION', cur} end
-elseif cur ~= ARGV[1] then
-  return {'PRECONDITION', cur or ''}
+local tag = ''
+if cur then
+  tag = 't' .. (redis.call('GET', KEYS[7]) or '0')
+else
+  cur = redis.call('GET', KEYS[6])
+  if cur then tag = 's' .. (redis.call('GET', KEYS[8]) or '0') end
 end
-if redis.call('EXISTS', KEYS[3]) == 0 then return {'NO_TARGET', ''} end
-if redis.call('EXISTS', KEYS[4]) == 1 then return {'DEPRECATED', ''} end
-if redis.call('SISMEMBER', KEYS[5], ARGV[3]) == 1 then return {'NAME_CONFLICT', ''} end
+if ARGV[1] == '' then
+  if cur then return {'PRECONDITION', cur, tag} end
+elseif tag ~= ARGV[1] then
+  return {'PRECONDITION', cur or '', tag}
+end
+if redis.call('EXISTS', KEYS[3]) == 0 then return {'NO_TARGET', '', ''} end
+if redis.call('EXISTS', KEYS[4]) == 1 then return {'DEPRECATED', '', ''} end
+if redis.call('SISMEMBER', KEYS[5], ARGV[3]) == 1 then return {'NAME_CONFLICT', '', ''} end
 redis.call('SET', KEYS[1], ARGV[2])
+local rev = redis.call('INCR', KEYS[7])
 redis.call('SADD', KEYS[2], ARGV[3])
-return {'OK', cur or ''}
+return {'OK', cur or '', 't' .. rev}
 """
 
 # KEYS: 1 record, 2 deprecation hash, 3 aliases set of the scope
@@ -396,8 +414,9 @@ class ParameterSetRegistry:
     ) -> tuple[Alias, ParameterSetRecord]:
         """Point ``alias`` (in the tenant's scope) at the version ``target_ref`` resolves to.
 
-        ``if_match``: the ID the caller believes the alias points to now (its ETag), or
-        None to create an alias that must not exist yet (If-None-Match: *).
+        ``if_match``: the alias's revision tag as the caller last read it
+        (:attr:`Alias.etag`), or None to create an alias that must not exist yet
+        (If-None-Match: *).
         """
         self.ensure_presets()
         if not is_valid_name(alias):
@@ -409,7 +428,7 @@ class ParameterSetRegistry:
                 f"'{alias}' is a parameter-set name; an alias must not shadow a name"
             )
         target = self.resolve(target_ref, tenant)
-        status, value = self._alias(
+        status, value, tag = self._alias(
             keys=[
                 self.k.pset_alias(tenant, alias),
                 self.k.pset_aliases(tenant),
@@ -417,23 +436,31 @@ class ParameterSetRegistry:
                 self.k.pset_deprecation(target.tenant, target.id),
                 self.k.pset_names(tenant),
                 self.k.pset_alias(None, alias),
+                self.k.pset_alias_revision(tenant, alias),
+                self.k.pset_alias_revision(None, alias),
             ],
             args=[if_match or "", target.id, alias],
         )
         if status == "PRECONDITION":
             current = str(value) or None
+            current_etag = str(tag) or None
             if if_match is None:
                 msg = f"alias '{alias}' exists (target {current}); send If-Match with its ETag"
+            elif current is None:
+                msg = f"alias '{alias}' does not exist; create it with If-None-Match: *"
             else:
-                msg = f"alias '{alias}' now points to {current}, not {if_match}; re-read it"
-            raise AliasPreconditionFailedError(msg, current)
+                msg = (
+                    f"alias '{alias}' was moved since that ETag was read (it points to "
+                    f"{current} now); re-read it"
+                )
+            raise AliasPreconditionFailedError(msg, current, current_etag)
         if status == "DEPRECATED":
             raise ParameterSetConflictError(f"{target.ref} is deprecated; aliases cannot target it")
         if status == "NO_TARGET":
             raise ParameterSetNotFoundError(f"parameter set {target.id} not found")
         if status == "NAME_CONFLICT":
             raise ParameterSetConflictError(f"'{alias}' is a parameter-set name")
-        return Alias(alias, target.id, tenant), target
+        return Alias(alias, target.id, tenant, int(str(tag)[1:])), target
 
     def deprecate(
         self, tenant: str, pset_id: str, *, actor: str, reason: str | None = None
@@ -530,6 +557,8 @@ class ParameterSetRegistry:
             raise ParameterSetNotFoundError(f"no parameter set named {name!r}")
         if version < 1:
             raise ParameterSetNotFoundError("versions start at 1")
+        if version - 1 > MAX_LIST_INDEX:  # beyond what a Redis list (and LINDEX) can address
+            raise ParameterSetNotFoundError(f"'{name}' has no version {version}")
         scope = self._scope_of_name(tenant, name)
         pset_id = self.r.lindex(self.k.pset_versions(scope, name), version - 1)
         if pset_id is None:
@@ -559,12 +588,18 @@ class ParameterSetRegistry:
         self.ensure_presets()
         if not is_valid_name(alias):
             raise ParameterSetNotFoundError(f"no alias {alias!r}")
-        own = self.r.get(self.k.pset_alias(tenant, alias))
+        own, own_rev, shared, shared_rev = self.r.mget(
+            [
+                self.k.pset_alias(tenant, alias),
+                self.k.pset_alias_revision(tenant, alias),
+                self.k.pset_alias(None, alias),
+                self.k.pset_alias_revision(None, alias),
+            ]
+        )
         if own is not None:
-            return Alias(alias, str(own), tenant)
-        shared = self.r.get(self.k.pset_alias(None, alias))
+            return Alias(alias, str(own), tenant, int(own_rev or 0))
         if shared is not None:
-            return Alias(alias, str(shared), None)
+            return Alias(alias, str(shared), None, int(shared_rev or 0))
         raise ParameterSetNotFoundError(f"no alias '{alias}'")
 
     def list_aliases(self, tenant: str) -> list[Alias]:
@@ -702,6 +737,6 @@ def _decode_cursor(cursor: str | None, *, default: tuple[str, int]) -> tuple[str
         value = int(after)
     except (ValueError, UnicodeDecodeError):
         raise InvalidReferenceError("invalid cursor; use the next_cursor of a page") from None
-    if phase not in ("s", "t", "v") or value < 0 or not math.isfinite(value):
+    if phase not in ("s", "t", "v") or not 0 <= value <= MAX_LIST_INDEX:
         raise InvalidReferenceError("invalid cursor; use the next_cursor of a page")
     return phase, value
