@@ -1,4 +1,5 @@
-"""Authentication, scopes and per-key rate limits: the single place every route goes through.
+"""Authentication, scopes, per-key rate limits and the per-client limit of failed
+authentications: the single place every route goes through.
 
 Routes declare ``principal: Principal = Depends(require("plans:write"))`` and pass
 ``principal.tenant`` to the stores, whose keys contain the tenant, so another hospital's IDs are
@@ -53,7 +54,7 @@ def _retry_after_s(window: int) -> str:
     return str(max(1, math.ceil((window + 1) * 60 - time.time())))
 
 
-def client_bucket(request: Request) -> str:
+def _client_bucket(request: Request) -> str:
     """Who a failed authentication is counted against: the client's address as the server
     sees it (behind a proxy, run uvicorn with ``--proxy-headers`` so it is the real client),
     an IPv6 client's /64 network (one host usually holds a whole /64)."""
@@ -85,7 +86,7 @@ async def _refuse(request: Request, message: str) -> NoReturn:
         key = request.app.state.keys.auth_failures(window)
         try:
             async with request.app.state.aredis.pipeline(transaction=False) as pipe:
-                pipe.hincrby(key, client_bucket(request), 1)
+                pipe.hincrby(key, _client_bucket(request), 1)
                 pipe.expire(key, 120)
                 failures, _ = await pipe.execute()
         except RedisError:

@@ -19,7 +19,7 @@ import re
 import redis
 
 _MEMBER_RE = re.compile(r"^\d{16}:[a-z]{2,4}_[0-9a-f]{16,40}$")
-_STREAM_ID_RE = re.compile(r"^(\d{1,20})-(\d{1,20})$")
+_STREAM_ID_RE = re.compile(r"([0-9]{1,20})-([0-9]{1,20})")
 _UINT64_MAX = 2**64 - 1
 MAX_LIST_INDEX = 2**32 - 2
 """Highest position in a Redis list (a list holds at most 2^32 - 1 elements)."""
@@ -64,7 +64,7 @@ def parse_index_cursor(cursor: str) -> int:
 
 def is_stream_entry_id(value: str) -> bool:
     """``<ms>-<seq>`` with both parts within Redis's unsigned 64-bit range."""
-    m = _STREAM_ID_RE.match(value)
+    m = _STREAM_ID_RE.fullmatch(value)
     return m is not None and int(m[1]) <= _UINT64_MAX and int(m[2]) <= _UINT64_MAX
 
 
@@ -73,7 +73,7 @@ def stream_range_after(entry_id: str) -> str | None:
     when no entry can follow it (the largest ID: Redis refuses an exclusive start there)."""
     if entry_id == "0-0":
         return "-"
-    m = _STREAM_ID_RE.match(entry_id)
+    m = _STREAM_ID_RE.fullmatch(entry_id)
     if m is not None and int(m[1]) == int(m[2]) == _UINT64_MAX:
         return None
     return f"({entry_id}"
