@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import httpx
 import pytest
 import redis
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import StreamingResponse
 from fastapi.testclient import TestClient
 from pydantic import BaseModel, Field, ValidationError
 
@@ -91,6 +92,19 @@ def _demo_app(settings: Settings) -> TestClient:
     @router.get("/gone")
     async def gone() -> None:
         raise ProblemError("not-found", "no such thing")
+
+    @router.get("/events")
+    async def events() -> StreamingResponse:
+        async def body() -> AsyncIterator[bytes]:
+            yield b"data: {}\n\n"
+
+        return StreamingResponse(
+            body(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+        )
+
+    @router.get("/asset")
+    async def asset() -> Response:
+        return Response(b"x", media_type="text/css", headers={"Cache-Control": "max-age=60"})
 
     @router.get("/redis-down")
     async def redis_down() -> None:
@@ -270,9 +284,14 @@ def test_security_headers_on_every_response(
             "unhandled": client.get("/v1/boom", headers=writer),
             "unmatched": client.get("/v1/nowhere"),
             "probe": client.get("/healthz"),
+            "event stream": client.get("/v1/events"),
         }
         for why, r in responses.items():
             assert r.headers["cache-control"] == "no-store", (why, r.headers)
             assert r.headers["x-content-type-options"] == "nosniff", (why, r.headers)
         assert responses["result"].status_code == 200
         assert responses["unhandled"].status_code == 500
+        # other media types keep the caching their route chose
+        r = client.get("/v1/asset")
+        assert r.headers["cache-control"] == "max-age=60"
+        assert r.headers["x-content-type-options"] == "nosniff"
