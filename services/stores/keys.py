@@ -215,6 +215,10 @@ class RedisKeys:
         """String: the version ID an alias points to."""
         return f"{self._pscope(tenant)}:psetalias:{_name(alias)}"
 
+    def pset_alias_revision(self, tenant: str | None, alias: str) -> str:
+        """Counter: moves of the alias in this scope (its ETag; absent = never moved)."""
+        return f"{self._pscope(tenant)}:psetaliasrev:{_name(alias)}"
+
     def pset_aliases(self, tenant: str | None) -> str:
         """Set of alias names in the scope."""
         return f"{self._pscope(tenant)}:psetaliases"
@@ -232,7 +236,15 @@ class RedisKeys:
         return f"{self.p}:apikeys"
 
     def rate_window(self, key_id: str, window: int) -> str:
+        """Counter (TTL two windows) of a verified key's requests in one minute."""
         return f"{self.p}:rate:{_rid(key_id)}:{int(window)}"
+
+    def auth_failures(self, window: int) -> str:
+        """Hash (TTL two windows) client address -> failed authentications in one minute.
+        One key per window whatever the number of clients or key IDs tried: unauthenticated
+        requests cannot add keys. Under ``rate:`` with the per-key counters (never a key ID:
+        those match ``key_...``)."""
+        return f"{self.p}:rate:authfail:{int(window)}"
 
     def audit(self) -> str:
         """Stream of every write: actor, tenant, action, resource, time."""
