@@ -163,6 +163,16 @@ def test_narrow_cones_and_goal_poses_use_the_same_connections(
         assert check_solution(sol, problem) == [], sol.index
 
 
+def test_the_detour_capped_force_planner_honours_an_exact_pose() -> None:
+    target, spheres, _ = _witness_scene()
+    problem = _fixed(0.0, spheres, target, objective="force", time_limit_s=1.5)
+    problem = problem.model_copy(update={"options": PlannerOptions(max_detour=0.001)})
+    out = run_anytime(problem)
+    assert out.status == "succeeded", out.message
+    for sol in out.solutions:
+        assert check_solution(sol, problem) == [], sol.index
+
+
 def test_the_search_cost_of_a_plan_with_connection_pieces_is_the_whole_path_force() -> None:
     target, spheres, _ = _witness_scene()
     problem = _fixed(0.0, spheres, target, objective="force")
