@@ -119,9 +119,9 @@ class InsertionSite(_Model):
     planner chooses. ``direction`` with ``max_angle_deg`` bounds the insertion direction (the
     tangent at s = 0); ``None`` leaves it free. ``max_angle_deg: 0`` fixes the insertion pose
     exactly (a robot's or a bronchoscope's needle guide): every plan's first tangent equals
-    ``direction`` to within 1e-9. ``entry_structure`` names an anatomy structure
-    the needle may touch or pass through during its first ``exemption_length_mm`` (issue 8);
-    every other structure keeps full clearance everywhere.
+    ``direction`` to within 1e-9. ``entry_structure`` names an anatomy structure (or one
+    label of a labelled mesh) the needle may touch or pass through during its first
+    ``exemption_length_mm``; every other structure and label keeps full clearance everywhere.
     """
 
     position_mm: Vec3
@@ -225,6 +225,16 @@ class PlanningProblem(_Model):
         return self
 
 
+def _label_word(text: str) -> str:
+    if not (text.isascii() and text.isdigit() and 0 <= int(text) <= 0xFFFF):
+        raise ValueError("a label is a binary STL attribute word: a decimal integer 0-65535")
+    return str(int(text))
+
+
+LabelWord = Annotated[str, AfterValidator(_label_word)]
+"""A binary STL attribute word written as a decimal string (a JSON object key)."""
+
+
 class MeshRef(_Model):
     """A mesh file named by a CLI scene (the HTTP API uploads meshes instead)."""
 
@@ -232,6 +242,13 @@ class MeshRef(_Model):
     """Relative paths are resolved against the scene file's directory."""
     role: Literal["obstacle", "boundary"] = "obstacle"
     structure: str = Field(min_length=1, max_length=200)
+    label_names: dict[LabelWord, Annotated[str, Field(min_length=1, max_length=200)]] | None = (
+        Field(default=None, max_length=64)
+    )
+    """Names of the binary STL attribute words (e.g. ``{"1": "vessels", "2": "airways"}``):
+    each label becomes a structure of its own (an ``insertion.entry_structure`` may name
+    one). Every label the file uses needs a name; a label whose triangles are open on their
+    own must be part of the file's closed surface, which then gives its inside."""
 
 
 class PlanningScene(PlanningProblem):

@@ -8,10 +8,16 @@ closed mesh is unsigned (it reads a positive number deep inside), so containment
 from the generalised winding number, re-evaluated only where a segment touches the
 surface.
 
-Rules (issue 8): along the first ``exemption_length_mm`` of the path the needle may touch
-or pass through the named entry structure only, and the boundary (stay inside the
-pleura) applies after the exemption.  Every other structure keeps the full clearance
-over the whole path.
+Rules: along the first ``exemption_length_mm`` of the path the needle may touch or pass
+through the named entry structure only, and the boundary (stay inside the pleura) applies
+after the exemption.  Every other structure keeps the full clearance over the whole path.
+
+Labels of one closed surface that are open on their own (vessels and airways exported as
+one surface) are distances to their own triangles, signed by the inside of their closed
+union.  Which label a point inside the union lies in is not in the file; within the
+exemption such a point is taken to be in the entry label the needle leaves (the other labels
+of the union then count their unsigned distance, which must keep the full clearance), and
+beyond it the needle must be outside the union.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.anatomy.ingest import Anatomy, Part
-from services.anatomy.kernels import winding_number
+from services.anatomy.kernels import winding_number, winding_numbers
 from services.planning.arcs import perpendicular_frame_np
 
 FloatArray = npt.NDArray[np.float64]
@@ -87,6 +93,24 @@ class _PartGeometry:
     part: Part
     obj: fcl.CollisionObject
     triangles: FloatArray
+    """The closed surface bounding the part's inside (the part's own, or its label union)."""
+
+
+@dataclass(frozen=True)
+class _Enclosure:
+    """The closed union of one structure's labels that are open on their own."""
+
+    obj: fcl.CollisionObject
+    triangles: FloatArray
+    labels: frozenset[str]
+
+
+def _mesh_object(vertices: FloatArray, faces: npt.NDArray[np.int32]) -> fcl.CollisionObject:
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(vertices), len(faces))
+    bvh.addSubModel(vertices, faces)
+    bvh.endModel()
+    return fcl.CollisionObject(bvh, fcl.Transform())
 
 
 def _segment_object(a: FloatArray, b: FloatArray, radius_mm: float) -> fcl.CollisionObject:
@@ -136,15 +160,22 @@ class Certifier:
         sphere_radii_mm: FloatArray | None = None,
     ) -> None:
         self._parts: list[_PartGeometry] = []
+        self._enclosures: dict[str, _Enclosure] = {}
         if anatomy is not None:
-            for part in anatomy.parts():
-                bvh = fcl.BVHModel()
-                bvh.beginModel(len(part.vertices), len(part.faces))
-                bvh.addSubModel(part.vertices, part.faces)
-                bvh.endModel()
-                self._parts.append(
-                    _PartGeometry(part, fcl.CollisionObject(bvh, fcl.Transform()), part.triangles)
-                )
+            parts = anatomy.parts()
+            for part in parts:
+                obj = _mesh_object(part.vertices, part.faces)
+                self._parts.append(_PartGeometry(part, obj, part.inside_triangles))
+                if part.enclosure_faces is not None and part.structure not in self._enclosures:
+                    self._enclosures[part.structure] = _Enclosure(
+                        _mesh_object(part.vertices, part.enclosure_faces),
+                        part.inside_triangles,
+                        frozenset(
+                            p.name
+                            for p in parts
+                            if p.structure == part.structure and p.enclosure_faces is not None
+                        ),
+                    )
         if (sphere_centres_mm is None) != (sphere_radii_mm is None):
             raise ValueError("give both sphere centres and radii, or neither")
         self._centres = np.zeros((0, 3))
@@ -167,6 +198,29 @@ class Certifier:
     def _contains(self, geom: _PartGeometry, point: FloatArray) -> bool:
         return bool(winding_number(geom.triangles, np.ascontiguousarray(point)) > 0.5)
 
+    def _segments_in_enclosure(self, enc: _Enclosure, pts: FloatArray) -> npt.NDArray[np.bool_]:
+        """Per segment: does any of its points lie inside the closed union ``enc``?
+
+        Winding numbers are evaluated at the first point and at both ends of every segment
+        that may cross the union's surface (exact point distances bound it away from the
+        others); along the rest the side cannot change, so it is carried forward.  A
+        segment with an end inside counts as inside.
+        """
+        dist = np.array([_distance(_point_object(p), enc.obj)[0] for p in pts])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        may_cross = _pair_bounds(dist[:-1], dist[1:], seg) <= 0.0
+        need = np.zeros(len(pts), dtype=bool)
+        need[0] = True
+        need[:-1] |= may_cross
+        need[1:] |= may_cross
+        inside = np.zeros(len(pts), dtype=bool)
+        idx = np.flatnonzero(need)
+        inside[idx] = winding_numbers(enc.triangles, np.ascontiguousarray(pts[idx])) > 0.5
+        for i in range(len(pts) - 1):
+            if not need[i + 1]:
+                inside[i + 1] = inside[i]
+        return inside[:-1] | inside[1:]
+
     def _signed_segments(
         self,
         geom: _PartGeometry,
@@ -175,6 +229,7 @@ class Certifier:
         *,
         exact_subsets: Sequence[npt.NDArray[np.bool_]] = (),
         exact_depth_below_mm: float | None = None,
+        enclosed: npt.NDArray[np.bool_] | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Per segment of the needle (centreline swept with ``radius_mm``): signed
         clearance of the needle surface (negative inside a closed part), the needle
@@ -185,9 +240,11 @@ class Certifier:
         minimum over each of ``exact_subsets`` is exact (branch and bound) and depths
         below ``exact_depth_below_mm`` are exact.  Where the needle intersects the
         surface the value is an estimate (<= 0) from samples, and the segment fails.
+        ``enclosed`` gives the side per segment instead of the part's own winding number
+        (a label whose inside is its union's, which it can leave without touching itself).
         """
         n = len(pts) - 1
-        closed = geom.part.closed
+        closed = geom.part.closed and enclosed is None
         dist_pt = np.array([_distance(_point_object(p), geom.obj)[0] for p in pts])
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         lb = _pair_bounds(dist_pt[:-1], dist_pt[1:], seg)  # centreline distance lower bound
@@ -206,6 +263,8 @@ class Certifier:
 
         inside = self._contains(geom, pts[0]) if closed else False
         for i in range(n):
+            if enclosed is not None:
+                inside = bool(enclosed[i])
             d = query(i) if lb[i] <= radius_mm else np.inf
             if d > 0.0:
                 if d < np.inf:
@@ -323,6 +382,7 @@ class Certifier:
         clearances: list[StructureClearance] = []
         boundary_depth = np.full(len(pts) - 1, -np.inf)
         boundary_geoms = [g for g in self._parts if g.part.role == "boundary"]
+        in_union: dict[str, npt.NDArray[np.bool_]] = {}
         for g in self._parts:
             if g.part.role == "boundary":
                 _, depth_in, _ = self._signed_segments(
@@ -331,13 +391,32 @@ class Certifier:
                 # inside the union of boundary parts: the deepest containing part counts
                 boundary_depth = np.maximum(boundary_depth, depth_in)
                 continue
-            signed, _, nearest = self._signed_segments(
-                g, pts, radius, exact_subsets=(np.ones(len(seg_after), dtype=bool), seg_after)
-            )
             exempt = entry_structure is not None and entry_structure in (
                 g.part.name,
                 g.part.structure,
             )
+            every = np.ones(len(seg_after), dtype=bool)
+            enc = self._enclosures.get(g.part.structure)
+            if g.part.enclosure_faces is None or enc is None:
+                signed, _, nearest = self._signed_segments(
+                    g, pts, radius, exact_subsets=(every, seg_after)
+                )
+            else:
+                if g.part.structure not in in_union:
+                    in_union[g.part.structure] = self._segments_in_enclosure(enc, pts)
+                signed, _, nearest = self._signed_segments(
+                    g, pts, radius, exact_subsets=(every, seg_after),
+                    enclosed=in_union[g.part.structure],
+                )  # fmt: skip
+                if not exempt and entry_structure in enc.labels and exemption > 0.0:
+                    # within the exemption the needle is in the entry label, not in this one
+                    within = ~seg_after
+                    unsigned, _, near_u = self._signed_segments(
+                        g, pts, radius, exact_subsets=(every, within),
+                        enclosed=np.zeros(len(seg_after), dtype=bool),
+                    )  # fmt: skip
+                    signed = np.where(within, unsigned, signed)
+                    nearest = np.where(within[:, None], near_u, nearest)
             clearances.append(
                 _summarise(g.part.name, g.part.structure, "obstacle", exempt, signed,
                            nearest, seg_after, arc_at)

@@ -4,7 +4,10 @@ message saying what to fix, instead of accepting the job and failing it in the w
 
 Generalised winding number (services/anatomy/kernels.py) per closed part: exact away from the
 surface, one O(triangles) pass per point (a few ms for 300k triangles). Open parts have no
-inside and are left to the planner's clearance checks. :class:`ContainmentCache` keeps the
+inside and are left to the planner's clearance checks. The labels of one closed surface that
+are open on their own share one inside, the closed union: a point inside it lies in one of
+those labels, and an insertion point there is usable when one of them is the entry structure
+(the needle starts in the structure it leaves). :class:`ContainmentCache` keeps the
 parsed triangles per anatomy content hash (immutable), so an API process parses each anatomy
 once rather than per request.
 """
@@ -30,6 +33,9 @@ class _ClosedPart:
     structure: str
     role: Role
     triangles: FloatArray
+    labels: tuple[str, ...]
+    """For the closed union of a structure's open labels: those labels (inside it, a point
+    lies in one of them; which one the file does not say)."""
 
 
 def _fmt(p: FloatArray) -> str:
@@ -44,13 +50,27 @@ class ContainmentIndex:
 
     @staticmethod
     def from_anatomy(anatomy: Anatomy) -> ContainmentIndex:
-        return ContainmentIndex(
-            [
-                _ClosedPart(p.name, p.structure, p.role, p.triangles)
-                for p in anatomy.parts()
-                if p.closed
-            ]
-        )
+        closed: list[_ClosedPart] = []
+        unions: dict[str, list[str]] = {}
+        parts = anatomy.parts()
+        for p in parts:
+            if p.closed and p.enclosure_faces is not None:
+                unions.setdefault(p.structure, []).append(p.name)
+        done: set[str] = set()
+        for p in parts:
+            if not p.closed:
+                continue
+            if p.enclosure_faces is None:
+                closed.append(_ClosedPart(p.name, p.structure, p.role, p.inside_triangles, ()))
+            elif p.structure not in done:
+                done.add(p.structure)
+                labels = tuple(unions[p.structure])
+                closed.append(
+                    _ClosedPart(
+                        " or ".join(labels), p.structure, p.role, p.inside_triangles, labels
+                    )
+                )
+        return ContainmentIndex(closed)
 
     @property
     def triangle_count(self) -> int:
@@ -92,7 +112,7 @@ class ContainmentIndex:
                     part
                     for part in self.parts
                     if part.role == "obstacle"
-                    and part.structure != entry_structure
+                    and entry_structure not in (part.name, part.structure, *part.labels)
                     and self._inside(part, p)
                 ),
                 None,

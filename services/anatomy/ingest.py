@@ -94,11 +94,40 @@ class Part:
     vertices: FloatArray
     faces: npt.NDArray[np.int32]
     closed: bool
+    enclosure_faces: npt.NDArray[np.int32] | None = None
+    """For one label of a closed labelled surface whose piece alone is open: the faces of
+    the closed union of the structure's open labels, which define this part's inside
+    (``closed`` is then True). Distances stay those to the part's own ``faces``."""
 
     @property
     def triangles(self) -> FloatArray:
         """(M, 3, 3) float64 triangle corner coordinates in mm."""
         return np.ascontiguousarray(self.vertices[self.faces], dtype=np.float64)
+
+    @property
+    def inside_triangles(self) -> FloatArray:
+        """Triangles of the closed surface that bounds this part's inside (closed parts)."""
+        faces = self.faces if self.enclosure_faces is None else self.enclosure_faces
+        return np.ascontiguousarray(self.vertices[faces], dtype=np.float64)
+
+
+def enclosing_surfaces(parts: Sequence[Part]) -> list[FloatArray]:
+    """The distinct closed surfaces bounding the insides of ``parts`` (each once).
+
+    Labels of one closed surface share its union: counting it per label would make a
+    winding number or a crossing count read 2 inside.
+    """
+    out: list[FloatArray] = []
+    seen: set[str] = set()
+    for p in parts:
+        if not p.closed:
+            continue
+        if p.enclosure_faces is None:
+            out.append(p.inside_triangles)
+        elif p.structure not in seen:
+            seen.add(p.structure)
+            out.append(p.inside_triangles)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,6 +151,15 @@ class Anatomy:
                     field="structure",
                 )
             seen.add(s.name)
+        for s in items:
+            for _, label in s.label_names:
+                if label in seen:
+                    raise MeshValidationError(
+                        f"label name {label!r} of structure {s.name!r} is already the name of "
+                        "another structure or label; give each its own name",
+                        field="label_names",
+                    )
+                seen.add(label)
         digest = hashlib.sha256(b"capstan-anatomy-v1\n")
         for s in items:
             digest.update(f"{s.name}\0{s.role}\0{s.content_sha256}\0".encode())
@@ -129,6 +167,14 @@ class Anatomy:
                 digest.update(f"{value}={name}\0".encode())
             digest.update(b"\n")
         return Anatomy(items, digest.hexdigest())
+
+    def part_names(self) -> list[str]:
+        """Names an ``entry_structure`` may take: every structure and every label part."""
+        names: list[str] = []
+        for s in self.structures:
+            names.append(s.name)
+            names.extend(p.name for p in structure_parts(s) if p.name != s.name)
+        return names
 
     def structure(self, name: str) -> Structure:
         """The structure called ``name`` (KeyError if absent)."""
@@ -146,10 +192,14 @@ class Anatomy:
 
 
 def structure_parts(s: Structure) -> list[Part]:
-    """Parts of one structure: one per label if each labelled piece is itself closed.
+    """Parts of one structure: one per label when the labels can be told apart safely.
 
-    A label split that would open a closed surface is not done (the inside would be lost);
-    then the whole structure is one part.
+    Without ``label_names`` a label split is done only if every labelled piece is itself
+    closed (splitting would otherwise lose the inside); the whole structure is one part
+    then.  With ``label_names`` an obstacle is always split: a piece that is open alone
+    takes its inside from the closed union of the open pieces (:func:`load_mesh` has
+    refused the file if that union is not closed).  A boundary is one surface and is never
+    split into open pieces.
     """
     verts = np.asarray(s.mesh.vertices, dtype=np.float64)
     faces = np.asarray(s.mesh.faces, dtype=np.int32)
@@ -159,15 +209,44 @@ def structure_parts(s: Structure) -> list[Part]:
     labels = np.unique(s.face_labels)
     if len(labels) < 2:
         return [Part(s.label_name(int(labels[0])), s.name, s.role, verts, faces, s.watertight)]
+    alone_closed = {int(v): _closed(verts, faces[s.face_labels == v]) for v in labels}
+    if not all(alone_closed.values()) and (
+        not s.label_names or s.role == "boundary" or not s.watertight
+    ):
+        return [whole] if s.watertight else _open_pieces(s, verts, faces, labels)
+    open_mask = np.isin(s.face_labels, [v for v, c in alone_closed.items() if not c])
+    enclosure = faces[open_mask] if open_mask.any() else None
     pieces: list[Part] = []
     for label in labels:
         sub_faces = faces[s.face_labels == label]
-        sub = trimesh.Trimesh(verts, sub_faces, process=False)
-        closed = bool(sub.is_watertight)
-        if s.watertight and not closed:
-            return [whole]
-        pieces.append(Part(s.label_name(int(label)), s.name, s.role, verts, sub_faces, closed))
+        if alone_closed[int(label)]:
+            pieces.append(Part(s.label_name(int(label)), s.name, s.role, verts, sub_faces, True))
+        else:
+            pieces.append(
+                Part(s.label_name(int(label)), s.name, s.role, verts, sub_faces, True, enclosure)
+            )
     return pieces
+
+
+def _open_pieces(
+    s: Structure, verts: FloatArray, faces: npt.NDArray[np.int32], labels: npt.NDArray[np.uint16]
+) -> list[Part]:
+    assert s.face_labels is not None
+    return [
+        Part(
+            s.label_name(int(v)),
+            s.name,
+            s.role,
+            verts,
+            faces[s.face_labels == v],
+            _closed(verts, faces[s.face_labels == v]),
+        )
+        for v in labels
+    ]
+
+
+def _closed(verts: FloatArray, faces: npt.NDArray[np.int32]) -> bool:
+    return bool(trimesh.Trimesh(verts, faces, process=False).is_watertight)
 
 
 # ---------------------------------------------------------------------------------------
@@ -414,7 +493,13 @@ def load_mesh(
     or truncated files, NaN/inf coordinates, no faces, out-of-range indices, degenerate
     (zero-area) triangles, more than ``max_triangles`` triangles, and open (non-watertight)
     surfaces for ``role="boundary"``.  Open obstacles are accepted and noted.
+
+    ``label_names`` names the binary STL attribute words (see :func:`structure_parts`);
+    when not given, names that travel with stored bytes (``data.label_names``, set by the
+    anatomy store) are used, so every reader parses a stored anatomy as its upload did.
     """
+    if label_names is None:
+        label_names = getattr(data, "label_names", None)
     if role not in ROLES:
         raise _fail(f"role must be one of {', '.join(ROLES)}", field="role")
     if not structure or not structure.strip() or len(structure) > 200:
@@ -512,6 +597,8 @@ def load_mesh(
         notes.append("open surface: no inside is defined; only its distance is used")
 
     face_labels, names = _labels(attrs, label_names, structure, notes)
+    if label_names and face_labels is not None:
+        _check_label_pieces(mesh, face_labels, dict(names), role, watertight)
     bounds = np.asarray(mesh.bounds, dtype=np.float64)
     return Structure(
         name=structure,
@@ -606,7 +693,21 @@ def _labels(
             )
         return None, ()
     distinct = np.unique(attrs)
-    if len(distinct) > MAX_LABELS:
+    if label_names:
+        bad = [k for k, v in label_names.items() if not (0 <= int(k) <= 0xFFFF) or not v]
+        if bad or any(len(str(v)) > 200 or not str(v).strip() for v in label_names.values()):
+            raise _fail(
+                "label_names maps attribute words 0-65535 to names of 1-200 characters",
+                field="label_names",
+            )
+        absent = sorted(int(k) for k in label_names if int(k) not in set(distinct.tolist()))
+        if absent:
+            raise _fail(
+                f"label_names names label(s) {absent} that no triangle carries "
+                f"(the file's labels are {[int(v) for v in distinct]})",
+                field="label_names",
+            )
+    if len(distinct) > MAX_LABELS and not label_names:
         notes.append(
             f"binary STL attribute words look like colours ({len(distinct)} distinct values);"
             " ignored as labels"
@@ -615,7 +716,8 @@ def _labels(
     unknown = [int(v) for v in distinct if label_names and int(v) not in label_names]
     if label_names and unknown:
         raise _fail(
-            f"triangles carry label(s) {unknown} that have no name in label_names",
+            f"triangles carry label(s) {unknown} that have no name in label_names; name "
+            "every label the file uses",
             field="label_names",
         )
     used = [n for _, n in names] + [structure]
@@ -624,3 +726,40 @@ def _labels(
             "label names must be unique and differ from the structure name", field="label_names"
         )
     return attrs.astype(np.uint16), names
+
+
+def _check_label_pieces(
+    mesh: trimesh.Trimesh,
+    face_labels: npt.NDArray[np.uint16],
+    names: Mapping[int, str],
+    role: Role,
+    watertight: bool,
+) -> None:
+    """Refuse named labels whose inside would be undefined.
+
+    A label's piece that is open alone is usable only as one label of a closed surface:
+    the closed union of the file's open pieces gives its inside.  Otherwise a needle could
+    run inside the structure unnoticed, so the file is refused, naming the labels.
+    """
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int32)
+    open_labels = [
+        int(v) for v in np.unique(face_labels) if not _closed(verts, faces[face_labels == v])
+    ]
+    if not open_labels:
+        return
+    listed = ", ".join(f"{v} ({names.get(v, '?')!r})" for v in open_labels)
+    if role == "boundary":
+        raise _fail(
+            f"label(s) {listed} of this boundary are open surfaces on their own; a boundary "
+            "is one closed surface and cannot be split into labels: upload it without "
+            "label_names",
+            field="label_names",
+        )
+    if not watertight or not _closed(verts, faces[np.isin(face_labels, open_labels)]):
+        raise _fail(
+            f"label(s) {listed} form open surfaces that are not part of a closed labelled "
+            "surface, so no inside is defined for them; close the file's surface (every "
+            "edge shared by exactly two triangles) or upload each label closed on its own",
+            field="label_names",
+        )

@@ -39,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit, prange
 
-from services.anatomy.ingest import Anatomy, Part, Structure, structure_parts
+from services.anatomy.ingest import Anatomy, Part, Structure, enclosing_surfaces, structure_parts
 from services.anatomy.kernels import arc_point, point_triangle_dist2
 
 log = logging.getLogger(__name__)
@@ -755,6 +755,14 @@ def _stack(parts: Sequence[Part]) -> FloatArray:
     return np.ascontiguousarray(np.concatenate([p.triangles for p in parts]), dtype=np.float64)
 
 
+def _stack_insides(parts: Sequence[Part]) -> FloatArray:
+    """Triangles that bound the parts' insides, each closed surface once."""
+    surfaces = enclosing_surfaces(parts)
+    if not surfaces:
+        return np.zeros((0, 3, 3), dtype=np.float64)
+    return np.ascontiguousarray(np.concatenate(surfaces), dtype=np.float64)
+
+
 def default_bounds(
     anatomy_or_structures: Anatomy | Sequence[Structure], padding_mm: float = DEFAULT_PADDING_MM
 ) -> Bounds:
@@ -811,7 +819,7 @@ def build_distance_grid(
         notes.append(f"open obstacle surfaces (distance only, no inside): {open_names}")
     obstacle_field = signed_field(
         _stack(obstacles),
-        _stack([p for p in obstacles if p.closed]),
+        _stack_insides(obstacles),
         origin,
         spacing_mm,
         shape,
@@ -833,7 +841,7 @@ def build_distance_grid(
             continue
         structure_fields[name] = signed_field(
             _stack(chosen),
-            _stack([p for p in chosen if p.closed]),
+            _stack_insides(chosen),
             origin,
             spacing_mm,
             shape,

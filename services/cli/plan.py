@@ -136,6 +136,11 @@ def load_scene(
                         role=ref.role,
                         structure=ref.structure,
                         max_triangles=MAX_TRIANGLES,
+                        label_names=(
+                            None
+                            if ref.label_names is None
+                            else {int(k): v for k, v in ref.label_names.items()}
+                        ),
                     )
                 )
             except MeshValidationError as exc:

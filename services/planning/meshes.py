@@ -72,11 +72,11 @@ class MeshFields:
         preparation was being fetched)."""
         t0 = time.monotonic()
         entry = problem.insertion.entry_structure
-        names = {s.name for s in anatomy.structures}
+        names = set(anatomy.part_names())
         if entry is not None and entry not in names:
             raise InvalidProblemError(
                 f"insertion.entry_structure {entry!r} is not one of the anatomy's structures "
-                f"({', '.join(sorted(names))})"
+                f"or labels ({', '.join(sorted(names))})"
             )
         if prepared is None:
             prepared = prepare_anatomy_memo(anatomy)
