@@ -7,12 +7,15 @@ brute-force point-triangle distances), not from the code under test.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from schemas.forcemodel import FrictionParameters
 from schemas.planning import InsertionSite, PlanningProblem, PlanningScene, Target, Workspace
+from services.anatomy.certify import Certifier
 from services.anatomy.containment import ContainmentIndex
 from services.anatomy.ingest import Anatomy, MeshValidationError, Structure, load_mesh
 from services.forcemodel.presets import get_preset
@@ -223,3 +226,34 @@ def test_target_inside_the_vessel_label_is_refused(anatomy: Anatomy) -> None:
     with pytest.raises(InvalidProblemError) as exc:
         run_anytime(problem, anatomy)
     assert "target" in exc.value.message and "vessels" in exc.value.message
+
+
+def _polyline(*corners: tuple[float, float, float]) -> np.ndarray:
+    out = [np.array(corners[0], dtype=float)]
+    for a, b in itertools.pairwise(np.array(corners, dtype=float)):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / 0.25)))
+        out += [a + (b - a) * t for t in np.linspace(0, 1, n + 1)[1:]]
+    return np.array(out)
+
+
+@pytest.mark.parametrize(("top_z_mm", "ok"), [(48.0, True), (52.0, False)])
+def test_within_the_exemption_the_needle_stays_in_the_entry_labels_lumen(
+    anatomy: Anatomy, top_z_mm: float, ok: bool
+) -> None:
+    # up the airway lumen, back, out through the airway wall, away: always more than the
+    # clearance from every vessel triangle (unsigned); up to z = 52 it is nearer the vessel
+    # label's wall than the airway's, i.e. in the vessel's lumen
+    path = _polyline((0, 0, 46), (0, 0, top_z_mm), (0, 0, 46), (20, 0, 46))
+    exact = point_triangle_distances(path, TRIS[ATTRS == VESSEL]) - RADIUS_NEEDLE_MM
+    assert exact.min() > CLEARANCE_MM + 1.0
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    exemption = float(s[np.argmax(path[:, 0] >= 7.5)])  # 2.5 mm out of the wall
+    cert = Certifier(anatomy).certify(
+        path, needle_outer_diameter_mm=2 * RADIUS_NEEDLE_MM, required_clearance_mm=CLEARANCE_MM,
+        entry_structure="airways", exemption_length_mm=exemption,
+    )  # fmt: skip
+    assert cert.ok is ok, cert.reasons
+    if not ok:
+        assert any("vessels" in r for r in cert.reasons)
+        vessels = next(c for c in cert.clearances if c.name == "vessels")
+        assert vessels.min_clearance_mm >= CLEARANCE_MM  # the distance rule alone passes

@@ -198,13 +198,12 @@ class Certifier:
     def _contains(self, geom: _PartGeometry, point: FloatArray) -> bool:
         return bool(winding_number(geom.triangles, np.ascontiguousarray(point)) > 0.5)
 
-    def _segments_in_enclosure(self, enc: _Enclosure, pts: FloatArray) -> npt.NDArray[np.bool_]:
-        """Per segment: does any of its points lie inside the closed union ``enc``?
+    def _points_in_enclosure(self, enc: _Enclosure, pts: FloatArray) -> npt.NDArray[np.bool_]:
+        """Per point: does it lie inside the closed union ``enc``?
 
         Winding numbers are evaluated at the first point and at both ends of every segment
         that may cross the union's surface (exact point distances bound it away from the
-        others); along the rest the side cannot change, so it is carried forward.  A
-        segment with an end inside counts as inside.
+        others); along the rest the side cannot change, so it is carried forward.
         """
         dist = np.array([_distance(_point_object(p), enc.obj)[0] for p in pts])
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -219,7 +218,7 @@ class Certifier:
         for i in range(len(pts) - 1):
             if not need[i + 1]:
                 inside[i + 1] = inside[i]
-        return inside[:-1] | inside[1:]
+        return inside
 
     def _signed_segments(
         self,
@@ -309,6 +308,38 @@ class Certifier:
             for i in todo.tolist():
                 depth_in[i] = query(i)
         return signed, depth_in, nearest
+
+    def _other_label_lumen(
+        self,
+        structure: str,
+        entry_label: str,
+        pts: FloatArray,
+        s: FloatArray,
+        inside_pt: npt.NDArray[np.bool_],
+        exemption_mm: float,
+    ) -> str | None:
+        """Why a path inside a labelled union within the exemption may be in another label.
+
+        The file does not say where the entry label's inside ends and another label's
+        begins; a point of the path inside the union that is nearer another label's
+        triangles than the entry label's is taken to be inside that other label.
+        """
+        mine = [g for g in self._parts if g.part.structure == structure]
+        entry = [g for g in mine if g.part.name == entry_label]
+        others = [
+            g for g in mine if g.part.name != entry_label and g.part.enclosure_faces is not None
+        ]
+        for i in np.flatnonzero(inside_pt & (s <= exemption_mm + 1e-12)).tolist():
+            p = pts[i]
+            d_entry = min(_distance(_point_object(p), g.obj)[0] for g in entry)
+            for g in others:
+                if _distance(_point_object(p), g.obj)[0] < d_entry:
+                    return (
+                        f"the needle is inside the labelled surface {structure!r} nearer to "
+                        f"{g.part.name} than to {entry_label} at {float(s[i]):.1f} mm along the "
+                        f"path: it may be inside {g.part.name}"
+                    )
+        return None
 
     def _sphere_segments(self, j: int, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
         c = self._centres[j]
@@ -403,10 +434,11 @@ class Certifier:
                 )
             else:
                 if g.part.structure not in in_union:
-                    in_union[g.part.structure] = self._segments_in_enclosure(enc, pts)
+                    in_union[g.part.structure] = self._points_in_enclosure(enc, pts)
+                inside_pt = in_union[g.part.structure]
                 signed, _, nearest = self._signed_segments(
                     g, pts, radius, exact_subsets=(every, seg_after),
-                    enclosed=in_union[g.part.structure],
+                    enclosed=inside_pt[:-1] | inside_pt[1:],
                 )  # fmt: skip
                 if not exempt and entry_structure in enc.labels and exemption > 0.0:
                     # within the exemption the needle is in the entry label, not in this one
@@ -431,6 +463,13 @@ class Certifier:
                 )
             )
 
+        for structure, inside_pt in in_union.items():
+            if exemption > 0.0 and entry_structure in self._enclosures[structure].labels:
+                reason = self._other_label_lumen(
+                    structure, entry_structure, pts, s, inside_pt, exemption
+                )
+                if reason is not None:
+                    reasons.append(reason)
         for c in clearances:
             value = c.after_exemption_mm if c.exempt else c.min_clearance_mm
             if value < required:
