@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -153,3 +154,92 @@ def test_upload_form_mistakes(planning_service: Any, auth: dict[str, str]) -> No
         open_box.faces = open_box.faces[:-2]
         r = upload(c, auth, [("skin.stl", stl(open_box), "boundary", "skin")])
         assert r.status_code == 422 and r.json()["type"] == PROBLEM_BASE + "invalid-mesh"
+
+
+def test_labelled_single_mesh_upload_and_plan_from_the_airway_label(
+    planning_service: Any, auth: dict[str, str]
+) -> None:
+    from tests.labelled_tube import LABEL_NAMES, VESSEL, binary_stl, tube_triangles
+
+    tris, attrs = tube_triangles()
+    data = binary_stl(tris, attrs)
+    names = json.dumps({str(k): v for k, v in LABEL_NAMES.items()})
+    files = [("files", ("tree.stl", data, "application/octet-stream"))]
+    form = {"roles": ["obstacle"], "structures": ["tree"], "label_names": [names]}
+    with httpx.Client(base_url=planning_service.api.url, timeout=30) as c:
+        r = c.post("/v1/anatomies", files=files, data=form, headers=auth)
+        assert r.status_code == 201, r.text
+        labels = {x["name"]: x for x in r.json()["structures"][0]["labels"]}
+        assert set(labels) == {"vessels", "airways"}
+        assert labels["vessels"]["label"] == VESSEL
+        assert labels["vessels"]["triangle_count"] == int((attrs == VESSEL).sum())
+        assert not labels["vessels"]["closed_alone"] and not labels["airways"]["closed_alone"]
+        ana = wait_ready(c, auth, r.json()["id"])
+        assert ana["status"] == "ready", ana
+        body = {
+            "workspace": {"min_mm": [-15, -15, 15], "max_mm": [40, 15, 85]},
+            "target": {"position_mm": [30, 0, 56]},
+            "insertion": {
+                "position_mm": [4.8, 0, 44],
+                "direction": [1, 0, 0],
+                "max_angle_deg": 30,
+                "entry_structure": "airways",
+                "exemption_length_mm": 5,
+            },
+            "objective": "force",
+            "parameter_set": "shear-double",
+            "anatomy_id": ana["id"],
+            "time_limit_s": 2.0,
+            "seed": 1,
+        }
+        r = c.post("/v1/plans", json=body, headers=auth)
+        assert r.status_code == 202, r.text
+        plan = r.json()
+        deadline = time.monotonic() + 30
+        while (st := c.get(f"/v1/plans/{plan['id']}", headers=auth).json())["status"] in (
+            "queued",
+            "running",
+        ):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        assert st["status"] == "succeeded", st
+        best = c.get(f"/v1/plans/{plan['id']}/solutions/best", headers=auth).json()
+        got = {x["structure"]: x for x in best["clearance_per_structure"]}
+        assert got["vessels"]["min_clearance_mm"] >= 1.0
+        assert got["airways"]["min_clearance_mm"] < 0.0
+        assert got["airways"]["min_clearance_after_exemption_mm"] >= 1.0
+        # the insertion point lies inside the union: refused at submission without the label
+        body["insertion"]["entry_structure"] = None  # type: ignore[index]
+        r = c.post("/v1/plans", json=body, headers=auth)
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "body.insertion"
+
+
+def test_labelled_uploads_that_cannot_be_planned_safely_are_422(
+    planning_service: Any, auth: dict[str, str]
+) -> None:
+    import numpy as np
+
+    from tests.labelled_tube import binary_stl, tube_triangles
+
+    tris, attrs = tube_triangles()
+    top_cap = np.isclose(tris[:, :, 2], tris[:, :, 2].max()).all(axis=1)
+    cases = [
+        (binary_stl(tris, attrs), '{"1": "vessels"}', "[2]"),
+        (
+            binary_stl(tris[~top_cap], attrs[~top_cap]),
+            '{"1": "vessels", "2": "airways"}',
+            "vessels",
+        ),
+        (binary_stl(tris, attrs), '{"1": "vessels", "two": "airways"}', "JSON object"),
+    ]
+    with httpx.Client(base_url=planning_service.api.url, timeout=30) as c:
+        before = c.get("/v1/anatomies", headers=auth).json()["items"]
+        for data, names, needle in cases:
+            files = [("files", ("tree.stl", data, "application/octet-stream"))]
+            form = {"roles": ["obstacle"], "structures": ["tree"], "label_names": [names]}
+            r = c.post("/v1/anatomies", files=files, data=form, headers=auth)
+            assert r.status_code == 422, r.text
+            assert r.headers["content-type"].startswith("application/problem+json")
+            assert needle in r.json()["detail"]
+            assert r.json()["errors"][0]["field"] == "body.label_names[0]"
+        assert c.get("/v1/anatomies", headers=auth).json()["items"] == before

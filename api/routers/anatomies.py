@@ -3,18 +3,32 @@ list, delete (refused while an active plan uses the anatomy)."""
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 
 from api.auth import Principal, audit_write, require
 from api.deps import anatomy_store, in_thread, settings_of
 from api.problems import ProblemError, problem_responses
+from schemas.planning import MeshRef
 from services.stores.anatomies import AnatomyInUseError, AnatomyRecord, MeshUpload
 from services.stores.pagination import InvalidCursorError
 
 router = APIRouter(prefix="/v1/anatomies", tags=["anatomies"])
+
+
+class LabelOut(BaseModel):
+    """One labelled piece of a file, planned as a structure of its own."""
+
+    label: int
+    """The binary STL attribute word of its triangles."""
+    name: str
+    triangle_count: int
+    closed_alone: bool
+    """False for a piece that is open on its own: its inside is that of the closed union
+    of the file's open pieces."""
 
 
 class StructureOut(BaseModel):
@@ -26,6 +40,8 @@ class StructureOut(BaseModel):
     content_sha256: str
     format: str
     notes: list[str] = Field(default_factory=list)
+    labels: list[LabelOut] = Field(default_factory=list)
+    """The file's named labels (empty when it was uploaded without ``label_names``)."""
 
 
 class AnatomyOut(BaseModel):
@@ -71,7 +87,8 @@ def _mesh_problem(index: int, field: str, message: str) -> ProblemError:
     part = {"file": "files", "filename": "files", "role": "roles", "structure": "structures"}.get(
         field, field
     )
-    loc = f"body.{part}[{index}]" if part in ("files", "roles", "structures") else f"body.{part}"
+    indexed = ("files", "roles", "structures", "label_names")
+    loc = f"body.{part}[{index}]" if part in indexed else f"body.{part}"
     return ProblemError(
         "invalid-mesh",
         f"{loc}: {message}",
@@ -93,6 +110,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
                 role=u.role,  # type: ignore[arg-type]
                 structure=u.structure,
                 max_triangles=max(1, budget),
+                label_names=u.label_names,
             )
         except MeshValidationError as exc:
             if exc.field == "max_triangles" or "triangles, more than" in exc.message:
@@ -125,10 +143,74 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
             "content_sha256": s.content_sha256,
             "format": s.source_format,
             "notes": list(s.notes),
+            "labels": _labels_out(s),
         }
         for s in structures
     ]
     return meta, anatomy.content_hash
+
+
+def _labels_out(s: Any) -> list[dict[str, Any]]:
+    if not s.label_names or s.face_labels is None:
+        return []
+    from services.anatomy.ingest import structure_parts
+
+    parts = {p.name: p for p in structure_parts(s)}
+    return [
+        {
+            "label": value,
+            "name": name,
+            "triangle_count": int((s.face_labels == value).sum()),
+            "closed_alone": bool(name in parts and parts[name].enclosure_faces is None),
+        }
+        for value, name in s.label_names
+    ]
+
+
+MAX_LABEL_NAMES_CHARS = 65_536
+"""Longest ``label_names`` entry read (64 labels of 200-character names fit easily)."""
+
+
+def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, str] | None]:
+    """One JSON object per file (``""`` for a file without labels), keys attribute words."""
+    if not texts:
+        return [None] * n_files
+    if len(texts) != n_files:
+        raise ProblemError(
+            "validation-error",
+            f"send one label_names entry per file ('' for a file without labels; got "
+            f"{len(texts)} for {n_files} files)",
+            errors=[
+                {
+                    "field": "body.label_names",
+                    "message": "count must equal the number of files",
+                    "code": "count",
+                }
+            ],
+        )
+    out: list[dict[int, str] | None] = []
+    for i, text in enumerate(texts):
+        if not text.strip():
+            out.append(None)
+            continue
+        try:
+            if len(text) > MAX_LABEL_NAMES_CHARS:
+                raise ValueError("too long")
+            names = MeshRef.model_validate(
+                {"path": "-", "structure": "-", "label_names": json.loads(text)}
+            ).label_names
+        except (ValueError, RecursionError, ValidationError):
+            msg = (
+                'must be a JSON object from attribute words to names, e.g. {"1": "vessels", '
+                f'"2": "airways"}} (at most 64 labels, {MAX_LABEL_NAMES_CHARS} characters)'
+            )
+            raise ProblemError(
+                "validation-error",
+                f"body.label_names[{i}]: {msg}",
+                errors=[{"field": f"body.label_names[{i}]", "message": msg, "code": "json"}],
+            ) from None
+        out.append({int(k): v for k, v in (names or {}).items()} or None)
+    return out
 
 
 @router.post(
@@ -151,6 +233,14 @@ async def create_anatomy(
         list[str], Form(description="One structure name per file, in the same order (unique)")
     ],
     name: Annotated[str, Form(max_length=200, description="Optional label")] = "",
+    label_names: Annotated[
+        list[str] | None,
+        Form(
+            description="Optional, one per file: a JSON object naming the binary STL "
+            'attribute words, e.g. {"1": "vessels", "2": "airways"} ("" for a file without '
+            "labels); each label becomes a structure of its own"
+        ),
+    ] = None,
     principal: Principal = Depends(require("anatomies:write")),
 ) -> AnatomyOut:
     s = settings_of(request)
@@ -172,10 +262,11 @@ async def create_anatomy(
             "limit-exceeded",
             f"at most {s.max_files_per_anatomy} files per anatomy (CAPSTAN_MAX_FILES_PER_ANATOMY)",
         )
+    names = _parse_label_names(label_names, len(files))
     uploads = []
-    for f, role, structure in zip(files, roles, structures, strict=True):
+    for f, role, structure, labels in zip(files, roles, structures, names, strict=True):
         data = await f.read()
-        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip()))
+        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip(), labels))
     meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
     store = anatomy_store(request)
     rec = await in_thread(store.create, principal.tenant, uploads, meta, content_hash, name)

@@ -189,6 +189,7 @@ def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> Containmen
                 role=u.role,  # type: ignore[arg-type]
                 structure=u.structure,
                 max_triangles=max_triangles,
+                label_names=u.label_names,
             )
             for u in store.mesh_uploads(tenant, anatomy_id)
         )

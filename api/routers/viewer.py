@@ -301,7 +301,7 @@ def _display_stl(
     s = load_mesh(
         data,
         f"mesh.{fmt}",
-        role=rec.files[index]["role"],  # type: ignore[arg-type]
+        role=rec.files[index]["role"],
         structure=structure,
         max_triangles=max(
             settings_of(request).max_triangles_per_anatomy, int(meta["triangle_count"])

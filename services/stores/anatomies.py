@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,12 +23,31 @@ from services.stores.pagination import index_member, page_ids
 STATUSES = ("processing", "ready", "failed")
 
 
+class LabelledMeshBytes(bytes):
+    """Stored mesh bytes that carry the names of their binary STL labels.
+
+    Every reader of a stored anatomy must parse it exactly as the upload did (the content
+    hash covers the label names, so a reader that drops them fails loudly with a hash
+    mismatch instead of planning with unnamed labels); readers that pass ``data`` to
+    :func:`services.anatomy.ingest.load_mesh` get the names with it.
+    """
+
+    label_names: dict[int, str]
+
+    def __new__(cls, data: bytes, label_names: Mapping[int, str]) -> LabelledMeshBytes:
+        obj = super().__new__(cls, data)
+        obj.label_names = dict(label_names)
+        return obj
+
+
 @dataclass(frozen=True)
 class MeshUpload:
     data: bytes
     filename: str
     role: str
     structure: str
+    label_names: Mapping[int, str] | None = None
+    """Names of the file's binary STL attribute words (labels), when the upload gave them."""
 
 
 @dataclass(frozen=True)
@@ -40,8 +60,9 @@ class AnatomyRecord:
     updated_at: float
     content_hash: str
     structures: list[dict[str, Any]]
-    files: list[dict[str, str]]
-    """Per file: role, structure, extension (the client's file name is not kept)."""
+    files: list[dict[str, Any]]
+    """Per file: role, structure, extension, label names if any (the client's file name is
+    not kept)."""
     error: str | None = None
     grid: dict[str, Any] | None = None
     active_plans: list[str] = field(default_factory=list)
@@ -85,7 +106,7 @@ class AnatomyStore:
         """Store meshes + metadata atomically (one MULTI), status ``processing``."""
         anatomy_id = new_id("anatomy")
         now = time.time()
-        files = [
+        files: list[dict[str, Any]] = [
             {
                 "role": u.role,
                 "structure": u.structure,
@@ -93,6 +114,9 @@ class AnatomyStore:
             }
             for u in uploads
         ]
+        for f, u in zip(files, uploads, strict=True):
+            if u.label_names:
+                f["label_names"] = {str(k): v for k, v in sorted(u.label_names.items())}
         key = self.k.anatomy(tenant, anatomy_id)
         pipe = self.rb.pipeline(transaction=True)
         for i, u in enumerate(uploads):
@@ -149,7 +173,9 @@ class AnatomyStore:
         for f, blob in zip(rec.files, blobs, strict=True):
             if blob is None:
                 raise KeyError(f"mesh bytes of {anatomy_id} missing")
-            out.append(MeshUpload(blob, f"mesh.{f['format']}", f["role"], f["structure"]))
+            names = {int(k): str(v) for k, v in (f.get("label_names") or {}).items()} or None
+            data = blob if names is None else LabelledMeshBytes(blob, names)
+            out.append(MeshUpload(data, f"mesh.{f['format']}", f["role"], f["structure"], names))
         return out
 
     def set_status(
