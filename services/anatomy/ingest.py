@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import io
 import re
+import threading
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -30,6 +31,7 @@ MAX_LABELS = 64
 # degenerate: it has no usable normal and breaks inside/outside tests.
 DEGENERATE_REL_AREA = 1e-12
 
+_PARTS_LOCK = threading.Lock()
 _BINARY_STL_HEADER = 84
 _BINARY_STL_RECORD = 50
 _STL_DTYPE = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
@@ -71,6 +73,9 @@ class Structure:
     face_labels: npt.NDArray[np.uint16] | None = None
     label_names: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
+    _parts: list[Part] = field(default_factory=list, init=False, repr=False)
+    """:func:`structure_parts`, computed once (a label split costs ~0.2 s per 300k
+    triangles, and every layer asks for the parts)."""
 
     def label_name(self, label: int) -> str:
         """Report name of the triangles carrying attribute word ``label``."""
@@ -201,6 +206,15 @@ def structure_parts(s: Structure) -> list[Part]:
     refused the file if that union is not closed).  A boundary is one surface and is never
     split into open pieces.
     """
+    if not s._parts:
+        parts = _split(s)
+        with _PARTS_LOCK:
+            if not s._parts:
+                s._parts.extend(parts)
+    return list(s._parts)
+
+
+def _split(s: Structure) -> list[Part]:
     verts = np.asarray(s.mesh.vertices, dtype=np.float64)
     faces = np.asarray(s.mesh.faces, dtype=np.int32)
     whole = Part(s.name, s.name, s.role, verts, faces, s.watertight)
