@@ -8,6 +8,8 @@ brute-force point-triangle distances), not from the code under test.
 from __future__ import annotations
 
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,3 +259,24 @@ def test_within_the_exemption_the_needle_stays_in_the_entry_labels_lumen(
         assert any("vessels" in r for r in cert.reasons)
         vessels = next(c for c in cert.clearances if c.name == "vessels")
         assert vessels.min_clearance_mm >= CLEARANCE_MM  # the distance rule alone passes
+
+
+def test_cli_scene_splits_a_labelled_mesh_and_refuses_a_missing_name(tmp_path: Path) -> None:
+    from services.cli.plan import InputError, load_scene
+
+    (tmp_path / "tree.stl").write_bytes(binary_stl(TRIS, ATTRS))
+    doc = _problem(44.0, (30.0, 0.0, 56.0), entry_structure="airways").model_dump(mode="json")
+    doc["meshes"] = [
+        {"path": "tree.stl", "structure": "tree", "label_names": {"1": "vessels", "2": "airways"}}
+    ]
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps(doc))
+    problem, anatomy, _ = load_scene(
+        scene, time_limit_s=None, objective=None, parameter_set=None, seed=None
+    )
+    assert {p.name for p in anatomy.parts()} == {"vessels", "airways"}
+    assert problem.insertion.entry_structure == "airways"
+    doc["meshes"][0]["label_names"] = {"1": "vessels"}
+    scene.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"label\(s\) \[2\]"):
+        load_scene(scene, time_limit_s=None, objective=None, parameter_set=None, seed=None)
