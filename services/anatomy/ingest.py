@@ -509,11 +509,9 @@ def load_mesh(
     surfaces for ``role="boundary"``.  Open obstacles are accepted and noted.
 
     ``label_names`` names the binary STL attribute words (see :func:`structure_parts`);
-    when not given, names that travel with stored bytes (``data.label_names``, set by the
-    anatomy store) are used, so every reader parses a stored anatomy as its upload did.
+    every reader of a stored anatomy passes the names stored with its upload (the content
+    hash covers them, so a reader that dropped them would fail with a hash mismatch).
     """
-    if label_names is None:
-        label_names = getattr(data, "label_names", None)
     if role not in ROLES:
         raise _fail(f"role must be one of {', '.join(ROLES)}", field="role")
     if not structure or not structure.strip() or len(structure) > 200:

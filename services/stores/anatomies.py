@@ -23,23 +23,6 @@ from services.stores.pagination import index_member, page_ids
 STATUSES = ("processing", "ready", "failed")
 
 
-class LabelledMeshBytes(bytes):
-    """Stored mesh bytes that carry the names of their binary STL labels.
-
-    Every reader of a stored anatomy must parse it exactly as the upload did (the content
-    hash covers the label names, so a reader that drops them fails loudly with a hash
-    mismatch instead of planning with unnamed labels); readers that pass ``data`` to
-    :func:`services.anatomy.ingest.load_mesh` get the names with it.
-    """
-
-    label_names: dict[int, str]
-
-    def __new__(cls, data: bytes, label_names: Mapping[int, str]) -> LabelledMeshBytes:
-        obj = super().__new__(cls, data)
-        obj.label_names = dict(label_names)
-        return obj
-
-
 @dataclass(frozen=True)
 class MeshUpload:
     data: bytes
@@ -174,8 +157,7 @@ class AnatomyStore:
             if blob is None:
                 raise KeyError(f"mesh bytes of {anatomy_id} missing")
             names = {int(k): str(v) for k, v in (f.get("label_names") or {}).items()} or None
-            data = blob if names is None else LabelledMeshBytes(blob, names)
-            out.append(MeshUpload(data, f"mesh.{f['format']}", f["role"], f["structure"], names))
+            out.append(MeshUpload(blob, f"mesh.{f['format']}", f["role"], f["structure"], names))
         return out
 
     def set_status(
