@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from services.anatomy.ingest import Anatomy, Part
 from services.anatomy.kernels import winding_number, winding_numbers
-from services.planning.arcs import perpendicular_frame_np
+from services.geometry import perpendicular_frame_np
 
 FloatArray = npt.NDArray[np.float64]
 

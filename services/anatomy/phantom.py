@@ -55,7 +55,7 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, cKDTree
 
-from services.planning.arcs import perpendicular_frame_np
+from services.geometry import perpendicular_frame_np
 
 __all__ = [
     "MIN_CHEST_WALL_MM",

@@ -32,7 +32,6 @@ __all__ = [
     "end_tangent_of_chord",
     "is_reachable",
     "perpendicular_frame",
-    "perpendicular_frame_np",
     "sample_arc",
 ]
 
@@ -114,22 +113,6 @@ def perpendicular_frame(
     e3y = az * e2x - ax * e2z
     e3z = ax * e2y - ay * e2x
     return e2x, e2y, e2z, e3x, e3y, e3z
-
-
-def perpendicular_frame_np(a: np.ndarray, first_axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The frame of :func:`perpendicular_frame` for numpy callers: arrays (e2, e3).
-
-    ``first_axis`` is the helper axis tried first, the next one cyclically the fallback
-    (0: x then y, as in the kernel; 2: z then x). Numpy arithmetic (division by the norm),
-    not the kernel's, so the numpy code this replaced keeps its last bits (phantom meshes
-    stay byte-identical).
-    """
-    a = np.asarray(a, dtype=np.float64)
-    h = np.zeros(3)
-    h[first_axis if abs(a[first_axis]) < 0.9 else (first_axis + 1) % 3] = 1.0
-    e2 = np.cross(a, h)
-    e2 = e2 / np.linalg.norm(e2)
-    return e2, np.cross(a, e2)
 
 
 @njit(cache=True, nogil=True)

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from services.planning.arcs import perpendicular_frame_np
+from services.geometry import perpendicular_frame_np
 from services.planning.geometry import Segment, segment_points
 from services.planning.problem import PreparedProblem
 

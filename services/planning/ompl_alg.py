@@ -28,8 +28,9 @@ from ompl import control as oc
 from ompl import util as ou
 
 from services.forcemodel.kernels import extend_chain_state
+from services.geometry import perpendicular_frame_np
 from services.planning import rgrrt
-from services.planning.arcs import _offsets, perpendicular_frame, perpendicular_frame_np
+from services.planning.arcs import _offsets, perpendicular_frame
 from services.planning.collision import MeshArrays
 from services.planning.geometry import Segment
 from services.planning.problem import PreparedProblem
