@@ -28,7 +28,6 @@ from services.fitting.fit import (
 from services.fitting.ranking import RankingResult
 from services.fitting.runs import RunData, RunValidationError, ShearStatus
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
-from services.stores.parameter_sets import ParameterSetRecord
 
 MAX_RUNS = 10_000
 MAX_SEGMENTS_PER_RUN = 1_000
@@ -562,28 +561,6 @@ class ParameterSetOut(_Strict):
     content_sha256: str
     deprecated: bool
     deprecation: DeprecationOut | None
-
-    @classmethod
-    def from_record(cls, rec: ParameterSetRecord) -> ParameterSetOut:
-        dep = rec.deprecation
-        return cls(
-            id=rec.id,
-            name=rec.name,
-            version=rec.version,
-            ref=rec.ref,
-            scope="literature" if rec.tenant is None else "tenant",
-            parameters=parameters_from_model(rec.model),
-            lineage=LineageOut(**rec.lineage.to_json()),
-            created_at=rec.created_at,
-            created_by=rec.created_by,
-            content_sha256=rec.content_sha256,
-            deprecated=rec.deprecated,
-            deprecation=None
-            if dep is None
-            else DeprecationOut(
-                deprecated_at=dep.deprecated_at, deprecated_by=dep.deprecated_by, reason=dep.reason
-            ),
-        )
 
 
 class ParameterSetPage(_Strict):

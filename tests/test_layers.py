@@ -7,9 +7,8 @@ Rules:
   worker;
 - inside the core, packages depend one way only: planning -> anatomy -> forcemodel (each may
   use ``services.geometry``);
-- no other dependency cycle between top-level packages appears beyond the ones listed in
-  ``KNOWN_CYCLES`` (work still to do, stated here so that none can be added silently and
-  each one removed must be struck from the list).
+- no dependency cycle between packages (``services.X`` counts as one package, the other
+  top-level folders as one each).
 """
 
 from __future__ import annotations
@@ -23,11 +22,6 @@ PACKAGES = ("services", "api", "worker", "schemas")
 CORE = ("services.forcemodel", "services.planning", "services.anatomy", "services.geometry")
 CORE_ORDER = ("services.planning", "services.anatomy", "services.forcemodel")
 FOREIGN = ("api", "worker", "redis", "fastapi", "starlette", "celery", "httpx", "uvicorn")
-KNOWN_CYCLES = {
-    # schemas/ still holds wire <-> domain mappers (importing services.fitting, forcemodel and
-    # stores) and services.fitting and services.stores use each other
-    frozenset({"schemas", "services.anatomy", "services.fitting", "services.stores"}),
-}
 
 
 def _modules() -> dict[str, set[str]]:
@@ -105,12 +99,10 @@ def _strongly_connected(graph: dict[str, set[str]]) -> set[frozenset[str]]:
     return out
 
 
-def test_no_new_dependency_cycle_between_packages() -> None:
+def test_no_dependency_cycle_between_packages() -> None:
     graph: dict[str, set[str]] = defaultdict(set)
     for m, imps in _modules().items():
         for i in imps:
             if i.split(".")[0] in PACKAGES and _unit(i) != _unit(m):
                 graph[_unit(m)].add(_unit(i))
-    cycles = _strongly_connected(graph)
-    assert cycles - KNOWN_CYCLES == set(), "a new cycle (or a known one grew)"
-    assert KNOWN_CYCLES - cycles == set(), "a listed cycle changed or is gone: update the list"
+    assert _strongly_connected(graph) == set()

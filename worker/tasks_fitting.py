@@ -1,5 +1,5 @@
 """Fitting task (queue ``fitting``): a thin adapter from Celery to
-:func:`services.fitting.jobs.execute_fit_job`.
+:func:`services.jobs.fit_job.execute_fit_job`.
 
 Delivery is at-least-once (acks_late, reject on worker loss); the use case fences each
 attempt and creates the parameter set idempotently, so redelivery is safe. The fit's own
@@ -43,7 +43,7 @@ def run_fit(tenant: str, job_id: str) -> str:
     client = worker_redis()
     keys = get_keys()
     jobs = FitJobStore(client, keys)
-    from services.fitting.jobs import HANDED_BACK, execute_fit_job
+    from services.jobs.fit_job import HANDED_BACK, execute_fit_job
 
     drain_key = keys.worker_draining(worker_id())
     lease = _LeaseKeeper(jobs, tenant, job_id, s.job_lease_s)

@@ -22,11 +22,20 @@ from schemas.fitting import (
     AliasOut,
     AliasPut,
     DeprecateIn,
+    DeprecationOut,
+    LineageOut,
     ParameterSetCreate,
     ParameterSetOut,
     ParameterSetPage,
+    parameters_from_model,
 )
-from services.stores.parameter_sets import Alias, Lineage, Page, RegistryError
+from services.stores.parameter_sets import (
+    Alias,
+    Lineage,
+    Page,
+    ParameterSetRecord,
+    RegistryError,
+)
 
 router = APIRouter(tags=["parameter sets"])
 
@@ -41,7 +50,30 @@ def _out(rec_out: ParameterSetOut) -> Response:
 
 def _page(page: Page) -> ParameterSetPage:
     return ParameterSetPage(
-        items=[ParameterSetOut.from_record(r) for r in page.items], next_cursor=page.next_cursor
+        items=[parameter_set_out(r) for r in page.items], next_cursor=page.next_cursor
+    )
+
+
+def parameter_set_out(rec: ParameterSetRecord) -> ParameterSetOut:
+    """The wire form of a stored parameter set (the mapping lives here, at the edge)."""
+    dep = rec.deprecation
+    return ParameterSetOut(
+        id=rec.id,
+        name=rec.name,
+        version=rec.version,
+        ref=rec.ref,
+        scope="literature" if rec.tenant is None else "tenant",
+        parameters=parameters_from_model(rec.model),
+        lineage=LineageOut(**rec.lineage.to_json()),
+        created_at=rec.created_at,
+        created_by=rec.created_by,
+        content_sha256=rec.content_sha256,
+        deprecated=rec.deprecated,
+        deprecation=None
+        if dep is None
+        else DeprecationOut(
+            deprecated_at=dep.deprecated_at, deprecated_by=dep.deprecated_by, reason=dep.reason
+        ),
     )
 
 
@@ -100,7 +132,7 @@ def create_parameter_set(
     except RegistryError as exc:
         raise registry_problem(exc) from None
     record_write(request, principal, "parameter_set.create", rec.id)
-    out = ParameterSetOut.from_record(rec)
+    out = parameter_set_out(rec)
     return JSONResponse(
         out.model_dump(mode="json"),
         status_code=201,
@@ -126,7 +158,7 @@ def resolve_parameter_set(
         rec = registry(request).resolve(ref, principal.tenant)
     except RegistryError as exc:
         raise registry_problem(exc) from None
-    return _out(ParameterSetOut.from_record(rec))
+    return _out(parameter_set_out(rec))
 
 
 @router.get(
@@ -177,7 +209,7 @@ def get_by_name_version(
         rec = registry(request).get_by_name_version(name, version, principal.tenant)
     except RegistryError as exc:
         raise registry_problem(exc) from None
-    return _out(ParameterSetOut.from_record(rec))
+    return _out(parameter_set_out(rec))
 
 
 @router.get(
@@ -194,7 +226,7 @@ def get_parameter_set(
         rec = registry(request).get_by_id(pset_id, principal.tenant)
     except RegistryError as exc:
         raise registry_problem(exc) from None
-    return _out(ParameterSetOut.from_record(rec))
+    return _out(parameter_set_out(rec))
 
 
 def _immutable(pset_id: str) -> NoReturn:
@@ -262,7 +294,7 @@ def deprecate_parameter_set(
     except RegistryError as exc:
         raise registry_problem(exc) from None
     record_write(request, principal, "parameter_set.deprecate", pset_id)
-    return _out(ParameterSetOut.from_record(rec))
+    return _out(parameter_set_out(rec))
 
 
 # --------------------------------------------------------------------------------- aliases

@@ -1,7 +1,7 @@
 """Running one stored fit job: the use case behind the Celery task.
 
-The only module of services/fitting that talks to stores (passed in, never created
-here): load the dataset, run the fit with throttled progress and cancellation, and turn a
+It talks to the stores (passed in, never created here) so that services/fitting does not:
+load the dataset, run the fit with throttled progress and cancellation, and turn a
 converged fit into the next version of the requested parameter-set name.
 
 Safe under at-least-once delivery: every attempt is fenced by its attempt number, the
