@@ -1,4 +1,4 @@
-"""Lung-biopsy benchmark in the manner of the paper's section 4.3 (SPEC section 5, issue 7).
+"""Lung-biopsy benchmark in the manner of the paper's section 4.3 (docs/science.md, experiments).
 
 Protocol: for each procedural phantom (``services.anatomy.phantom``, seeds ``--phantoms``)
 the scene of the chosen entry mode (percutaneous through the chest wall, as in the paper, or

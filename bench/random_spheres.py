@@ -1,4 +1,4 @@
-"""Random-sphere benchmark: the paper's experiment (SPEC section 5, issue 3).
+"""Random-sphere benchmark: the paper's experiment (docs/science.md, experiments).
 
 Protocol: start position (50, 50, 0) (insertion direction free), goal pose (60, 55, 120)
 heading +z, workspace 100 x 100 x 150 mm; sphere radii uniform 2-10 mm, centres uniform in the

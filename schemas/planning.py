@@ -4,7 +4,7 @@ Shared by the planner (services/planning), the CLI (``capstan plan``), the HTTP 
 the worker. Every model forbids unknown fields and rejects NaN/inf, so a malformed scene fails
 at the boundary with a field-level message instead of deep inside the numerical core.
 
-Conventions (SPEC sections 2 and 4):
+Conventions (docs/science.md, force model and planner):
 * units mm, mN, mN/mm, radians (angles on the wire that humans type are in degrees, ``*_deg``);
 * paths are reported base -> tip: s = 0 at the insertion site, s = L at the target;
 * a "tangent"/"direction" is the needle's forward (insertion) direction; it is normalised on
@@ -154,9 +154,9 @@ class PlannerOptions(_Model):
     algorithm: Literal["rg-rrt", "ompl-rrt"] = "rg-rrt"
     goal_bias: float = Field(default=0.05, ge=0.0, le=1.0)
     restart_iterations: int = Field(default=10_000, ge=100, le=100_000_000)
-    """Sampled tip positions without a solution before a random restart (SPEC: 10,000)."""
+    """Sampled tip positions without a solution before a random restart (paper: 10,000)."""
     restart_growth: float = Field(default=0.05, ge=0.0, le=10.0)
-    """Growth of the restart limit per restart (SPEC: 5%)."""
+    """Growth of the restart limit per restart (paper: 5%)."""
     reuse_tree: bool = True
     """Keep the tree between rounds of Algorithm 1 (drop only nodes above the new bound)."""
     max_step_mm: float = Field(default=10.0, ge=0.0, le=10_000.0)

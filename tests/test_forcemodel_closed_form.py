@@ -1,8 +1,8 @@
 """Closed-form backward integration against independent references.
 
-References: 400-digit ``decimal`` evaluation of the SPEC formula, scipy ``solve_ivp`` of the
-ODE dn/ds = -mu f_c - mu kappa n, quadrature of the SPEC heterogeneous formula, and the
-physical limits SPEC section 2 names.
+References: 400-digit ``decimal`` evaluation of the closed form, scipy ``solve_ivp`` of the
+ODE dn/ds = -mu f_c - mu kappa n, quadrature of the heterogeneous formula, and the
+physical limits docs/science.md (force model) names.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from services.forcemodel.presets import get_preset
 
 
 def _decimal_step(n_end: float, length: float, k: float, mu: float, f_c: float) -> float:
-    """SPEC closed form in 400-digit decimal arithmetic (no cancellation issue)."""
+    """The closed form (docs/science.md) in 400-digit decimal arithmetic (no cancellation issue)."""
     getcontext().prec = 400  # k down to 1e-200 cancels ~200 digits
     n, ln, kk, m, fc = (Decimal(repr(v)) for v in (n_end, length, k, mu, f_c))
     if kk == 0:
@@ -137,7 +137,7 @@ def test_heterogeneous_path_matches_solve_ivp() -> None:
 
 
 def test_general_profile_matches_heterogeneous_quadrature_formula() -> None:
-    """SPEC: n(s) = A e^{-B(s)} - e^{-B(s)} int mu f_c e^{B} ds, B = int mu kappa ds."""
+    """docs/science.md: n(s) = A e^{-B(s)} - e^{-B(s)} int mu f_c e^{B} ds, B = int mu kappa ds."""
     length = 120.0
 
     def kappa(s: float) -> float:
@@ -216,7 +216,7 @@ def test_insertion_force_grows_exponentially_with_mu_k_length() -> None:
 
 
 def test_curvature_near_base_costs_more_fig_4c() -> None:
-    """SPEC Fig. 4c: same segments, reordered; curvature near the base has a higher peak."""
+    """Fig. 4c (docs/science.md): segments reordered; curvature near the base has a higher peak."""
     model = get_preset("shear-double")
     straight, curved = (60.0, 0.0), (40.0, model.kappa_max_per_mm)
     near_tip = SegmentPath.from_segments([straight, curved])
@@ -224,7 +224,7 @@ def test_curvature_near_base_costs_more_fig_4c() -> None:
     tip_cost = peak_normal_force(near_tip, model)
     base_cost = peak_normal_force(near_base, model)
 
-    # Independent hand computation (SPEC formula with math.exp) of both orders.
+    # Independent hand computation (closed form with math.exp) of both orders.
     k = model.kappa_max_per_mm
 
     def arc(n_end: float, mu: float, fc: float) -> float:

@@ -1,6 +1,6 @@
 """Double-parameter model: chain start rules at the 0.1 / 0.9 kappa_max thresholds.
 
-Expected values are hand-composed from the SPEC closed form (math.exp), chain by chain.
+Expected values are hand-composed from the closed form (docs/science.md) (math.exp), chain by chain.
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ def models(draw: st.DrawFn) -> FrictionModel:
 
 
 def reference_peak(segments: list[tuple[float, float]], model: FrictionModel) -> float:
-    """Independent pure-Python statement of SPEC section 2 (naive exp form)."""
+    """Independent pure-Python statement of docs/science.md, force model (naive exp form)."""
     chains = [("rot", model.pierce_force_rot_mN, model.mu_rot, model.f_c_rot_mN_per_mm)]
     if model.is_double:
         chains.append(

@@ -1,4 +1,4 @@
-"""Commanded robot runs: insertion-force curves and predicted shearing depth (SPEC section 3)."""
+"""Commanded robot runs: insertion-force curves and predicted shearing depth (docs/science.md)."""
 
 from __future__ import annotations
 

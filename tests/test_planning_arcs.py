@@ -1,4 +1,4 @@
-"""Arc geometry against closed forms (SPEC section 4, "Geometry facts")."""
+"""Arc geometry against closed forms (docs/science.md, "The ALG: backward RG-RRT")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Mesh anatomy: transbronchial start on an airway wall with an exemption (issue 8)."""
+"""Mesh anatomy: transbronchial start on an airway wall with an exemption (docs/geometry.md)."""
 
 from __future__ import annotations
 

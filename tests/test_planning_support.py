@@ -3,7 +3,7 @@
 Nothing here imports the planner's geometry, certification or the force model: arcs are
 rebuilt with Rodrigues' rotation about the binormal, sphere clearance is bounded from dense
 samples (distance is 1-Lipschitz along the arc), and the force cost is recomputed from the
-SPEC's closed-form step with its own two-chain bookkeeping.
+the closed-form step (docs/science.md) with its own two-chain bookkeeping.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def arc_state(
 def force_cost(
     lengths: list[float], curvatures: list[float], fr: dict[str, Any], kmax: float
 ) -> float:
-    """Peak k*n over a base->tip path, SPEC section 2 (two chains for double models)."""
+    """Peak k*n over a base->tip path, docs/science.md (two chains for double models)."""
 
     def step(n_end: float, length: float, k: float, mu: float, fc: float) -> float:
         if k == 0.0:

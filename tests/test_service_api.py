@@ -129,7 +129,7 @@ def test_force_profile_matches_closed_form(
     out = r.json()
     m = get_preset("force-single")
     mu, fc, fp, k, length = m.mu_rot, m.f_c_rot_mN_per_mm, m.pierce_force_rot_mN, 0.01, 30.0
-    n_arc_base = -fc / k + (fp + fc / k) * math.exp(mu * k * length)  # SPEC section 2
+    n_arc_base = -fc / k + (fp + fc / k) * math.exp(mu * k * length)  # docs/science.md, closed form
     assert out["max_normal_force_mN_per_mm"] == pytest.approx(k * n_arc_base, rel=1e-9)
     assert out["insertion_force_mN"] == pytest.approx(n_arc_base + mu * fc * 40.0, rel=1e-9)
     assert out["parameter_set"]["ref"] == "force-single/1"

@@ -129,7 +129,7 @@ def arc_solution(
 
 
 # Three solutions whose peak force strictly decreases: curvature moved away from the base
-# (SPEC 2: curvature near the base costs more) and then lowered.
+# (docs/science.md: curvature near the base costs more) and then lowered.
 SOLUTION_SEGMENTS: list[list[tuple[float, float]]] = [
     [(10.0, 0.0), (20.0, 0.02), (58.0, 0.0)],
     [(30.0, 0.0), (30.0, 0.015), (28.0, 0.0)],

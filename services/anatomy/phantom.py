@@ -109,7 +109,7 @@ _GAP_OTHER_TREE_MM = 1.0
 _GAP_TUMOUR_MM = 3.0
 _CENTROID_PULL = 0.55
 _MAX_BRANCH_COS = math.cos(math.radians(85.0))
-_NEEDLE_CENTRELINE_CLEARANCE_MM = 1.5  # 1 mm OD needle / 2 + 1 mm clearance (SPEC 5)
+_NEEDLE_CENTRELINE_CLEARANCE_MM = 1.5  # 1 mm OD needle / 2 + 1 mm clearance (docs/science.md)
 
 
 # ---------------------------------------------------------------- geometry helpers
@@ -1259,7 +1259,7 @@ class PercutaneousSite:
 
 @dataclass(frozen=True)
 class TransbronchialPose:
-    """A bronchoscope exit pose on the airway wall (issue 8)."""
+    """A bronchoscope exit pose on the airway wall (docs/geometry.md, the entry structure)."""
 
     position_mm: FloatArray
     direction: FloatArray

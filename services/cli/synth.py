@@ -1,4 +1,4 @@
-"""``capstan synth``: write a synthetic fitting dataset (SPEC section 5 protocol) to a file.
+"""``capstan synth``: write a synthetic fitting dataset (docs/science.md, fitting) to a file.
 
 The output is the upload format of ``POST /v1/datasets`` (JSON) or ``/v1/datasets/csv``
 (CSV long table); the JSON carries the true parameters in ``provenance``. Same seed, same

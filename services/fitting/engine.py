@@ -6,9 +6,9 @@ segments, the extended paths, sample offsets) is built once in :class:`RunBatch`
 each prediction is one compiled loop over all runs calling the force model's own kernels
 (:mod:`services.forcemodel.kernels`), so the fit and the planner share one definition:
 
-* F_ins(d) (SPEC 3a): n(0) of the shape truncated at d, one chain with the parameters of
+* F_ins(d) (docs/science.md): n(0) of the shape truncated at d, one chain with the parameters of
   the tip segment's rotation state (``insertion_force_curve_kernel``);
-* shear depth (SPEC 3b): earliest d where the model's planner cost (two chains for a
+* shear depth (docs/science.md): earliest d where the model's planner cost (two chains for a
   double model) of the truncated shape exceeds f_shear (``shear_depth_kernel``: exact
   segment search, then bisection to ``SHEAR_TOL_MM`` inside the segment, far below any
   finite-difference step the fitter takes).

@@ -1,4 +1,4 @@
-"""Fitting the friction model to needle runs (SPEC section 3).
+"""Fitting the friction model to needle runs (docs/science.md, fitting).
 
 Four methods: Force-Single / Force-Double (least squares on the insertion force F_ins)
 and Shear-Single / Shear-Double (least squares on the shearing depth with f_shear fixed,
@@ -29,7 +29,7 @@ chain begins), so the shear fits use a coarse relative finite-difference step
 (``diff_step`` 1e-3 in theta) and several deterministic starts.
 
 For F_ins fits, f_shear is estimated afterwards as the mean over the fitted sheared runs
-of the model's peak f_perp at their labelled shear depths (SPEC).
+of the model's peak f_perp at their labelled shear depths (docs/science.md, fitting).
 """
 
 from __future__ import annotations

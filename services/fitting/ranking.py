@@ -1,4 +1,4 @@
-"""Similarity-weighted Kendall tau (tau_D, SPEC section 3) and its permutation p-value.
+"""Similarity-weighted Kendall tau (tau_D, docs/science.md) and its permutation p-value.
 
 Definition used here, for runs with actual shear depths a_i and predicted depths p_i:
 

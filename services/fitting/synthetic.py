@@ -1,4 +1,4 @@
-"""Synthetic needle-robot runs from known parameters (SPEC section 5, physical needle).
+"""Synthetic needle-robot runs from known parameters (docs/science.md, fitting).
 
 Why: fits and rankings can only be checked end to end against data whose true parameters
 are known. The generator mimics the paper's protocol: a 165 mm nitinol needle inserted at
@@ -34,7 +34,7 @@ def _default_model() -> FrictionModel:
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """How to simulate a dataset. Defaults follow SPEC section 5."""
+    """How to simulate a dataset. Defaults follow the paper (docs/science.md, fitting)."""
 
     n_runs: int = 35
     seed: int = 0

@@ -1,4 +1,4 @@
-"""Shaft-to-tissue force model (SPEC section 2): pure numpy/numba, no I/O."""
+"""Shaft-to-tissue force model (docs/science.md, force model): pure numpy/numba, no I/O."""
 
 from services.forcemodel.evaluate import (
     ForceEvaluation,

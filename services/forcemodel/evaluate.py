@@ -1,4 +1,4 @@
-"""Whole-path force evaluation, insertion-force curves, shear depth (SPEC sections 2-3).
+"""Whole-path force evaluation, insertion-force curves, shear depth (docs/science.md).
 
 Thin numpy wrappers around :mod:`services.forcemodel.kernels`; the numbers come from the
 same compiled update rule the planner uses incrementally.
@@ -180,7 +180,7 @@ def insertion_force_curve(
     model: FrictionModel,
     depths_mm: Sequence[float] | np.ndarray,
 ) -> np.ndarray:
-    """Predicted axial insertion force F_ins (mN) at each insertion depth (SPEC section 3a).
+    """Predicted axial insertion force F_ins (mN) at each insertion depth (docs/science.md).
 
     At depth d the shape is the run path truncated at d, and one chain covers the whole
     inserted shape with the parameters of the tip segment's rotation state at d
@@ -218,7 +218,7 @@ def shear_depth(
     tol_mm: float = 1e-10,
 ) -> float | None:
     """Earliest insertion depth (mm) at which the peak f_perp of the inserted shape exceeds
-    f_shear (SPEC section 3b), or None if the run never reaches it.
+    f_shear (docs/science.md, fitting), or None if the run never reaches it.
 
     The cost is the model's planner cost (two chains for a double model) of the shape
     truncated at that depth. ``f_shear_mN_per_mm`` defaults to the model's threshold.
@@ -261,7 +261,7 @@ def general_profile(
 ) -> GeneralProfile:
     """Integrate dn/ds = -mu f_c - mu kappa n backward from n(L) = F_p with scipy.
 
-    The general (heterogeneous) model of SPEC section 2 for arbitrary mu(s), f_c(s),
+    The general (heterogeneous) model of docs/science.md (force model) for arbitrary mu(s), f_c(s),
     kappa(s); used to cross-check the closed form. ``breakpoints_mm`` are arc lengths
     where the functions may jump: integration restarts there and each piece evaluates the
     functions strictly inside itself, so piecewise-constant inputs are integrated exactly

@@ -1,4 +1,4 @@
-"""Compiled (numba) kernels of the shaft-to-tissue force model (SPEC section 2).
+"""Compiled (numba) kernels of the shaft-to-tissue force model (docs/science.md, force model).
 
 Everything here takes plain floats and float64 arrays so the planner can call it from its
 own ``@njit`` code. The incremental update (:func:`extend_chain_state`) and the whole-path
@@ -64,7 +64,7 @@ def step_axial_force(
     mu: float,
     f_c_mN_per_mm: float,
 ) -> float:
-    """Axial force at a segment's proximal end from its distal-end value (SPEC closed form).
+    """Axial force at a segment's proximal end from its distal-end value (docs/science.md).
 
     k > 0: n_start = -f_c/k + (n_end + f_c/k) exp(mu k l), written as
     n_end + n_end*expm1(x) + mu f_c l * expm1(x)/x with x = mu k l, which is exact in

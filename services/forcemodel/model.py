@@ -1,4 +1,4 @@
-"""Friction model parameters (SPEC section 2, "Friction models")."""
+"""Friction model parameters (docs/science.md, single and double models)."""
 
 from __future__ import annotations
 

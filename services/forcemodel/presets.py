@@ -1,4 +1,4 @@
-"""The paper's fitted parameter sets (SPEC Table 1), by name.
+"""The paper's fitted parameter sets (Table 1; docs/science.md, presets), by name.
 
 The table gives the products mu * f_c; f_c is derived per chain as (mu f_c) / mu.
 """

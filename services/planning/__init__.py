@@ -1,4 +1,4 @@
-"""Force-aware steerable-needle planning (SPEC section 4): no HTTP, no Redis.
+"""Force-aware steerable-needle planning (docs/science.md, planner): no HTTP, no Redis.
 
 Entry point: :func:`services.planning.anytime.run_anytime`. Call :func:`warmup` once at
 worker start so no job pays numba compilation (kernels are also cached on disk).

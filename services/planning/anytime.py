@@ -1,4 +1,4 @@
-"""Algorithm 1 (anytime bottleneck planner, SPEC section 4) around a bounded ALG.
+"""Algorithm 1 (anytime bottleneck planner, docs/science.md, planner) around a bounded ALG.
 
     c_max = inf
     while time allows:

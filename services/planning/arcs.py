@@ -1,4 +1,4 @@
-"""Constant-curvature arc geometry (SPEC section 4, "Geometry facts").
+"""Constant-curvature arc geometry (docs/science.md, "The ALG: backward RG-RRT").
 
 An arc is (p, t, n, k, L): start point p, unit start tangent t, unit bend direction n
 (perpendicular to t, toward the centre of curvature; zero vector when k = 0), curvature

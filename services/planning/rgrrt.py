@@ -1,6 +1,6 @@
 """Backward reachability-guided RRT (RG-RRT) with a bottleneck-cost bound, compiled with numba.
 
-The tree is rooted at the target pose and grows toward the insertion site (SPEC section 4):
+The tree is rooted at the target pose and grows toward the insertion site (docs/science.md):
 each new edge is a *proximal* segment of the eventual insertion, so the force-model chain
 state of a new node follows from its parent's in O(1) (``extend_chain_state``). The path
 found is reversed into an insertion plan base -> tip.

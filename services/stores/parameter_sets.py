@@ -15,7 +15,7 @@ so a planning job must be able to name *one* exact, never-changing record.
 * Deprecation is the only mutable state; it is kept beside the record, hides the version
   from name resolution and listings, and is refused while an alias points to it. Nothing
   is ever deleted, so a job that references a version can always read it.
-* The four literature presets (SPEC Table 1) live in a shared scope readable by every
+* The four literature presets (docs/science.md, presets) live in a shared scope readable by every
   tenant, seeded idempotently as version 1 of their names, with alias ``default`` ->
   ``shear-double/1`` (the paper's planning model). A tenant alias of the same name
   overrides the shared one; tenants cannot create versions under preset names.
