@@ -3,7 +3,8 @@
 Both apps get the same: problem+json handlers, request IDs + structured access logs (no bodies,
 no file names, no free text), a request-body cap that also covers chunked uploads, Redis
 clients on ``app.state`` (``redis`` sync text, ``redis_bin`` sync bytes, ``aredis`` asyncio
-text), and ``/healthz`` + ``/readyz``.
+text), the probes ``/livez`` (alias ``/healthz``) + ``/readyz``, ``/metrics`` and
+``/v1/admin/workers``.
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ from typing import Any
 import structlog
 from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.responses import JSONResponse
+from redis.exceptions import RedisError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from api.metrics import OPERATIONS_TAG, ApiMetrics, MetricsMiddleware, metrics_router
 from api.problems import (
     PROBLEM_KINDS,
     PROBLEM_MEDIA_TYPE,
@@ -37,9 +40,9 @@ from api.problems import (
     unhandled_exception_response,
 )
 from services.settings import Settings, get_settings
+from services.stores.health import probe_writable
 from services.stores.keys import get_keys
 from services.stores.redis_conn import get_redis, make_async_redis
-from services.stores.workers import live_workers_async
 
 _logging_configured = False
 
@@ -281,45 +284,53 @@ class RequestContextMiddleware:
 HEALTH_TAG = {"name": "health", "description": "Liveness and readiness probes (no API key)."}
 
 
-def health_router(ready_queues: Sequence[str]) -> APIRouter:
-    """``/healthz``: the process answers. ``/readyz``: Redis answers and a live worker
-    consumes each of ``ready_queues`` (worker heartbeats, see services/stores/workers.py)."""
+def health_router() -> APIRouter:
+    """``/livez`` (and ``/healthz``, the same check under its older name): the process answers;
+    nothing else is checked, so a Redis outage never restarts a healthy API.
+
+    ``/readyz``: this API can serve, i.e. Redis answers and accepts a write. Workers are not
+    checked: jobs wait in the queue while none is alive, and an API taken out of rotation for
+    that would only turn queued jobs into connection errors. Worker health is
+    ``GET /v1/admin/workers`` and the ``capstan_workers_alive`` metric."""
     router = APIRouter(tags=[HEALTH_TAG["name"]])
 
-    @router.get("/healthz", summary="Liveness: the process is up", operation_id="getLiveness")
+    @router.get("/livez", summary="Liveness: the process is up", operation_id="getLiveness")
+    async def livez() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @router.get(
+        "/healthz",
+        summary="Liveness under its older name (same as /livez)",
+        operation_id="getHealth",
+    )
     async def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
     @router.get(
         "/readyz",
         operation_id="getReadiness",
-        summary="Readiness: Redis and a worker for each queue are reachable",
+        summary="Readiness: Redis is reachable and accepts writes (workers are not checked)",
         responses=problem_responses(503),
     )
     async def readyz(request: Request) -> JSONResponse:
-        settings: Settings = request.app.state.settings
         checks: dict[str, str] = {}
         try:
             await request.app.state.aredis.ping()
+            checks["redis"] = "reachable"
+            await probe_writable(request.app.state.aredis, request.app.state.keys)
             checks["redis"] = "ok"
-            workers = await live_workers_async(
-                request.app.state.aredis, request.app.state.keys, settings.worker_heartbeat_ttl_s
-            )
-            for q in ready_queues:
-                n = sum(1 for qs in workers.values() if q in qs)
-                checks[f"workers:{q}"] = f"{n} alive" if n else "none alive"
         except Exception as exc:
-            if not is_outage(exc):
+            if not (is_outage(exc) or isinstance(exc, RedisError)):
                 raise
-            checks["redis"] = "unreachable"
-        ready = checks.get("redis") == "ok" and all(
-            not v.startswith("none") for k, v in checks.items() if k.startswith("workers:")
-        )
-        if ready:
+            if checks.get("redis") == "reachable":
+                checks["redis"] = f"refuses writes ({type(exc).__name__})"
+            else:
+                checks["redis"] = "unreachable"
+        if checks["redis"] == "ok":
             return JSONResponse({"status": "ready", "checks": checks})
         return problem_response(
             "service-unavailable",
-            "not ready: " + ", ".join(f"{k} {v}" for k, v in checks.items() if v != "ok"),
+            f"not ready: redis {checks['redis']}",
             headers={"Retry-After": "2"},
             checks=checks,
         )
@@ -458,13 +469,15 @@ def create_service_app(
     description: str,
     version: str,
     routers: Iterable[APIRouter],
-    ready_queues: Sequence[str],
+    queues: Sequence[str],
     settings: Settings | None = None,
     openapi_tags: Sequence[dict[str, str]] = (),
     startup_imports: Sequence[str] = (),
 ) -> FastAPI:
     """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix and one
-    tag each, described in ``openapi_tags`` (the health probes' tag is added here)."""
+    tag each, described in ``openapi_tags`` (the probes' and operations' tags are added here).
+    ``queues`` are the Celery queues this API feeds: their depth and live workers are in its
+    ``/metrics``."""
     s = settings or get_settings()
     configure_logging(s.log_level)
 
@@ -494,7 +507,7 @@ def create_service_app(
         docs_url="/docs",
         redoc_url=None,
         dependencies=[Depends(reject_unknown_query_parameters)],
-        openapi_tags=[*openapi_tags, HEALTH_TAG],
+        openapi_tags=[*openapi_tags, HEALTH_TAG, OPERATIONS_TAG],
     )
     app.state.settings = s
     app.state.query_names = {}
@@ -502,14 +515,19 @@ def create_service_app(
     app.state.redis = get_redis(s)
     app.state.redis_bin = get_redis(s, binary=True)
     install_problem_handlers(app)
-    app.include_router(health_router(ready_queues))
-    for r in routers:
+    app.state.metrics = ApiMetrics(queues)
+    app.include_router(health_router())
+    app.include_router(metrics_router(s))
+    from api.routers import admin
+
+    for r in (*routers, admin.router):
         app.include_router(r)
     _document_common_responses(app)
     # Outermost first: request id wraps the body cap, so 413s carry an id too; the security
     # headers wrap both, so every response (500s answered by the request-id layer included)
-    # gets them.
+    # gets them; the metrics wrap everything, so they count the status the client got.
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
     app.add_middleware(RequestContextMiddleware)
     app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     return app

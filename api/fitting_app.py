@@ -44,7 +44,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         version="1.0.0",
         routers=_routers(),
-        ready_queues=("fitting",),
+        queues=("fitting",),
         settings=settings,
         openapi_tags=[*TAGS, AUDIT_TAG],
     )

@@ -73,6 +73,23 @@ class Settings(BaseSettings):
     page_limit_max: int = Field(default=500, ge=1)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
+    # --- Observability -------------------------------------------------------------------------
+    metrics_require_admin: bool = Field(
+        default=False,
+        description="/metrics needs an API key with the `admin` scope; off by default because "
+        "Prometheus scrapes from inside the cluster and the exposition holds no patient data "
+        "(counts and timings by route template, queue and objective only)",
+    )
+    worker_metrics_port: int | None = Field(
+        default=None,
+        ge=1,
+        le=65535,
+        description="port of a worker's Prometheus exporter (its main process); unset = none",
+    )
+    worker_metrics_host: str = Field(
+        default="127.0.0.1", description="address the worker's exporter binds to"
+    )
+
     # --- Security ------------------------------------------------------------------------------
     auth_disabled: bool = Field(
         default=False,

@@ -222,7 +222,7 @@ def test_security_says_which_operations_need_a_key(
             else:
                 assert op["security"] == [{"apiKey": []}], (service, method, path)
                 assert r.status_code == 401, (service, method, path, r.status_code)
-    assert {"/healthz", "/readyz", "/v1/plans/{plan_id}/viewer"} <= public
+    assert {"/livez", "/healthz", "/readyz", "/metrics", "/v1/plans/{plan_id}/viewer"} <= public
 
 
 def _query_names(op: Doc) -> set[str]:

@@ -38,8 +38,10 @@ SCOPES = ("plans:read", "plans:write", "anatomies:write", "models:read", "models
 
 # Routes that answer without a key, and why:
 PUBLIC = {
-    ("GET", "/healthz"),  # liveness probe (the issue's one exemption)
+    ("GET", "/livez"),  # liveness probe
+    ("GET", "/healthz"),  # liveness probe under its older name
     ("GET", "/readyz"),  # readiness probe for orchestrators: reports only ok / not ready
+    ("GET", "/metrics"),  # Prometheus scrape (CAPSTAN_METRICS_REQUIRE_ADMIN turns a key on)
     ("GET", "/v1/plans/{plan_id}/viewer"),  # static HTML shell, no data: a browser cannot
     ("GET", "/v1/force-profiles/viewer"),  # send Bearer on navigation; its fetches do
 }
@@ -61,6 +63,7 @@ EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("GET", "/v1/plans/{plan_id}/scene"): "plans:read",
     ("POST", "/v1/force-profiles"): "models:read",
     ("GET", "/v1/audit"): "admin",
+    ("GET", "/v1/admin/workers"): "admin",
     ("POST", "/v1/datasets"): "models:write",
     ("POST", "/v1/datasets/csv"): "models:write",
     ("GET", "/v1/datasets"): "models:read",

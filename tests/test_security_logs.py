@@ -244,9 +244,7 @@ def create_failing_app() -> FastAPI:
 
         return StreamingResponse(body(), media_type="application/json")
 
-    return create_service_app(
-        title="t", description="d", version="0", routers=[router], ready_queues=()
-    )
+    return create_service_app(title="t", description="d", version="0", routers=[router], queues=())
 
 
 def test_uvicorn_exception_log_is_redacted(start_api: Callable[..., ServiceProc]) -> None:

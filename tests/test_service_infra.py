@@ -115,7 +115,7 @@ def _demo_app(settings: Settings) -> TestClient:
         description="d",
         version="0",
         routers=[router],
-        ready_queues=("planning",),
+        queues=("planning",),
         settings=settings,
     )
     return TestClient(app, raise_server_exceptions=False)

@@ -23,6 +23,7 @@ from kombu import Queue
 from services.settings import get_settings
 from services.stores import workers as worker_store
 from services.stores.keys import get_keys
+from worker import metrics as worker_metrics
 
 PLANNING_QUEUE = "planning"
 UNENQUEUED_GRACE_S = 30.0
@@ -68,7 +69,7 @@ def make_celery() -> Celery:
         broker_connection_retry_on_startup=True,
         broker_transport_options={
             "visibility_timeout": s.visibility_timeout_s,
-            "global_keyprefix": f"{s.key_prefix}:celery:",
+            "global_keyprefix": get_keys().broker_prefix(),
             "socket_timeout": s.redis_socket_timeout_s,
             "socket_connect_timeout": s.redis_socket_timeout_s,
             "retry_on_timeout": True,
@@ -176,7 +177,9 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
         f"{getattr(sender, 'hostname', None) or 'celery@' + socket.gethostname()}:{os.getpid()}"
     )
     # Before the pool forks: prefork children inherit the compiled kernels (all but the
-    # anatomy kernels, which start a thread pool; the children warm those themselves).
+    # anatomy kernels, which start a thread pool; the children warm those themselves) and
+    # the metrics' multiprocess directory.
+    worker_metrics.setup(get_settings())
     warmup_numerics(meshes=False)
 
 
@@ -233,6 +236,7 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     global _heartbeat_thread
     _heartbeat_thread = threading.Thread(target=loop, name="capstan-heartbeat", daemon=True)
     _heartbeat_thread.start()
+    worker_metrics.serve(s)
     log.info("worker ready: %s queues=%s", hostname, ",".join(queues))
 
 
@@ -312,3 +316,4 @@ def _on_worker_shutdown(**_: Any) -> None:
     _heartbeat_stop.set()
     if _heartbeat_thread is not None:
         _heartbeat_thread.join(timeout=5)
+    worker_metrics.shutdown()

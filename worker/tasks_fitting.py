@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any
 
 from celery import signals
@@ -20,6 +21,7 @@ from services.stores import audit
 from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
 from services.stores.parameter_sets import ParameterSetRegistry
+from worker import metrics
 from worker.celery_app import FITTING_QUEUE, celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.fitting")
@@ -47,6 +49,8 @@ def run_fit(tenant: str, job_id: str) -> str:
 
     drain_key = keys.worker_draining(worker_id())
     lease = _LeaseKeeper(jobs, tenant, job_id, s.job_lease_s)
+    t0 = time.monotonic()
+    outcome = "handed-back"
     try:
         outcome = execute_fit_job(
             tenant,
@@ -61,16 +65,19 @@ def run_fit(tenant: str, job_id: str) -> str:
             on_started=lease.start,
         )
     except SoftTimeLimitExceeded:
+        outcome, lease.failure_reason = "failed", "time_limit_backstop"
         job = jobs.get(tenant, job_id)
         jobs.fail(tenant, job_id, str(job.attempts), "time-limit", "stopped by the worker backstop")
         return "failed"
     except Exception as exc:
         log.exception("fit job failed")
+        outcome, lease.failure_reason = "failed", "internal_error"
         job = jobs.get(tenant, job_id)
         jobs.fail(tenant, job_id, str(job.attempts), "internal-error", type(exc).__name__)
         return "failed"
     finally:
         lease.stop()
+        _count_fit(lease, outcome, time.monotonic() - t0)
     if outcome == HANDED_BACK:
         # warm shutdown (SIGTERM): the message goes back to the queue for another worker
         raise Reject("worker shutting down; fit handed back", requeue=True)
@@ -91,13 +98,19 @@ class _LeaseKeeper:
         self.lease_s = lease_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.attempt: str | None = None
+        """The attempt this delivery started (None: it started none)."""
+        self.failure_reason = ""
 
     def start(self, attempt: str) -> None:
+        self.attempt = attempt
+
         def loop() -> None:
             while not self._stop.wait(min(1.0, self.lease_s / 4)):
                 try:
                     if not self.jobs.renew_lease(self.tenant, self.job_id, attempt, self.lease_s):
                         return  # finished or superseded: nothing left to hold
+                    metrics.lease_renewed("fit")
                 except Exception as exc:  # Redis restarting: keep trying while the fit runs
                     log.warning("fit lease renewal failed: %s", type(exc).__name__)
 
@@ -108,6 +121,19 @@ class _LeaseKeeper:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
+
+
+def _count_fit(lease: _LeaseKeeper, outcome: str, duration_s: float) -> None:
+    """Metrics of one delivery (worker/metrics.py)."""
+    if outcome == "leased":
+        metrics.duplicate_delivery("fit")
+    if lease.attempt is None:
+        return  # not started here: missing, terminal, leased or exhausted
+    if int(lease.attempt) > 1:
+        metrics.redelivered("fit")
+    metrics.fit_finished(outcome, duration_s)
+    if outcome == "failed":
+        metrics.failed("fit", lease.failure_reason or "fit_failed")
 
 
 def _audit_created_parameter_set(jobs: FitJobStore, tenant: str, job_id: str) -> None:

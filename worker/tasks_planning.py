@@ -25,6 +25,7 @@ from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
 from services.stores.plans import PlanStore
 from services.stores.prepared import LocalPreparedCache, PreparedStore
+from worker import metrics
 from worker.celery_app import celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.planning")
@@ -113,6 +114,14 @@ def _build_and_store(
 def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
     """Off the request path: parse the stored meshes, prepare them for planning (distance
     grid + exact triangle hierarchy) and store the result where every worker finds it."""
+    t0 = time.monotonic()
+    status = _prepare(tenant, anatomy_id)
+    if status != "skipped":
+        metrics.preparation_finished(status, time.monotonic() - t0)
+    return status
+
+
+def _prepare(tenant: str, anatomy_id: str) -> str:
     from services.anatomy.ingest import MeshValidationError
     from services.anatomy.prepared import prepare_anatomy as prepare
     from services.anatomy.prepared import to_bytes
@@ -129,10 +138,12 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
         fields = prepared_store()
         fields.put(tenant, anatomy_id, params.key(anatomy.content_hash), data)
     except MeshValidationError as exc:
+        metrics.failed("anatomy_preparation", "mesh_invalid")
         store.set_status(tenant, anatomy_id, "failed", error=exc.message)
         return "failed"
     except Exception as exc:
         log.exception("anatomy preparation failed")
+        metrics.failed("anatomy_preparation", "internal_error")
         store.set_status(
             tenant, anatomy_id, "failed", error=f"internal error ({type(exc).__name__})"
         )
@@ -177,6 +188,7 @@ class PlanJob:
         self.prior_s = 0.0
         self.objective = "force"
         self.last_elapsed_s = 0.0
+        self.failure_reason = ""
 
     def _watch(self) -> None:
         """Poll cancel flag, fencing token and the worker's drain flag (one round trip)."""
@@ -194,6 +206,8 @@ class PlanJob:
             except Exception as exc:  # Redis restarting: keep planning, retry
                 log.warning("cancel poll failed: %s", type(exc).__name__)
                 continue
+            if renew is not None:
+                metrics.lease_renewed("plan")
             self.flags.cancel = self.flags.cancel or cancel
             self.flags.draining = self.flags.draining or drain
             if attempt is not None and attempt != str(self.attempt):
@@ -220,6 +234,8 @@ class PlanJob:
         )
         if code == 1:
             self.next_seq = seq + 1
+            if seq == 0:
+                metrics.first_solution(self.objective, sol.found_at_s)
         elif code == -1:
             self.flags.superseded = True
         elif code == -3:  # cannot happen with fencing; resynchronise rather than overwrite
@@ -243,6 +259,26 @@ class PlanJob:
             self.flags.superseded = True
 
     def run(self) -> str:
+        """One delivery, timed and counted (worker/metrics.py); a hand-back re-raises."""
+        t0 = time.monotonic()
+        status = "handed_back"
+        try:
+            status = self._run()
+            return status
+        except Reject:
+            raise
+        except BaseException:
+            status, self.failure_reason = "failed", "worker_error"
+            raise
+        finally:
+            if self.attempt:  # this delivery ran the job
+                metrics.plan_finished(self.objective, status, time.monotonic() - t0, self.next_seq)
+            if status == "exhausted":
+                metrics.failed("plan", "attempts_exhausted")
+            elif status == "failed":
+                metrics.failed("plan", self.failure_reason or "planner_failed")
+
+    def _run(self) -> str:
         from services.planning.anytime import InvalidProblemError, run_anytime
 
         plan = self.store.get(self.tenant, self.plan_id)
@@ -259,6 +295,9 @@ class PlanJob:
         )
         if started.outcome == "leased":
             log.info("plan %s runs elsewhere under a live lease: duplicate delivery", self.plan_id)
+            metrics.duplicate_delivery("plan")
+        elif started.outcome == "run" and started.attempt > 1:
+            metrics.redelivered("plan")
         if started.outcome != "run":
             return started.outcome
         self.attempt = started.attempt
@@ -304,16 +343,20 @@ class PlanJob:
                 certifier=certifier,
             )
         except InvalidProblemError as exc:
+            self.failure_reason = "invalid_problem"
             finish("failed", f"the problem cannot be planned: {exc.message}")
             return "failed"
         except SoftTimeLimitExceeded:
+            self.failure_reason = "time_limit_backstop"
             finish("failed", "stopped by the worker's time-limit backstop (solutions are kept)")
             return "failed"
         except LookupError as exc:
+            self.failure_reason = "anatomy_missing"
             finish("failed", str(exc))
             return "failed"
         except Exception as exc:
             log.exception("planning job failed")
+            self.failure_reason = "internal_error"
             finish(
                 "failed", f"internal error ({type(exc).__name__}); solutions found so far are kept"
             )

@@ -19,6 +19,9 @@ _ID_RE = re.compile(r"^[a-z]{2,4}_[0-9a-f]{16,40}$")
 _TOKEN_RE = re.compile(r"^[A-Za-z0-9_.:/@=+-]{1,200}$")
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 
+_BROKER_PRIORITY_STEPS = (0, 3, 6, 9)
+"""kombu's default priority steps for the Redis transport."""
+
 ID_PREFIXES = {
     "plan": "pln",
     "anatomy": "ana",
@@ -279,6 +282,20 @@ class RedisKeys:
     def worker_queues(self, hostname: str) -> str:
         """String: comma-separated queues the worker consumes (readiness per queue)."""
         return f"{self.p}:worker:{_token(hostname)}:queues"
+
+    def broker_prefix(self) -> str:
+        """Prefix of every key of the Celery broker (kombu's ``global_keyprefix``)."""
+        return f"{self.p}:celery:"
+
+    def broker_queue_lists(self, queue: str) -> list[str]:
+        """The lists holding a queue's waiting messages: kombu's Redis transport keeps one per
+        priority step (the plain name for priority 0, ``name\\x06\\x16<n>`` for the others)."""
+        name = self.broker_prefix() + _token(queue)
+        return [name, *(f"{name}\x06\x16{step}" for step in _BROKER_PRIORITY_STEPS[1:])]
+
+    def readiness_probe(self) -> str:
+        """Short-lived string an API writes to prove Redis accepts writes (``/readyz``)."""
+        return f"{self.p}:probe:ready"
 
 
 @lru_cache(maxsize=4)

@@ -1,5 +1,6 @@
-"""Worker heartbeats: how /readyz knows a worker consumes a queue without a broadcast ping
-(a busy solo/prefork worker may not answer `celery inspect ping` in time)."""
+"""Worker heartbeats: how the worker health check, ``GET /v1/admin/workers`` and the
+``capstan_workers_alive`` metric know a worker consumes a queue without a broadcast ping (a
+busy solo/prefork worker may not answer `celery inspect ping` in time)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ from collections.abc import Iterable
 from typing import Any
 
 import redis
-import redis.asyncio as aredis
 
 from services.stores.keys import RedisKeys
 
@@ -36,17 +36,6 @@ def live_workers(client: redis.Redis, keys: RedisKeys, ttl_s: float) -> dict[str
     if not hosts:
         return {}
     return _pair(hosts, client.mget([keys.worker_queues(h) for h in hosts]))
-
-
-async def live_workers_async(
-    client: aredis.Redis, keys: RedisKeys, ttl_s: float
-) -> dict[str, set[str]]:
-    hosts: list[str] = await client.zrangebyscore(  # type: ignore[assignment]
-        keys.worker_heartbeats(), time.time() - ttl_s, "+inf"
-    )
-    if not hosts:
-        return {}
-    return _pair(hosts, await client.mget([keys.worker_queues(h) for h in hosts]))
 
 
 def _pair(hosts: list[str], queues: Any) -> dict[str, set[str]]:
