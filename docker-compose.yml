@@ -12,6 +12,15 @@ x-capstan-env: &capstan-env
   CAPSTAN_MAX_QUEUED_JOBS_PER_TENANT: "200"
   CAPSTAN_RATE_LIMIT_PER_MINUTE: "1200"
   CAPSTAN_AUTH_FAILURES_PER_MINUTE: "300"
+  # /metrics of the APIs answers without a key (Prometheus scrapes inside this network);
+  # "true" makes it need an admin key.
+  CAPSTAN_METRICS_REQUIRE_ADMIN: "false"
+
+# Workers: the same, plus their Prometheus exporter (not published; scraped in this network).
+x-capstan-worker-env: &capstan-worker-env
+  <<: *capstan-env
+  CAPSTAN_WORKER_METRICS_PORT: "9102"
+  CAPSTAN_WORKER_METRICS_HOST: 0.0.0.0
 
 x-capstan-service: &capstan-service
   build: .
@@ -52,7 +61,7 @@ services:
     ports:
       - "8000:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/healthz', timeout=2).raise_for_status()"]
+      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/livez', timeout=2).raise_for_status()"]
       interval: 10s
       timeout: 5s
       retries: 5
@@ -63,7 +72,7 @@ services:
     ports:
       - "8001:8001"
     healthcheck:
-      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8001/healthz', timeout=2).raise_for_status()"]
+      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8001/livez', timeout=2).raise_for_status()"]
       interval: 10s
       timeout: 5s
       retries: 5
@@ -71,6 +80,7 @@ services:
   worker-planning:
     <<: *capstan-service
     command: ["celery", "-A", "worker.celery_app", "worker", "-Q", "planning", "-c", "2", "-n", "planning@%h", "--without-gossip", "--without-mingle", "-l", "info"]
+    environment: *capstan-worker-env
     stop_grace_period: 30s
     healthcheck:
       test: ["CMD", "python", "-m", "worker.healthcheck", "planning"]
@@ -82,6 +92,7 @@ services:
   worker-fitting:
     <<: *capstan-service
     command: ["celery", "-A", "worker.celery_app", "worker", "-Q", "fitting", "-c", "1", "-n", "fitting@%h", "--without-gossip", "--without-mingle", "-l", "info"]
+    environment: *capstan-worker-env
     stop_grace_period: 30s
     healthcheck:
       test: ["CMD", "python", "-m", "worker.healthcheck", "fitting"]

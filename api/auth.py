@@ -3,7 +3,9 @@ authentications: the single place every route goes through.
 
 Routes declare ``principal: Principal = Depends(require("plans:write"))`` and pass
 ``principal.tenant`` to the stores, whose keys contain the tenant, so another hospital's IDs are
-simply not found (404, never 403). ``/healthz`` is the only unauthenticated route.
+simply not found (404, never 403). Only the probes, ``/metrics`` (unless
+``CAPSTAN_METRICS_REQUIRE_ADMIN``), ``/openapi.json`` and the viewer page shells answer without
+a key.
 """
 
 from __future__ import annotations
