@@ -168,10 +168,10 @@ def test_metrics_can_require_an_admin_key(
 @pytest.fixture(scope="module")
 def worker_run(
     apis: dict[str, str], start_worker: Callable[..., Any], private_redis: EmbeddedRedis
-) -> dict[str, str]:
+) -> dict[str, Any]:
     """A worker with its exporter on; one short plan through it. -> the expositions."""
     port = _free_port()
-    start_worker(
+    proc = start_worker(
         queues=("planning", "fitting"),
         env={"REDIS_URL": private_redis.url, "CAPSTAN_WORKER_METRICS_PORT": str(port)},
     )
@@ -213,10 +213,11 @@ def worker_run(
         "fitting": httpx.get(apis["fitting"] + "/metrics").text,
         "workers": workers.text,
         "solutions": str(plan["solution_count"]),
+        "proc": proc,
     }
 
 
-def test_worker_metrics_show_the_job(worker_run: dict[str, str]) -> None:
+def test_worker_metrics_show_the_job(worker_run: dict[str, Any]) -> None:
     text = worker_run["worker"]
     length = {"objective": "length"}
     assert _value(text, "capstan_plan_duration_seconds_count", **length, status="succeeded") == 1
@@ -230,7 +231,7 @@ def test_worker_metrics_show_the_job(worker_run: dict[str, str]) -> None:
     assert _value(text, "capstan_job_failures_total", kind="plan", reason="internal_error") == 0
 
 
-def test_worker_health_is_an_admin_route_and_a_metric(worker_run: dict[str, str]) -> None:
+def test_worker_health_is_an_admin_route_and_a_metric(worker_run: dict[str, Any]) -> None:
     report = json.loads(worker_run["workers"])
     assert len(report["workers"]) == 1, report
     assert set(report["workers"][0]["queues"]) == {"planning", "fitting"}
@@ -243,7 +244,7 @@ def test_worker_health_is_an_admin_route_and_a_metric(worker_run: dict[str, str]
     assert _value(worker_run["fitting"], "capstan_workers_alive", queue="fitting") == 1
 
 
-def test_grafana_dashboard_queries_only_exposed_metrics(worker_run: dict[str, str]) -> None:
+def test_grafana_dashboard_queries_only_exposed_metrics(worker_run: dict[str, Any]) -> None:
     dashboard = json.loads(DASHBOARD.read_text())
     exprs = [
         t["expr"] for panel in dashboard["panels"] for t in panel.get("targets", ()) if "expr" in t
@@ -263,3 +264,75 @@ def test_scrape_config_is_yaml_naming_every_target() -> None:
         assert job.get("metrics_path", "/metrics") == "/metrics"
         targets = [t for sc in job["static_configs"] for t in sc["targets"]]
         assert targets and all(re.fullmatch(r"[\w.-]+:\d+", t) for t in targets), targets
+
+
+def test_a_second_delivery_under_a_live_lease_counts_as_a_duplicate(
+    apis: dict[str, str],
+    start_worker: Callable[..., Any],
+    private_redis: EmbeddedRedis,
+    worker_run: dict[str, Any],
+) -> None:
+    """Two pool processes: the job's message is sent again while the first process plans it;
+    the second process finds the live lease, skips the job and counts a duplicate delivery."""
+    from celery import Celery
+
+    worker_run["proc"].stop()  # this worker alone consumes the queue from here on
+
+    from services.stores.keys import RedisKeys
+    from worker.tasks_planning import RUN_PLAN
+
+    port = _free_port()
+    worker = start_worker(
+        queues=("planning",),
+        concurrency=2,
+        env={"REDIS_URL": private_redis.url, "CAPSTAN_WORKER_METRICS_PORT": str(port)},
+    )
+    worker_url = f"http://127.0.0.1:{port}/metrics"
+    tenant = "obs-duplicates"
+    key = make_key(private_redis.url, tenant, "plans:read,plans:write")
+    sender = Celery("duplicate-sender", broker=private_redis.url)
+    sender.conf.broker_transport_options = {
+        "global_keyprefix": RedisKeys("capstan").broker_prefix()
+    }
+    try:
+        with httpx.Client(base_url=apis["planning"], timeout=30, headers=bearer(key)) as c:
+            plan_id = c.post("/v1/plans", json=sphere_scene("force", time_limit_s=4.0)).json()["id"]
+            wait_for(
+                lambda: c.get(f"/v1/plans/{plan_id}").json()["status"] == "running",
+                30,
+                "the plan to run",
+            )
+            sender.send_task(RUN_PLAN, args=(tenant, plan_id), queue="planning")
+            wait_for(
+                lambda: (
+                    _value(
+                        httpx.get(worker_url).text,
+                        "capstan_job_duplicate_deliveries_total",
+                        kind="plan",
+                    )
+                    == 1
+                ),
+                20,
+                "the duplicate delivery to be counted",
+            )
+            final = wait_for(
+                lambda: (
+                    (j := c.get(f"/v1/plans/{plan_id}").json())["status"]
+                    not in ("queued", "running")
+                    and j
+                ),
+                60,
+                "the plan to finish",
+            )
+            assert final["status"] == "succeeded", final
+        text = httpx.get(worker_url).text
+        assert _value(text, "capstan_job_redeliveries_total", kind="plan") == 0
+        assert (
+            _value(
+                text, "capstan_plan_duration_seconds_count", objective="force", status="succeeded"
+            )
+            == 1
+        )
+    finally:
+        sender.close()
+        worker.stop()
