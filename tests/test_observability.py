@@ -336,3 +336,57 @@ def test_a_second_delivery_under_a_live_lease_counts_as_a_duplicate(
     finally:
         sender.close()
         worker.stop()
+
+
+def test_a_job_handed_back_on_shutdown_counts_as_a_redelivery_where_it_resumes(
+    apis: dict[str, str],
+    start_worker: Callable[..., Any],
+    private_redis: EmbeddedRedis,
+    worker_run: dict[str, Any],
+) -> None:
+    """Warm shutdown of the worker running a plan: the job is handed back; the worker that
+    starts it again finds the earlier attempt and counts a redelivery."""
+    from services.stores.keys import RedisKeys
+
+    worker_run["proc"].stop()
+    ports = [_free_port(), _free_port()]
+    workers = [
+        start_worker(
+            queues=("planning",),
+            env={"REDIS_URL": private_redis.url, "CAPSTAN_WORKER_METRICS_PORT": str(port)},
+        )
+        for port in ports
+    ]
+    by_host = {w.extra["hostname"]: (w, port) for w, port in zip(workers, ports, strict=True)}
+    tenant = "obs-redelivery"
+    key = make_key(private_redis.url, tenant, "plans:read,plans:write")
+    client = redis.Redis.from_url(private_redis.url, decode_responses=True)
+    try:
+        with httpx.Client(base_url=apis["planning"], timeout=30, headers=bearer(key)) as c:
+            plan_id = c.post("/v1/plans", json=sphere_scene("force", time_limit_s=5.0)).json()["id"]
+            wait_for(
+                lambda: c.get(f"/v1/plans/{plan_id}").json()["solution_count"] >= 1,
+                30,
+                "a solution",
+            )
+            holder = client.hget(RedisKeys("capstan").plan(tenant, plan_id), "worker")
+            first, _ = by_host[str(holder)]
+            _, other_port = next(v for h, v in by_host.items() if h != holder)
+            first.stop()  # SIGTERM: warm shutdown hands the job back
+            final = wait_for(
+                lambda: (
+                    (j := c.get(f"/v1/plans/{plan_id}").json())["status"]
+                    not in ("queued", "running")
+                    and j
+                ),
+                60,
+                "the plan to finish elsewhere",
+            )
+            assert final["status"] == "succeeded" and final["attempts"] == 2, final
+        text = httpx.get(f"http://127.0.0.1:{other_port}/metrics").text
+        assert _value(text, "capstan_job_redeliveries_total", kind="plan") == 1
+        assert _value(text, "capstan_job_duplicate_deliveries_total", kind="plan") == 0
+    finally:
+        client.close()
+        for w in workers:
+            w.stop()
