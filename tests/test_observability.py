@@ -343,12 +343,16 @@ def test_a_job_handed_back_on_shutdown_counts_as_a_redelivery_where_it_resumes(
     start_worker: Callable[..., Any],
     private_redis: EmbeddedRedis,
     worker_run: dict[str, Any],
+    data_dir: Path,
 ) -> None:
     """Warm shutdown of the worker running a plan: the job is handed back; the worker that
     starts it again finds the earlier attempt and counts a redelivery."""
     from services.stores.keys import RedisKeys
 
     worker_run["proc"].stop()
+    metrics_dirs = data_dir / "worker-metrics"
+    stale = metrics_dirs / f"{socket.gethostname()}-{2**22 + 1}"  # above Linux's pid_max
+    stale.mkdir(parents=True, exist_ok=True)
     ports = [_free_port(), _free_port()]
     workers = [
         start_worker(
@@ -358,6 +362,10 @@ def test_a_job_handed_back_on_shutdown_counts_as_a_redelivery_where_it_resumes(
         for port in ports
     ]
     by_host = {w.extra["hostname"]: (w, port) for w, port in zip(workers, ports, strict=True)}
+    assert not stale.exists()  # a dead worker's directory, removed by the next one to start
+    assert {p.name for p in metrics_dirs.iterdir()} >= {
+        f"{socket.gethostname()}-{w.pid}" for w in workers
+    }
     tenant = "obs-redelivery"
     key = make_key(private_redis.url, tenant, "plans:read,plans:write")
     client = redis.Redis.from_url(private_redis.url, decode_responses=True)
@@ -390,3 +398,4 @@ def test_a_job_handed_back_on_shutdown_counts_as_a_redelivery_where_it_resumes(
         client.close()
         for w in workers:
             w.stop()
+    assert not any((metrics_dirs / f"{socket.gethostname()}-{w.pid}").exists() for w in workers)

@@ -14,7 +14,10 @@ prometheus-client chooses its storage when it is first imported, from the enviro
 the pool forks (``worker_init``). Without ``CAPSTAN_WORKER_METRICS_PORT`` nothing is set up and
 the hooks below do nothing (the CLI and the APIs import the task modules too). The directory is
 private to one worker: a given ``PROMETHEUS_MULTIPROC_DIR`` is emptied at start, as
-prometheus-client requires, else a temporary one is made and removed at shutdown.
+prometheus-client requires; else it is ``<CAPSTAN_DATA_DIR>/worker-metrics/<host>-<main
+pid>``, removed at shutdown, and a worker starting removes those of dead workers of the same
+host name (a killed worker cannot remove its own). The host name keeps containers that share
+the data volume, and see each other's process IDs as absent, out of each other's way.
 
 Labels are bounded sets: job kind, objective, final status, failure reason. Never an ID, a
 tenant or a message.
@@ -26,8 +29,8 @@ import contextlib
 import logging
 import os
 import shutil
+import socket
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -157,10 +160,35 @@ def setup(settings: Settings) -> None:
         for stale in directory.glob("*.db"):
             stale.unlink()
     else:
-        directory = _owned_dir = Path(tempfile.mkdtemp(prefix="capstan-worker-metrics-"))
+        base = settings.data_dir / "worker-metrics"
+        host = socket.gethostname()
+        _remove_dead_workers_dirs(base, host)
+        directory = base / f"{host}-{os.getpid()}"
+        shutil.rmtree(directory, ignore_errors=True)  # a dead worker's, with our pid
+        try:
+            directory.mkdir(parents=True)
+        except OSError as exc:  # the worker still works; its metrics are missing, say so
+            log.error("worker metrics off: cannot create %s (%s)", base, type(exc).__name__)
+            return
+        _owned_dir = directory
         os.environ[MULTIPROC_ENV] = str(directory)
     _metrics = WorkerMetrics()
     _metrics.zero_known_series()
+
+
+def _remove_dead_workers_dirs(base: Path, host: str) -> None:
+    if not base.is_dir():
+        return
+    for entry in base.iterdir():
+        name_host, _, pid = entry.name.rpartition("-")
+        if name_host != host or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(entry, ignore_errors=True)
+        except OSError:
+            continue  # alive (another user's) or not ours to judge
 
 
 def serve(settings: Settings) -> None:
