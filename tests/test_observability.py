@@ -19,6 +19,9 @@ import redis
 import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
+from schemas.fitting import DatasetIn, run_from_domain
+from services.fitting.synthetic import SynthConfig, simulate_dataset
+from services.forcemodel.presets import get_preset
 from services.stores.embedded import EmbeddedRedis
 from tests.badinput.support import assert_problem, bearer, make_key, sphere_scene, wait_for
 
@@ -28,6 +31,13 @@ REPO = Path(__file__).resolve().parents[1]
 DASHBOARD = REPO / "deploy" / "grafana" / "capstan-dashboard.json"
 SCRAPE_CONFIG = REPO / "deploy" / "prometheus" / "prometheus.yml"
 PLAN_ID = "pln_" + "ab" * 12
+
+
+def _dataset() -> dict[str, Any]:
+    runs = simulate_dataset(SynthConfig(n_runs=6, seed=2, model=get_preset("force-single")))
+    return DatasetIn(name="runs", runs=[run_from_domain(r) for r in runs]).model_dump(
+        mode="json", exclude_none=True
+    )
 
 
 @pytest.fixture(scope="module")
@@ -175,8 +185,24 @@ def worker_run(
         queues=("planning", "fitting"),
         env={"REDIS_URL": private_redis.url, "CAPSTAN_WORKER_METRICS_PORT": str(port)},
     )
-    key = make_key(private_redis.url, "obs-tenant", "plans:read,plans:write,admin")
+    key = make_key(
+        private_redis.url, "obs-tenant", "plans:read,plans:write,models:read,models:write,admin"
+    )
     url = apis["planning"]
+    with httpx.Client(base_url=apis["fitting"], timeout=30, headers=bearer(key)) as f:
+        ds = f.post("/v1/datasets", json=_dataset())
+        assert ds.status_code == 201, ds.text
+        fit = {
+            "dataset_id": ds.json()["id"],
+            "method": "force-single",
+            "parameter_set_name": "obs-fit",
+            "n_fit_runs": 4,
+            "seed": 1,
+            "time_limit_s": 60,
+        }
+        r = f.post("/v1/fits", json=fit)
+        assert r.status_code == 202, r.text
+        fit_id = r.json()["id"]
     with httpx.Client(base_url=url, timeout=30, headers=bearer(key)) as c:
         r = c.post("/v1/plans", json=sphere_scene("length", time_limit_s=2.0))
         assert r.status_code == 202, r.text
@@ -192,6 +218,16 @@ def worker_run(
         assert plan["status"] == "succeeded" and plan["solution_count"] >= 1, plan
         workers = c.get("/v1/admin/workers")
         assert workers.status_code == 200, workers.text
+    with httpx.Client(base_url=apis["fitting"], timeout=30, headers=bearer(key)) as f:
+        done = wait_for(
+            lambda: (
+                (j := f.get(f"/v1/fits/{fit_id}").json())["status"] not in ("queued", "running")
+                and j
+            ),
+            120,
+            "the fit to finish",
+        )
+        assert done["status"] == "succeeded", done
     worker_url = f"http://127.0.0.1:{port}/metrics"
     # The duration is observed right after the final status is written.
     wait_for(
@@ -206,6 +242,16 @@ def worker_run(
         ),
         10,
         "the job duration in the worker's metrics",
+    )
+    wait_for(
+        lambda: (
+            _value(
+                httpx.get(worker_url).text, "capstan_fit_duration_seconds_count", status="succeeded"
+            )
+            >= 1
+        ),
+        10,
+        "the fit duration in the worker's metrics",
     )
     return {
         "worker": httpx.get(worker_url).text,
@@ -229,6 +275,8 @@ def test_worker_metrics_show_the_job(worker_run: dict[str, Any]) -> None:
     assert _value(text, "capstan_job_redeliveries_total", kind="plan") == 0
     assert _value(text, "capstan_job_duplicate_deliveries_total", kind="plan") == 0
     assert _value(text, "capstan_job_failures_total", kind="plan", reason="internal_error") == 0
+    assert _value(text, "capstan_fit_duration_seconds_count", status="succeeded") == 1
+    assert _value(text, "capstan_job_failures_total", kind="fit", reason="fit_failed") == 0
 
 
 def test_worker_health_is_an_admin_route_and_a_metric(worker_run: dict[str, Any]) -> None:
