@@ -6,6 +6,7 @@ readiness probe is checked with no worker at all) and stopping it disturbs nobod
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import socket
@@ -16,6 +17,7 @@ from typing import Any
 import httpx
 import pytest
 import redis
+import trimesh
 import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -183,7 +185,11 @@ def worker_run(
     port = _free_port()
     proc = start_worker(
         queues=("planning", "fitting"),
-        env={"REDIS_URL": private_redis.url, "CAPSTAN_WORKER_METRICS_PORT": str(port)},
+        env={
+            "REDIS_URL": private_redis.url,
+            "CAPSTAN_WORKER_METRICS_PORT": str(port),
+            "CAPSTAN_ANATOMY_GRID_NODES": "100000",  # a quick preparation
+        },
     )
     key = make_key(
         private_redis.url, "obs-tenant", "plans:read,plans:write,models:read,models:write,admin"
@@ -204,6 +210,16 @@ def worker_run(
         assert r.status_code == 202, r.text
         fit_id = r.json()["id"]
     with httpx.Client(base_url=url, timeout=30, headers=bearer(key)) as c:
+        box = trimesh.creation.box(extents=(8, 8, 8))
+        stl = io.BytesIO()
+        box.export(stl, file_type="stl")
+        r = c.post(
+            "/v1/anatomies",
+            files=[("files", ("box.stl", stl.getvalue(), "application/octet-stream"))],
+            data={"roles": ["obstacle"], "structures": ["vessel"]},
+        )
+        assert r.status_code == 201, r.text
+        anatomy_id = r.json()["id"]
         r = c.post("/v1/plans", json=sphere_scene("length", time_limit_s=2.0))
         assert r.status_code == 202, r.text
         plan_id = r.json()["id"]
@@ -216,6 +232,14 @@ def worker_run(
             "the plan to finish",
         )
         assert plan["status"] == "succeeded" and plan["solution_count"] >= 1, plan
+        anatomy = wait_for(
+            lambda: (
+                (j := c.get(f"/v1/anatomies/{anatomy_id}").json())["status"] != "processing" and j
+            ),
+            60,
+            "the anatomy to be prepared",
+        )
+        assert anatomy["status"] == "ready", anatomy
         workers = c.get("/v1/admin/workers")
         assert workers.status_code == 200, workers.text
     with httpx.Client(base_url=apis["fitting"], timeout=30, headers=bearer(key)) as f:
@@ -276,6 +300,8 @@ def test_worker_metrics_show_the_job(worker_run: dict[str, Any]) -> None:
     assert _value(text, "capstan_job_duplicate_deliveries_total", kind="plan") == 0
     assert _value(text, "capstan_job_failures_total", kind="plan", reason="internal_error") == 0
     assert _value(text, "capstan_fit_duration_seconds_count", status="succeeded") == 1
+    assert _value(text, "capstan_anatomy_preparation_seconds_count", status="ready") == 1
+    assert _value(text, "capstan_anatomy_preparation_seconds_sum", status="ready") > 0
     assert _value(text, "capstan_job_failures_total", kind="fit", reason="fit_failed") == 0
 
 
