@@ -38,6 +38,10 @@ from services.stores import health
 UNMATCHED_ROUTE = "unmatched"
 """Route label of a request no route matched (404s of unknown paths): one series for all."""
 
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+"""Methods labelled as themselves; any other is ``other``: a label value a client chooses
+must not create series without bound."""
+
 _LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 OPERATIONS_TAG = {
@@ -93,7 +97,7 @@ class ApiMetrics:
         )
 
     def observe_request(self, method: str, route: str, status: int, duration_s: float) -> None:
-        labels = (method, route, str(status))
+        labels = (method if method in _METHODS else "other", route, str(status))
         self.requests.labels(*labels).inc()
         self.latency.labels(*labels).observe(duration_s)
 

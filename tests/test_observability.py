@@ -144,6 +144,7 @@ def test_api_metrics_count_requests_by_route_template(
     for _ in range(3):
         assert httpx.get(f"{url}/v1/plans/{PLAN_ID}", headers=bearer(key)).status_code == 404
     assert httpx.get(url + "/no/such/path").status_code == 404
+    httpx.request("PROPFIND", f"{url}/v1/plans/{PLAN_ID}", headers=bearer(key))
     text = httpx.get(url + "/metrics").text
     assert _value(text, "capstan_http_requests_total", **labels) == (
         _value(before, "capstan_http_requests_total", **labels) + 3
@@ -152,6 +153,7 @@ def test_api_metrics_count_requests_by_route_template(
     unmatched = {"method": "GET", "route": "unmatched", "status": "404"}
     assert _value(text, "capstan_http_requests_total", **unmatched) >= 1
     assert PLAN_ID not in text and "/no/such/path" not in text  # templates, never raw paths
+    assert 'method="PROPFIND"' not in text and 'method="other"' in text  # chosen by the client
     assert _value(text, "capstan_redis_up") == 1.0
     assert _value(text, "capstan_redis_used_memory_bytes") > 0
     assert ("capstan_queue_depth_messages", frozenset({("queue", "planning")})) in _samples(text)
