@@ -3,7 +3,7 @@
 Both apps get the same: problem+json handlers, request IDs + structured access logs (no bodies,
 no file names, no free text), a request-body cap that also covers chunked uploads, Redis
 clients on ``app.state`` (``redis`` sync text, ``redis_bin`` sync bytes, ``aredis`` asyncio
-text), and ``/healthz`` + ``/readyz``.
+text), ``/healthz`` + ``/readyz``, and ``/docs`` + ``/redoc`` served offline (api/docs_pages.py).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from api.docs_pages import install_offline_docs
 from api.problems import (
     PROBLEM_KINDS,
     PROBLEM_MEDIA_TYPE,
@@ -491,7 +492,8 @@ def create_service_app(
         version=version,
         lifespan=lifespan,
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        # Both pages come from install_offline_docs (FastAPI's defaults load a public CDN).
+        docs_url=None,
         redoc_url=None,
         dependencies=[Depends(reject_unknown_query_parameters)],
         openapi_tags=[*openapi_tags, HEALTH_TAG],
@@ -506,6 +508,7 @@ def create_service_app(
     for r in routers:
         app.include_router(r)
     _document_common_responses(app)
+    install_offline_docs(app)
     # Outermost first: request id wraps the body cap, so 413s carry an id too; the security
     # headers wrap both, so every response (500s answered by the request-id layer included)
     # gets them.

@@ -293,3 +293,41 @@ def test_every_route_refuses_an_unknown_query_parameter(
                 assert all(repr(name) in body["detail"] for name in accepted), body
             else:
                 assert "takes no query parameters" in body["detail"], body
+
+
+_ASSET_TYPES = {".js": "text/javascript", ".css": "text/css", ".png": "image/png"}
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_pages_load_nothing_from_another_host(apps: dict[str, TestClient], page: str) -> None:
+    """Air-gapped networks: every script, style and icon comes from the service itself, and
+    each script and style carries an SRI hash that matches the bytes served."""
+    import base64
+    import hashlib
+
+    for service, client in apps.items():
+        r = client.get(page)
+        assert r.status_code == 200, (service, page, r.text)
+        assert r.headers["content-type"].startswith("text/html")
+        text = r.text
+        assert not re.search(r"https?://|//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), (service, text)
+        assert "/openapi.json" in text
+        tags = re.findall(r"<(?:script|link)\b[^>]*>", text)
+        assets = 0
+        for tag in tags:
+            url = re.search(r'(?:src|href)="([^"]+)"', tag)
+            if url is None:
+                continue  # an inline script
+            assert url[1].startswith("/docs-assets/"), (service, tag)
+            asset = client.get(url[1])
+            assert asset.status_code == 200, (service, url[1])
+            suffix = url[1][url[1].rindex(".") :]
+            assert asset.headers["content-type"].startswith(_ASSET_TYPES[suffix]), url[1]
+            if suffix == ".png":
+                continue  # an icon: browsers do not check SRI on it
+            sri = re.search(r'integrity="sha384-([^"]+)"', tag)
+            assert sri is not None, (service, tag)
+            digest = base64.b64encode(hashlib.sha384(asset.content).digest()).decode()
+            assert sri[1] == digest, (service, url[1])
+            assets += 1
+        assert assets == (2 if page == "/docs" else 1), (service, tags)
