@@ -37,6 +37,7 @@ from api.problems import (
     problem_responses,
     unhandled_exception_response,
 )
+from api.response_headers import RESPONSE_HEADERS
 from services.settings import Settings, get_settings
 from services.stores.keys import get_keys
 from services.stores.redis_conn import get_redis, make_async_redis
@@ -380,6 +381,35 @@ def _needs_key(dependant: Any) -> bool:
     return any(d.call is authenticate or _needs_key(d) for d in dependant.dependencies)
 
 
+def _declare_retry_after(doc: dict[str, Any]) -> None:
+    """Every 429 (rate limit, job quota) and 503 (Redis, queue or readiness) answer carries
+    ``Retry-After``: the shared handlers that produce them always set it."""
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            for code in ("429", "503"):
+                resp = op.get("responses", {}).get(code)
+                if resp is not None:
+                    resp.setdefault("headers", {})["Retry-After"] = RESPONSE_HEADERS["Retry-After"]
+
+
+def _give_tuples_items(node: Any) -> None:
+    """Add ``items`` beside pydantic's ``prefixItems`` on every fixed-length tuple (3-vectors,
+    bounding boxes). OpenAPI 3.0-era generators and linters (Spectral ``array-items``) read
+    only ``items``; with ``maxItems`` equal to the prefix length it adds no constraint."""
+    if isinstance(node, dict):
+        prefix = node.get("prefixItems")
+        if isinstance(prefix, list) and prefix and "items" not in node:
+            for item in prefix:
+                _give_tuples_items(item)
+            distinct = [p for i, p in enumerate(prefix) if p not in prefix[:i]]
+            node["items"] = distinct[0] if len(distinct) == 1 else {"anyOf": distinct}
+        for value in node.values():
+            _give_tuples_items(value)
+    elif isinstance(node, list):
+        for value in node:
+            _give_tuples_items(value)
+
+
 def _document_common_responses(app: FastAPI) -> None:
     """Make the OpenAPI document say what every route can really answer, in one place.
 
@@ -407,6 +437,7 @@ def _document_common_responses(app: FastAPI) -> None:
             description=app.description,
             routes=app.routes,
             tags=app.openapi_tags,
+            servers=app.servers or [{"url": "/", "description": "this server"}],
         )
         authed = set()
         for ctx in iter_route_contexts(app.routes):
@@ -447,6 +478,8 @@ def _document_common_responses(app: FastAPI) -> None:
         for unused in ("HTTPValidationError", "ValidationError"):
             if unused in comps and unused not in json.dumps(doc["paths"]):
                 del comps[unused]
+        _declare_retry_after(doc)
+        _give_tuples_items(doc)
         app.openapi_schema = doc
         return doc
 

@@ -95,6 +95,40 @@ class RunIn(_Strict):
 class DatasetIn(_Strict):
     """A dataset upload (JSON). CSV uploads are converted into this form."""
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "bench-gelatin-2026",
+                    "description": "Two runs in 10 % gelatin",
+                    "runs": [
+                        {
+                            "run_id": "r1",
+                            "segments": [
+                                {"length_mm": 30, "curvature_per_mm": 0, "spinning": True},
+                                {"length_mm": 40, "curvature_per_mm": 0.01, "spinning": False},
+                            ],
+                            "force_samples": {
+                                "depth_mm": [0, 20, 40, 60],
+                                "force_mN": [0, 110, 260, 420],
+                            },
+                            "shear_status": "not_sheared",
+                            "final_depth_mm": 70,
+                        },
+                        {
+                            "run_id": "r2",
+                            "segments": [
+                                {"length_mm": 50, "curvature_per_mm": 0.02, "spinning": False}
+                            ],
+                            "shear_depth_mm": 35,
+                        },
+                    ],
+                    "provenance": {"rig": "bench-2", "operator": "lab"},
+                }
+            ]
+        }
+    )
+
     name: str = Field(min_length=1, max_length=200)
     description: str | None = Field(default=None, max_length=4000)
     runs: list[RunIn] = Field(min_length=1, max_length=MAX_RUNS)
@@ -246,6 +280,20 @@ class DataSizeCurveIn(_Strict):
 
 class FitRequest(_Strict):
     """Start a fit of one method on a stored dataset; success creates a parameter set."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "dataset_id": "dst_0123456789abcdef01234567",
+                    "method": "shear-double",
+                    "parameter_set_name": "gelatin-10",
+                    "n_fit_runs": 20,
+                    "seed": 0,
+                }
+            ]
+        }
+    )
 
     dataset_id: str
     method: MethodWire
@@ -523,6 +571,26 @@ class ManualParameters(FrictionParameters):
 class ParameterSetCreate(_Strict):
     """A parameter set from hand-entered values (lineage source 'manual')."""
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "liver-manual",
+                    "parameters": {
+                        "kind": "double",
+                        "pierce_force_rot_mN": 80.0,
+                        "pierce_force_norot_mN": 120.0,
+                        "mu_rot": 0.2,
+                        "mu_norot": 0.4,
+                        "f_c_rot_mN_per_mm": 1.5,
+                        "f_c_norot_mN_per_mm": 3.0,
+                    },
+                    "note": "from the 2026 bench series",
+                }
+            ]
+        }
+    )
+
     name: str = Field(pattern=NAME_PATTERN)
     parameters: ManualParameters
     note: str | None = Field(default=None, max_length=2000)
@@ -578,10 +646,16 @@ class AliasOut(_Strict):
 
 
 class AliasPut(_Strict):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"target": "liver-manual/2"}]})
+
     target: str = Field(
         min_length=1, max_length=200, description="Reference: ID, 'name/version' or name."
     )
 
 
 class DeprecateIn(_Strict):
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"reason": "superseded by liver-manual/3"}]}
+    )
+
     reason: str | None = Field(default=None, max_length=2000)

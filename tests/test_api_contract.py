@@ -331,3 +331,155 @@ def test_docs_pages_load_nothing_from_another_host(apps: dict[str, TestClient], 
             assert sri[1] == digest, (service, url[1])
             assets += 1
         assert assets == (2 if page == "/docs" else 1), (service, tags)
+
+
+def _walk(node: Any, where: str = "") -> Iterator[tuple[str, Doc]]:
+    if isinstance(node, dict):
+        yield where, node
+        for k, v in node.items():
+            yield from _walk(v, f"{where}/{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _walk(v, f"{where}/{i}")
+
+
+def test_documents_name_a_relative_server(docs: dict[str, Doc]) -> None:
+    for service, doc in docs.items():
+        assert [s["url"] for s in doc["servers"]] == ["/"], service
+
+
+def test_every_tuple_also_has_items(docs: dict[str, Doc]) -> None:
+    """Spectral ``array-items``: pydantic's ``prefixItems`` alone reads as an untyped array."""
+    vectors = 0
+    for service, doc in docs.items():
+        for where, node in _walk(doc):
+            if node.get("type") == "array":
+                assert "items" in node, (service, where)
+            if "prefixItems" in node:
+                assert node["minItems"] == node["maxItems"] == len(node["prefixItems"])
+                vectors += len(node["prefixItems"]) == 3
+    assert vectors >= 15, vectors
+
+
+def _body_examples(doc: Doc, op: Doc) -> dict[str, list[Any]]:
+    out: dict[str, list[Any]] = {}
+    for media_type, content in op["requestBody"]["content"].items():
+        examples = [e["value"] for e in content.get("examples", {}).values()]
+        if "example" in content:
+            examples.append(content["example"])
+        schema = content["schema"]
+        branches = [schema, *schema.get("anyOf", ())]
+        for branch in branches:
+            if "$ref" in branch:
+                examples += _resolve(doc, branch["$ref"]).get("examples", [])
+        out[media_type] = examples
+    return out
+
+
+def _document_validator(doc: Doc, schema: Doc) -> Any:
+    import jsonschema_rs
+
+    rooted = {**schema, "components": doc["components"]}
+    return jsonschema_rs.Draft202012Validator(rooted)
+
+
+def test_every_request_body_has_an_example_its_schema_and_model_accept(
+    apps: dict[str, TestClient], docs: dict[str, Doc]
+) -> None:
+    from fastapi.routing import APIRoute, iter_route_contexts
+    from pydantic import TypeAdapter
+
+    models: dict[tuple[str, str], Any] = {}
+    for client in apps.values():
+        for ctx in iter_route_contexts(client.app.routes):  # type: ignore[attr-defined]
+            route = ctx.original_route
+            if isinstance(route, APIRoute) and route.body_field is not None:
+                models[route.operation_id or ""] = route.body_field.field_info.annotation
+    bodies = 0
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            if "requestBody" not in op:
+                continue
+            bodies += 1
+            for media_type, examples in _body_examples(doc, op).items():
+                where = (service, method, path, media_type)
+                assert examples, where
+                schema = op["requestBody"]["content"][media_type]["schema"]
+                for example in examples:
+                    errors = [
+                        e.message for e in _document_validator(doc, schema).iter_errors(example)
+                    ]
+                    assert not errors, (where, errors)
+                    if media_type == "application/json":
+                        TypeAdapter(models[op["operationId"]]).validate_python(example)
+    assert bodies >= 9, bodies
+
+
+def _example(doc: Doc, path: str, method: str, media_type: str = "application/json") -> Any:
+    return _body_examples(doc, doc["paths"][path][method])[media_type][0]
+
+
+def _declared_headers(doc: Doc, path: str, method: str, status: int) -> set[str]:
+    return set(doc["paths"][path][method]["responses"][str(status)].get("headers", {}))
+
+
+def test_declared_response_headers_are_sent(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    fitting, planning = apps["fitting"], apps["planning"]
+    fdoc, pdoc = docs["fitting"], docs["planning"]
+    seen: set[tuple[str, str, str]] = set()
+
+    def check(service: str, path: str, method: str, r: Any, status: int) -> None:
+        assert r.status_code == status, (path, method, r.status_code, r.text)
+        declared = _declared_headers(docs[service], path, method, status)
+        assert declared, (service, path, method, status)
+        missing = {h for h in declared if h.lower() not in r.headers}
+        assert not missing, (service, path, method, missing)
+        seen.update((service, method, h) for h in declared)
+
+    r = fitting.post("/v1/datasets", json=_example(fdoc, "/v1/datasets", "post"), headers=auth)
+    check("fitting", "/v1/datasets", "post", r, 201)
+    assert fitting.get(r.headers["location"], headers=auth).status_code == 200
+
+    csv_example = _example(fdoc, "/v1/datasets/csv", "post", "multipart/form-data")
+    r = fitting.post(
+        "/v1/datasets/csv",
+        data={"name": csv_example["name"]},
+        files=[("files", ("runs.csv", text.encode())) for text in csv_example["files"]],
+        headers=auth,
+    )
+    check("fitting", "/v1/datasets/csv", "post", r, 201)
+    content = fitting.get(r.headers["location"] + "/content", headers=auth)
+    check("fitting", "/v1/datasets/{dataset_id}/content", "get", content, 200)
+
+    body = _example(fdoc, "/v1/parameter-sets", "post")
+    r = fitting.post("/v1/parameter-sets", json=body, headers=auth)
+    check("fitting", "/v1/parameter-sets", "post", r, 201)
+    again = fitting.get(r.headers["location"], headers=auth)
+    check("fitting", "/v1/parameter-sets/{pset_id}", "get", again, 200)
+    assert again.headers["etag"] == r.headers["etag"]
+
+    r = fitting.get("/v1/aliases/default", headers=auth)
+    check("fitting", "/v1/aliases/{alias}", "get", r, 200)
+
+    r = planning.post("/v1/plans", json=_example(pdoc, "/v1/plans", "post"), headers=auth)
+    check("planning", "/v1/plans", "post", r, 202)
+    assert planning.get(r.headers["location"], headers=auth).json()["id"] == r.json()["id"]
+    planning.post(r.headers["location"] + "/cancel", headers=auth)
+
+    for service, client in apps.items():
+        r = client.get("/readyz")  # no worker runs in these tests
+        check(service, "/readyz", "get", r, 503)
+    assert {("planning", "post", "Location"), ("fitting", "get", "ETag")} <= seen
+
+    # Every 429 and 503 documents Retry-After; the submission documents its Idempotency-Key.
+    for service, doc in docs.items():
+        for path, _method, op in _operations(doc):
+            for code in ("429", "503"):
+                if code in op["responses"]:
+                    assert "Retry-After" in op["responses"][code]["headers"], (service, path)
+    params = pdoc["paths"]["/v1/plans"]["post"]["parameters"]
+    assert {"name": "Idempotency-Key", "in": "header"}.items() <= next(
+        p for p in params if p["name"] == "Idempotency-Key"
+    ).items()

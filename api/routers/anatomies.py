@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field, ValidationError
 from api.auth import Principal, audit_write, require
 from api.deps import anatomy_store, in_thread, settings_of
 from api.problems import ProblemError, problem_responses
+from api.response_headers import header_responses
 from schemas.planning import MeshRef
 from services.stores.anatomies import AnatomyInUseError, AnatomyRecord, MeshUpload
 from services.stores.pagination import InvalidCursorError
@@ -219,7 +220,26 @@ def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, 
     status_code=201,
     response_model=AnatomyOut,
     summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name)",
-    responses=problem_responses(401, 403, 413, 422, 503),
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "multipart/form-data": {
+                    "examples": {
+                        "liver": {
+                            "summary": "A boundary and one obstacle (file contents elided)",
+                            "value": {
+                                "files": ["<bytes of liver.stl>", "<bytes of vessels.stl>"],
+                                "roles": ["boundary", "obstacle"],
+                                "structures": ["liver", "portal-vein"],
+                                "name": "case 12",
+                            },
+                        }
+                    }
+                }
+            }
+        }
+    },
+    responses={**problem_responses(401, 403, 413, 422, 503), **header_responses(201, "Location")},
 )
 async def create_anatomy(
     request: Request,

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 
 from api.auth import Principal, require
 from api.problems import ProblemError, problem_responses, validation_problem
+from api.response_headers import header_responses
 from api.routers.fitting_common import (
     READ,
     WRITE,
@@ -39,6 +40,17 @@ CSV_FORMAT = (
     "-> tip order, sample rows in depth order, at most one outcome row per run. Errors name "
     "`file:row:column`."
 )
+
+CSV_EXAMPLE = (
+    "run,kind,length_mm,curvature_per_mm,spinning,depth_mm,force_mN,shear_status,"
+    "shear_depth_mm,final_depth_mm\n"
+    "r1,segment,30,0,true,,,,,\n"
+    "r1,segment,40,0.01,false,,,,,\n"
+    "r1,sample,,,,20,110,,,\n"
+    "r1,sample,,,,60,420,,,\n"
+    "r1,outcome,,,,,,not_sheared,,70\n"
+)
+"""A one-run long-table CSV, the body example of ``POST /v1/datasets/csv``."""
 
 
 def _store(
@@ -75,7 +87,7 @@ def _store(
     status_code=201,
     response_model=DatasetOut,
     summary="Upload a dataset as JSON",
-    responses=problem_responses(401, 403, 413, 422),
+    responses={**problem_responses(401, 403, 413, 422), **header_responses(201, "Location")},
 )
 def create_dataset(
     body: DatasetIn, request: Request, principal: Principal = Depends(require(WRITE))
@@ -105,7 +117,21 @@ def create_dataset(
     response_model=DatasetOut,
     summary="Upload a dataset as CSV file(s)",
     description=CSV_FORMAT,
-    responses=problem_responses(401, 403, 413, 422),
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "multipart/form-data": {
+                    "examples": {
+                        "long-table": {
+                            "summary": "One CSV file holding every run",
+                            "value": {"name": "bench-gelatin-2026", "files": [CSV_EXAMPLE]},
+                        }
+                    }
+                }
+            }
+        }
+    },
+    responses={**problem_responses(401, 403, 413, 422), **header_responses(201, "Location")},
 )
 async def create_dataset_csv(
     request: Request,
@@ -183,7 +209,7 @@ def get_dataset(
     operation_id="getDatasetContent",
     response_model=DatasetIn,
     summary="The dataset's runs in the JSON upload format (canonical form)",
-    responses=problem_responses(401, 403, 404),
+    responses={**problem_responses(401, 403, 404), **header_responses(200, "ETag")},
 )
 def get_dataset_content(
     dataset_id: str, request: Request, principal: Principal = Depends(require(READ))

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 
 from api.auth import Principal, require
 from api.problems import ProblemError, is_outage, problem_responses
+from api.response_headers import header_responses
 from api.routers.fitting_common import (
     READ,
     WRITE,
@@ -43,7 +44,10 @@ def _field_problem(kind: str, field: str, message: str) -> ProblemError:
     description="Queues a fit of one method on a stored dataset. On convergence the fitted "
     "parameters become the next version of `parameter_set_name`, with full lineage. Poll "
     "`GET /v1/fits/{id}` for progress and the result.",
-    responses=problem_responses(401, 403, 404, 409, 422, 503),
+    responses={
+        **problem_responses(401, 403, 404, 409, 422, 503),
+        **header_responses(202, "Location"),
+    },
 )
 def start_fit(
     body: FitRequest, request: Request, principal: Principal = Depends(require(WRITE))

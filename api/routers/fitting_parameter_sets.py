@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 
 from api.auth import Principal, require
 from api.problems import ProblemError, problem_responses
+from api.response_headers import header_responses
 from api.routers.fitting_common import (
     READ,
     WRITE,
@@ -116,7 +117,10 @@ def list_parameter_sets(
     summary="Create a parameter set from hand-entered values",
     description="Writes the next version of `name` (lineage source `manual`). Values must be "
     "strictly positive, and double models ordered (F_p,rot <= F_p,norot, mu_rot <= mu_norot).",
-    responses=problem_responses(401, 403, 409, 422),
+    responses={
+        **problem_responses(401, 403, 409, 422),
+        **header_responses(201, "Location", "ETag"),
+    },
 )
 def create_parameter_set(
     body: ParameterSetCreate, request: Request, principal: Principal = Depends(require(WRITE))
@@ -147,7 +151,7 @@ def create_parameter_set(
     summary="Resolve a reference to one immutable version",
     description="`ref`: an ID, `name/version`, an alias, or a name (its latest non-deprecated "
     "version) - exactly what a planning job does at start.",
-    responses=problem_responses(401, 403, 404, 422),
+    responses={**problem_responses(401, 403, 404, 422), **header_responses(200, "ETag")},
 )
 def resolve_parameter_set(
     request: Request,
@@ -197,7 +201,7 @@ def list_name_versions(
     operation_id="getParameterSetVersion",
     response_model=ParameterSetOut,
     summary="One version by name and version number",
-    responses=problem_responses(401, 403, 404),
+    responses={**problem_responses(401, 403, 404), **header_responses(200, "ETag")},
 )
 def get_by_name_version(
     name: NamePath,
@@ -217,7 +221,7 @@ def get_by_name_version(
     operation_id="getParameterSet",
     response_model=ParameterSetOut,
     summary="One version by ID",
-    responses=problem_responses(401, 403, 404),
+    responses={**problem_responses(401, 403, 404), **header_responses(200, "ETag")},
 )
 def get_parameter_set(
     pset_id: str, request: Request, principal: Principal = Depends(require(READ))
@@ -276,7 +280,7 @@ def delete_parameter_set(pset_id: str, principal: Principal = Depends(require(WR
     operation_id="deprecateParameterSet",
     response_model=ParameterSetOut,
     summary="Deprecate a version (idempotent; hides it from name resolution and listings)",
-    responses=problem_responses(401, 403, 404, 409),
+    responses={**problem_responses(401, 403, 404, 409), **header_responses(200, "ETag")},
 )
 def deprecate_parameter_set(
     pset_id: str,
@@ -334,7 +338,7 @@ def list_aliases(request: Request, principal: Principal = Depends(require(READ))
     operation_id="getAlias",
     response_model=AliasOut,
     summary="Resolve an alias (its ETag, for If-Match, changes on every move)",
-    responses=problem_responses(401, 403, 404),
+    responses={**problem_responses(401, 403, 404), **header_responses(200, "ETag")},
 )
 def get_alias(
     alias: NamePath, request: Request, principal: Principal = Depends(require(READ))
@@ -364,7 +368,10 @@ def _etag_value(header: str) -> str:
     "changes on every move, so a view read before A -> B -> A is stale); "
     "creating a new alias requires `If-None-Match: *`. The target is any reference (ID, "
     "name/version, name) and must not be deprecated.",
-    responses=problem_responses(401, 403, 404, 409, 412, 422, 428),
+    responses={
+        **problem_responses(401, 403, 404, 409, 412, 422, 428),
+        **header_responses(200, "ETag"),
+    },
 )
 def put_alias(
     alias: NamePath,

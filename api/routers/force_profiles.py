@@ -20,7 +20,22 @@ class ForceProfileRequest(BaseModel):
     """A path (segments base -> tip) and the parameters to evaluate it with: a registry
     ``parameter_set`` reference (ID, name/version, alias, name) or inline ``friction``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "path": {
+                        "segments": [
+                            {"length_mm": 40, "curvature_per_mm": 0},
+                            {"length_mm": 30, "curvature_per_mm": 0.01},
+                        ]
+                    },
+                    "parameter_set": "default",
+                }
+            ]
+        },
+    )
 
     path: PathIn
     parameter_set: str | None = Field(default=None, min_length=1, max_length=200)

@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from api.auth import Principal, audit_write, require
 from api.deps import (
@@ -27,6 +27,7 @@ from api.deps import (
     settings_of,
 )
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
+from api.response_headers import header_responses
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.anatomy.containment import ContainmentCache, ContainmentIndex
 from services.stores.keys import is_valid_id, new_id
@@ -56,6 +57,22 @@ class PlanRequest(PlanningProblem):
     ``name/version``, an alias such as ``default``, or a name); it is resolved at submission
     to one immutable version, recorded in the job. Inline ``friction`` is accepted instead
     for parameters that are not in the registry."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "workspace": {"min_mm": [0, 0, 0], "max_mm": [60, 60, 100]},
+                    "spheres": [{"center_mm": [30, 30, 50], "radius_mm": 6.0}],
+                    "target": {"position_mm": [30, 30, 92], "approach_direction": [0, 0, 1]},
+                    "insertion": {"position_mm": [30, 30, 4], "max_angle_deg": 45},
+                    "objective": "force",
+                    "parameter_set": "default",
+                    "time_limit_s": 2.0,
+                }
+            ]
+        }
+    )
 
     anatomy_id: str | None = Field(default=None, max_length=64)
     parameter_set: str | None = Field(default=None, min_length=1, max_length=200)
@@ -232,7 +249,10 @@ def _precheck(problem: PlanningProblem, anatomy: ContainmentIndex | None) -> Non
     status_code=202,
     response_model=PlanOut,
     summary="Submit a planning job (honours Idempotency-Key)",
-    responses=problem_responses(401, 403, 409, 413, 422, 429, 503),
+    responses={
+        **problem_responses(401, 403, 409, 413, 422, 429, 503),
+        **header_responses(202, "Location"),
+    },
 )
 async def submit_plan(
     request: Request,
