@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from schemas.forcemodel import FrictionParameters
+from schemas.jobs import job_error_fields, with_rfc3339
 from services.fitting.fit import (
     DataSizeOptions,
     FitJobOptions,
@@ -499,23 +500,54 @@ class FitProgressOut(_Strict):
 
 
 class FitErrorOut(_Strict):
+    """Why a fit failed: ``kind`` and ``message`` as stored, and the same as an RFC 9457-shaped
+    ``type``/``title``/``detail`` (derived on every validation, so the two never disagree)."""
+
     kind: str
     message: str
+    type: str = ""
+    title: str = ""
+    detail: str = ""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _problem_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "kind" in data and "message" in data:
+            return {**data, **job_error_fields(str(data["kind"]), str(data["message"]))}
+        return data
+
+
+FIT_TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 class FitJobOut(_Strict):
+    """A fit job. ``done``, the ``*_rfc3339`` timestamps and ``error``'s problem fields are
+    derived from the other fields on every validation."""
+
     id: str
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    done: bool = Field(default=False, description="True once the status is final.")
     request: FitRequest
     created_at: float
+    created_at_rfc3339: str = ""
     created_by: str
     started_at: float | None = None
+    started_at_rfc3339: str | None = None
     finished_at: float | None = None
+    finished_at_rfc3339: str | None = None
     attempts: int = 0
     progress: FitProgressOut | None = None
     result: FitResultOut | None = None
     parameter_set_id: str | None = None
     error: FitErrorOut | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derived(cls, data: Any) -> Any:
+        data = with_rfc3339(data, "created_at", "started_at", "finished_at")
+        if isinstance(data, dict):
+            data["done"] = data.get("status") in FIT_TERMINAL
+        return data
 
 
 class FitJobPage(_Strict):

@@ -483,3 +483,79 @@ def test_declared_response_headers_are_sent(
     assert {"name": "Idempotency-Key", "in": "header"}.items() <= next(
         p for p in params if p["name"] == "Idempotency-Key"
     ).items()
+
+
+def _assert_same_instants(job: Doc, *names: str) -> None:
+    from datetime import datetime
+
+    for name in names:
+        epoch, text = job[name], job[f"{name}_rfc3339"]
+        if epoch is None:
+            assert text is None, (name, text)
+            continue
+        assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z", text), (name, text)
+        assert abs(datetime.fromisoformat(text).timestamp() - epoch) < 1e-3, (name, text)
+
+
+def test_plan_jobs_say_done_and_fail_with_a_structured_error(
+    apps: dict[str, TestClient], docs: dict[str, Doc], tenant: str, auth: dict[str, str]
+) -> None:
+    from services.stores.plans import PlanStore
+    from tests.badinput.support import sphere_scene
+
+    client = apps["planning"]
+    times = ("created_at", "updated_at", "started_at", "finished_at")
+    queued = client.post("/v1/plans", json=sphere_scene("length"), headers=auth).json()
+    assert queued["done"] is False and queued["error"] is None
+    _assert_same_instants(queued, *times)
+    _assert_conforms(docs["planning"], {"$ref": "#/components/schemas/PlanOut"}, queued, "plan")
+
+    cancelled = client.post(f"/v1/plans/{queued['id']}/cancel", headers=auth).json()
+    assert cancelled["status"] == "cancelled" and cancelled["done"] is True
+    assert cancelled["error"] is None
+    _assert_same_instants(cancelled, *times)
+
+    other = client.post("/v1/plans", json=sphere_scene("length", seed=4), headers=auth).json()
+    store = PlanStore(client.app.state.redis, client.app.state.keys)  # type: ignore[attr-defined]
+    assert store.finish(tenant, other["id"], None, None, "failed", "the broker refused it") == 1
+    failed = client.get(f"/v1/plans/{other['id']}", headers=auth).json()
+    assert failed["status"] == "failed" and failed["done"] is True
+    assert failed["message"] == "the broker refused it"
+    assert failed["error"] == {
+        "type": PROBLEM_BASE + "plan-failed",
+        "title": "Planning job failed",
+        "detail": "the broker refused it",
+    }
+    _assert_same_instants(failed, *times)
+    assert failed["finished_at"] is not None
+
+
+def test_fit_jobs_say_done_and_fail_with_a_structured_error(
+    apps: dict[str, TestClient], docs: dict[str, Doc], tenant: str, auth: dict[str, str]
+) -> None:
+    from services.stores.datasets import FitJobStore
+
+    client, doc = apps["fitting"], docs["fitting"]
+    dataset = client.post("/v1/datasets", json=_example(doc, "/v1/datasets", "post"), headers=auth)
+    body = {**_example(doc, "/v1/fits", "post"), "dataset_id": dataset.json()["id"]}
+    body.pop("n_fit_runs")
+    r = client.post("/v1/fits", json=body, headers=auth)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["done"] is False and job["error"] is None
+    _assert_same_instants(job, "created_at", "started_at", "finished_at")
+    _assert_conforms(doc, {"$ref": "#/components/schemas/FitJobOut"}, job, "fit")
+
+    jobs = FitJobStore(client.app.state.redis, client.app.state.keys)  # type: ignore[attr-defined]
+    jobs.fail(tenant, job["id"], "queued", "dataset-corrupt", "the stored runs do not parse")
+    failed = client.get(f"/v1/fits/{job['id']}", headers=auth).json()
+    assert failed["status"] == "failed" and failed["done"] is True
+    assert failed["error"] == {
+        "kind": "dataset-corrupt",
+        "message": "the stored runs do not parse",
+        "type": PROBLEM_BASE + "dataset-corrupt",
+        "title": "Stored dataset unreadable",
+        "detail": "the stored runs do not parse",
+    }
+    _assert_same_instants(failed, "created_at", "started_at", "finished_at")
+    assert failed["finished_at"] is not None

@@ -28,6 +28,7 @@ from api.deps import (
 )
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from api.response_headers import header_responses
+from schemas.jobs import JobError, job_error, rfc3339
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.anatomy.containment import ContainmentCache, ContainmentIndex
 from services.stores.keys import is_valid_id, new_id
@@ -96,14 +97,24 @@ class BestCost(BaseModel):
 
 
 class PlanOut(BaseModel):
+    """A planning job. Epoch seconds (``created_at``...) and their RFC 3339 twins
+    (``created_at_rfc3339``...) carry the same instants; ``error`` is set exactly when the
+    status is ``failed`` and repeats ``message`` as its ``detail``."""
+
     id: str
     status: PlanStatus
+    done: bool = Field(description="True once the status is final (no further change).")
     message: str
+    error: JobError | None
     objective: Literal["force", "length"]
     created_at: float
+    created_at_rfc3339: str
     updated_at: float
+    updated_at_rfc3339: str
     started_at: float | None
+    started_at_rfc3339: str | None
     finished_at: float | None
+    finished_at_rfc3339: str | None
     cancel_requested: bool
     time_limit_s: float
     anatomy_id: str | None
@@ -140,12 +151,19 @@ def plan_out(rec: PlanRecord) -> PlanOut:
     return PlanOut(
         id=rec.id,
         status=rec.status,  # type: ignore[arg-type]
+        done=rec.terminal,
         message=rec.message,
+        # The store keeps only the message of a failure, so every failed plan has one kind.
+        error=job_error("plan-failed", rec.message) if rec.status == "failed" else None,
         objective=rec.objective,  # type: ignore[arg-type]
         created_at=rec.created_at,
+        created_at_rfc3339=rfc3339(rec.created_at),
         updated_at=rec.updated_at,
+        updated_at_rfc3339=rfc3339(rec.updated_at),
         started_at=rec.started_at,
+        started_at_rfc3339=rfc3339(rec.started_at),
         finished_at=rec.finished_at,
+        finished_at_rfc3339=rfc3339(rec.finished_at),
         cancel_requested=rec.cancel_requested_at is not None,
         time_limit_s=rec.time_limit_s,
         anatomy_id=rec.anatomy_id,
