@@ -3,8 +3,8 @@
 Both apps get the same: problem+json handlers, request IDs + structured access logs (no bodies,
 no file names, no free text), a request-body cap that also covers chunked uploads, Redis
 clients on ``app.state`` (``redis`` sync text, ``redis_bin`` sync bytes, ``aredis`` asyncio
-text), the probes ``/livez`` (alias ``/healthz``) + ``/readyz``, ``/metrics`` and
-``/v1/admin/workers``.
+text), the probes ``/livez`` (alias ``/healthz``) + ``/readyz``, ``/metrics``,
+``/v1/admin/workers``, and ``/docs`` + ``/redoc`` served offline (api/docs_pages.py).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from fastapi.responses import JSONResponse
 from redis.exceptions import RedisError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from api.docs_pages import install_offline_docs
 from api.metrics import OPERATIONS_TAG, ApiMetrics, MetricsMiddleware, metrics_router
 from api.problems import (
     PROBLEM_KINDS,
@@ -39,6 +40,7 @@ from api.problems import (
     problem_responses,
     unhandled_exception_response,
 )
+from api.response_headers import RESPONSE_HEADERS
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
@@ -390,6 +392,35 @@ def _needs_key(dependant: Any) -> bool:
     return any(d.call is authenticate or _needs_key(d) for d in dependant.dependencies)
 
 
+def _declare_retry_after(doc: dict[str, Any]) -> None:
+    """Every 429 (rate limit, job quota) and 503 (Redis, queue or readiness) answer carries
+    ``Retry-After``: the shared handlers that produce them always set it."""
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            for code in ("429", "503"):
+                resp = op.get("responses", {}).get(code)
+                if resp is not None:
+                    resp.setdefault("headers", {})["Retry-After"] = RESPONSE_HEADERS["Retry-After"]
+
+
+def _give_tuples_items(node: Any) -> None:
+    """Add ``items`` beside pydantic's ``prefixItems`` on every fixed-length tuple (3-vectors,
+    bounding boxes). OpenAPI 3.0-era generators and linters (Spectral ``array-items``) read
+    only ``items``; with ``maxItems`` equal to the prefix length it adds no constraint."""
+    if isinstance(node, dict):
+        prefix = node.get("prefixItems")
+        if isinstance(prefix, list) and prefix and "items" not in node:
+            for item in prefix:
+                _give_tuples_items(item)
+            distinct = [p for i, p in enumerate(prefix) if p not in prefix[:i]]
+            node["items"] = distinct[0] if len(distinct) == 1 else {"anyOf": distinct}
+        for value in node.values():
+            _give_tuples_items(value)
+    elif isinstance(node, list):
+        for value in node:
+            _give_tuples_items(value)
+
+
 def _document_common_responses(app: FastAPI) -> None:
     """Make the OpenAPI document say what every route can really answer, in one place.
 
@@ -417,6 +448,7 @@ def _document_common_responses(app: FastAPI) -> None:
             description=app.description,
             routes=app.routes,
             tags=app.openapi_tags,
+            servers=app.servers or [{"url": "/", "description": "this server"}],
         )
         authed = set()
         for ctx in iter_route_contexts(app.routes):
@@ -457,6 +489,8 @@ def _document_common_responses(app: FastAPI) -> None:
         for unused in ("HTTPValidationError", "ValidationError"):
             if unused in comps and unused not in json.dumps(doc["paths"]):
                 del comps[unused]
+        _declare_retry_after(doc)
+        _give_tuples_items(doc)
         app.openapi_schema = doc
         return doc
 
@@ -504,7 +538,8 @@ def create_service_app(
         version=version,
         lifespan=lifespan,
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        # Both pages come from install_offline_docs (FastAPI's defaults load a public CDN).
+        docs_url=None,
         redoc_url=None,
         dependencies=[Depends(reject_unknown_query_parameters)],
         openapi_tags=[*openapi_tags, HEALTH_TAG, OPERATIONS_TAG],
@@ -523,6 +558,7 @@ def create_service_app(
     for r in (*routers, admin.router):
         app.include_router(r)
     _document_common_responses(app)
+    install_offline_docs(app)
     # Outermost first: request id wraps the body cap, so 413s carry an id too; the security
     # headers wrap both, so every response (500s answered by the request-id layer included)
     # gets them; the metrics wrap everything, so they count the status the client got.

@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from schemas.forcemodel import FrictionParameters
+from schemas.jobs import job_error_fields, with_rfc3339
 from services.fitting.fit import (
     DataSizeOptions,
     FitJobOptions,
@@ -94,6 +95,40 @@ class RunIn(_Strict):
 
 class DatasetIn(_Strict):
     """A dataset upload (JSON). CSV uploads are converted into this form."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "bench-gelatin-2026",
+                    "description": "Two runs in 10 % gelatin",
+                    "runs": [
+                        {
+                            "run_id": "r1",
+                            "segments": [
+                                {"length_mm": 30, "curvature_per_mm": 0, "spinning": True},
+                                {"length_mm": 40, "curvature_per_mm": 0.01, "spinning": False},
+                            ],
+                            "force_samples": {
+                                "depth_mm": [0, 20, 40, 60],
+                                "force_mN": [0, 110, 260, 420],
+                            },
+                            "shear_status": "not_sheared",
+                            "final_depth_mm": 70,
+                        },
+                        {
+                            "run_id": "r2",
+                            "segments": [
+                                {"length_mm": 50, "curvature_per_mm": 0.02, "spinning": False}
+                            ],
+                            "shear_depth_mm": 35,
+                        },
+                    ],
+                    "provenance": {"rig": "bench-2", "operator": "lab"},
+                }
+            ]
+        }
+    )
 
     name: str = Field(min_length=1, max_length=200)
     description: str | None = Field(default=None, max_length=4000)
@@ -246,6 +281,20 @@ class DataSizeCurveIn(_Strict):
 
 class FitRequest(_Strict):
     """Start a fit of one method on a stored dataset; success creates a parameter set."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "dataset_id": "dst_0123456789abcdef01234567",
+                    "method": "shear-double",
+                    "parameter_set_name": "gelatin-10",
+                    "n_fit_runs": 20,
+                    "seed": 0,
+                }
+            ]
+        }
+    )
 
     dataset_id: str
     method: MethodWire
@@ -451,23 +500,54 @@ class FitProgressOut(_Strict):
 
 
 class FitErrorOut(_Strict):
+    """Why a fit failed: ``kind`` and ``message`` as stored, and the same as an RFC 9457-shaped
+    ``type``/``title``/``detail`` (derived on every validation, so the two never disagree)."""
+
     kind: str
     message: str
+    type: str = ""
+    title: str = ""
+    detail: str = ""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _problem_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "kind" in data and "message" in data:
+            return {**data, **job_error_fields(str(data["kind"]), str(data["message"]))}
+        return data
+
+
+FIT_TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 class FitJobOut(_Strict):
+    """A fit job. ``done``, the ``*_rfc3339`` timestamps and ``error``'s problem fields are
+    derived from the other fields on every validation."""
+
     id: str
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    done: bool = Field(default=False, description="True once the status is final.")
     request: FitRequest
     created_at: float
+    created_at_rfc3339: str = ""
     created_by: str
     started_at: float | None = None
+    started_at_rfc3339: str | None = None
     finished_at: float | None = None
+    finished_at_rfc3339: str | None = None
     attempts: int = 0
     progress: FitProgressOut | None = None
     result: FitResultOut | None = None
     parameter_set_id: str | None = None
     error: FitErrorOut | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derived(cls, data: Any) -> Any:
+        data = with_rfc3339(data, "created_at", "started_at", "finished_at")
+        if isinstance(data, dict):
+            data["done"] = data.get("status") in FIT_TERMINAL
+        return data
 
 
 class FitJobPage(_Strict):
@@ -522,6 +602,26 @@ class ManualParameters(FrictionParameters):
 
 class ParameterSetCreate(_Strict):
     """A parameter set from hand-entered values (lineage source 'manual')."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "liver-manual",
+                    "parameters": {
+                        "kind": "double",
+                        "pierce_force_rot_mN": 80.0,
+                        "pierce_force_norot_mN": 120.0,
+                        "mu_rot": 0.2,
+                        "mu_norot": 0.4,
+                        "f_c_rot_mN_per_mm": 1.5,
+                        "f_c_norot_mN_per_mm": 3.0,
+                    },
+                    "note": "from the 2026 bench series",
+                }
+            ]
+        }
+    )
 
     name: str = Field(pattern=NAME_PATTERN)
     parameters: ManualParameters
@@ -578,10 +678,16 @@ class AliasOut(_Strict):
 
 
 class AliasPut(_Strict):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"target": "liver-manual/2"}]})
+
     target: str = Field(
         min_length=1, max_length=200, description="Reference: ID, 'name/version' or name."
     )
 
 
 class DeprecateIn(_Strict):
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"reason": "superseded by liver-manual/3"}]}
+    )
+
     reason: str | None = Field(default=None, max_length=2000)

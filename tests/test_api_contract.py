@@ -293,3 +293,269 @@ def test_every_route_refuses_an_unknown_query_parameter(
                 assert all(repr(name) in body["detail"] for name in accepted), body
             else:
                 assert "takes no query parameters" in body["detail"], body
+
+
+_ASSET_TYPES = {".js": "text/javascript", ".css": "text/css", ".png": "image/png"}
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_pages_load_nothing_from_another_host(apps: dict[str, TestClient], page: str) -> None:
+    """Air-gapped networks: every script, style and icon comes from the service itself, and
+    each script and style carries an SRI hash that matches the bytes served."""
+    import base64
+    import hashlib
+
+    for service, client in apps.items():
+        r = client.get(page)
+        assert r.status_code == 200, (service, page, r.text)
+        assert r.headers["content-type"].startswith("text/html")
+        text = r.text
+        assert not re.search(r"https?://|//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), (service, text)
+        assert "/openapi.json" in text
+        tags = re.findall(r"<(?:script|link)\b[^>]*>", text)
+        assets = 0
+        for tag in tags:
+            url = re.search(r'(?:src|href)="([^"]+)"', tag)
+            if url is None:
+                continue  # an inline script
+            assert url[1].startswith("/docs-assets/"), (service, tag)
+            asset = client.get(url[1])
+            assert asset.status_code == 200, (service, url[1])
+            suffix = url[1][url[1].rindex(".") :]
+            assert asset.headers["content-type"].startswith(_ASSET_TYPES[suffix]), url[1]
+            if suffix == ".png":
+                continue  # an icon: browsers do not check SRI on it
+            sri = re.search(r'integrity="sha384-([^"]+)"', tag)
+            assert sri is not None, (service, tag)
+            digest = base64.b64encode(hashlib.sha384(asset.content).digest()).decode()
+            assert sri[1] == digest, (service, url[1])
+            assets += 1
+        assert assets == (2 if page == "/docs" else 1), (service, tags)
+
+
+def _walk(node: Any, where: str = "") -> Iterator[tuple[str, Doc]]:
+    if isinstance(node, dict):
+        yield where, node
+        for k, v in node.items():
+            yield from _walk(v, f"{where}/{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _walk(v, f"{where}/{i}")
+
+
+def test_documents_name_a_relative_server(docs: dict[str, Doc]) -> None:
+    for service, doc in docs.items():
+        assert [s["url"] for s in doc["servers"]] == ["/"], service
+
+
+def test_every_tuple_also_has_items(docs: dict[str, Doc]) -> None:
+    """Spectral ``array-items``: pydantic's ``prefixItems`` alone reads as an untyped array."""
+    vectors = 0
+    for service, doc in docs.items():
+        for where, node in _walk(doc):
+            if node.get("type") == "array":
+                assert "items" in node, (service, where)
+            if "prefixItems" in node:
+                assert node["minItems"] == node["maxItems"] == len(node["prefixItems"])
+                vectors += len(node["prefixItems"]) == 3
+    assert vectors >= 15, vectors
+
+
+def _body_examples(doc: Doc, op: Doc) -> dict[str, list[Any]]:
+    out: dict[str, list[Any]] = {}
+    for media_type, content in op["requestBody"]["content"].items():
+        examples = [e["value"] for e in content.get("examples", {}).values()]
+        if "example" in content:
+            examples.append(content["example"])
+        schema = content["schema"]
+        branches = [schema, *schema.get("anyOf", ())]
+        for branch in branches:
+            if "$ref" in branch:
+                examples += _resolve(doc, branch["$ref"]).get("examples", [])
+        out[media_type] = examples
+    return out
+
+
+def _document_validator(doc: Doc, schema: Doc) -> Any:
+    import jsonschema_rs
+
+    rooted = {**schema, "components": doc["components"]}
+    return jsonschema_rs.Draft202012Validator(rooted)
+
+
+def test_every_request_body_has_an_example_its_schema_and_model_accept(
+    apps: dict[str, TestClient], docs: dict[str, Doc]
+) -> None:
+    from fastapi.routing import APIRoute, iter_route_contexts
+    from pydantic import TypeAdapter
+
+    models: dict[tuple[str, str], Any] = {}
+    for client in apps.values():
+        for ctx in iter_route_contexts(client.app.routes):  # type: ignore[attr-defined]
+            route = ctx.original_route
+            if isinstance(route, APIRoute) and route.body_field is not None:
+                models[route.operation_id or ""] = route.body_field.field_info.annotation
+    bodies = 0
+    for service, doc in docs.items():
+        for path, method, op in _operations(doc):
+            if "requestBody" not in op:
+                continue
+            bodies += 1
+            for media_type, examples in _body_examples(doc, op).items():
+                where = (service, method, path, media_type)
+                assert examples, where
+                schema = op["requestBody"]["content"][media_type]["schema"]
+                for example in examples:
+                    errors = [
+                        e.message for e in _document_validator(doc, schema).iter_errors(example)
+                    ]
+                    assert not errors, (where, errors)
+                    if media_type == "application/json":
+                        TypeAdapter(models[op["operationId"]]).validate_python(example)
+    assert bodies >= 9, bodies
+
+
+def _example(doc: Doc, path: str, method: str, media_type: str = "application/json") -> Any:
+    return _body_examples(doc, doc["paths"][path][method])[media_type][0]
+
+
+def _declared_headers(doc: Doc, path: str, method: str, status: int) -> set[str]:
+    return set(doc["paths"][path][method]["responses"][str(status)].get("headers", {}))
+
+
+def test_declared_response_headers_are_sent(
+    apps: dict[str, TestClient], docs: dict[str, Doc], auth: dict[str, str]
+) -> None:
+    fitting, planning = apps["fitting"], apps["planning"]
+    fdoc, pdoc = docs["fitting"], docs["planning"]
+    seen: set[tuple[str, str, str]] = set()
+
+    def check(service: str, path: str, method: str, r: Any, status: int) -> None:
+        assert r.status_code == status, (path, method, r.status_code, r.text)
+        declared = _declared_headers(docs[service], path, method, status)
+        assert declared, (service, path, method, status)
+        missing = {h for h in declared if h.lower() not in r.headers}
+        assert not missing, (service, path, method, missing)
+        seen.update((service, method, h) for h in declared)
+
+    r = fitting.post("/v1/datasets", json=_example(fdoc, "/v1/datasets", "post"), headers=auth)
+    check("fitting", "/v1/datasets", "post", r, 201)
+    assert fitting.get(r.headers["location"], headers=auth).status_code == 200
+
+    csv_example = _example(fdoc, "/v1/datasets/csv", "post", "multipart/form-data")
+    r = fitting.post(
+        "/v1/datasets/csv",
+        data={"name": csv_example["name"]},
+        files=[("files", ("runs.csv", text.encode())) for text in csv_example["files"]],
+        headers=auth,
+    )
+    check("fitting", "/v1/datasets/csv", "post", r, 201)
+    content = fitting.get(r.headers["location"] + "/content", headers=auth)
+    check("fitting", "/v1/datasets/{dataset_id}/content", "get", content, 200)
+
+    body = _example(fdoc, "/v1/parameter-sets", "post")
+    r = fitting.post("/v1/parameter-sets", json=body, headers=auth)
+    check("fitting", "/v1/parameter-sets", "post", r, 201)
+    again = fitting.get(r.headers["location"], headers=auth)
+    check("fitting", "/v1/parameter-sets/{pset_id}", "get", again, 200)
+    assert again.headers["etag"] == r.headers["etag"]
+
+    r = fitting.get("/v1/aliases/default", headers=auth)
+    check("fitting", "/v1/aliases/{alias}", "get", r, 200)
+
+    r = planning.post("/v1/plans", json=_example(pdoc, "/v1/plans", "post"), headers=auth)
+    check("planning", "/v1/plans", "post", r, 202)
+    assert planning.get(r.headers["location"], headers=auth).json()["id"] == r.json()["id"]
+    planning.post(r.headers["location"] + "/cancel", headers=auth)
+
+    for service, client in apps.items():
+        r = client.get("/readyz")  # no worker runs in these tests
+        check(service, "/readyz", "get", r, 503)
+    assert {("planning", "post", "Location"), ("fitting", "get", "ETag")} <= seen
+
+    # Every 429 and 503 documents Retry-After; the submission documents its Idempotency-Key.
+    for service, doc in docs.items():
+        for path, _method, op in _operations(doc):
+            for code in ("429", "503"):
+                if code in op["responses"]:
+                    assert "Retry-After" in op["responses"][code]["headers"], (service, path)
+    params = pdoc["paths"]["/v1/plans"]["post"]["parameters"]
+    assert {"name": "Idempotency-Key", "in": "header"}.items() <= next(
+        p for p in params if p["name"] == "Idempotency-Key"
+    ).items()
+
+
+def _assert_same_instants(job: Doc, *names: str) -> None:
+    from datetime import datetime
+
+    for name in names:
+        epoch, text = job[name], job[f"{name}_rfc3339"]
+        if epoch is None:
+            assert text is None, (name, text)
+            continue
+        assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z", text), (name, text)
+        assert abs(datetime.fromisoformat(text).timestamp() - epoch) < 1e-3, (name, text)
+
+
+def test_plan_jobs_say_done_and_fail_with_a_structured_error(
+    apps: dict[str, TestClient], docs: dict[str, Doc], tenant: str, auth: dict[str, str]
+) -> None:
+    from services.stores.plans import PlanStore
+    from tests.badinput.support import sphere_scene
+
+    client = apps["planning"]
+    times = ("created_at", "updated_at", "started_at", "finished_at")
+    queued = client.post("/v1/plans", json=sphere_scene("length"), headers=auth).json()
+    assert queued["done"] is False and queued["error"] is None
+    _assert_same_instants(queued, *times)
+    _assert_conforms(docs["planning"], {"$ref": "#/components/schemas/PlanOut"}, queued, "plan")
+
+    cancelled = client.post(f"/v1/plans/{queued['id']}/cancel", headers=auth).json()
+    assert cancelled["status"] == "cancelled" and cancelled["done"] is True
+    assert cancelled["error"] is None
+    _assert_same_instants(cancelled, *times)
+
+    other = client.post("/v1/plans", json=sphere_scene("length", seed=4), headers=auth).json()
+    store = PlanStore(client.app.state.redis, client.app.state.keys)  # type: ignore[attr-defined]
+    assert store.finish(tenant, other["id"], None, None, "failed", "the broker refused it") == 1
+    failed = client.get(f"/v1/plans/{other['id']}", headers=auth).json()
+    assert failed["status"] == "failed" and failed["done"] is True
+    assert failed["message"] == "the broker refused it"
+    assert failed["error"] == {
+        "type": PROBLEM_BASE + "plan-failed",
+        "title": "Planning job failed",
+        "detail": "the broker refused it",
+    }
+    _assert_same_instants(failed, *times)
+    assert failed["finished_at"] is not None
+
+
+def test_fit_jobs_say_done_and_fail_with_a_structured_error(
+    apps: dict[str, TestClient], docs: dict[str, Doc], tenant: str, auth: dict[str, str]
+) -> None:
+    from services.stores.datasets import FitJobStore
+
+    client, doc = apps["fitting"], docs["fitting"]
+    dataset = client.post("/v1/datasets", json=_example(doc, "/v1/datasets", "post"), headers=auth)
+    body = {**_example(doc, "/v1/fits", "post"), "dataset_id": dataset.json()["id"]}
+    body.pop("n_fit_runs")
+    r = client.post("/v1/fits", json=body, headers=auth)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["done"] is False and job["error"] is None
+    _assert_same_instants(job, "created_at", "started_at", "finished_at")
+    _assert_conforms(doc, {"$ref": "#/components/schemas/FitJobOut"}, job, "fit")
+
+    jobs = FitJobStore(client.app.state.redis, client.app.state.keys)  # type: ignore[attr-defined]
+    jobs.fail(tenant, job["id"], "queued", "dataset-corrupt", "the stored runs do not parse")
+    failed = client.get(f"/v1/fits/{job['id']}", headers=auth).json()
+    assert failed["status"] == "failed" and failed["done"] is True
+    assert failed["error"] == {
+        "kind": "dataset-corrupt",
+        "message": "the stored runs do not parse",
+        "type": PROBLEM_BASE + "dataset-corrupt",
+        "title": "Stored dataset unreadable",
+        "detail": "the stored runs do not parse",
+    }
+    _assert_same_instants(failed, "created_at", "started_at", "finished_at")
+    assert failed["finished_at"] is not None
