@@ -9,7 +9,6 @@ deadline is the job's ``time_limit_s``; Celery's soft/hard limits are backstops.
 from __future__ import annotations
 
 import logging
-import threading
 from typing import Any
 
 from celery import signals
@@ -19,6 +18,7 @@ from services.settings import get_settings
 from services.stores import audit
 from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
+from services.stores.leases import LeaseKeeper
 from services.stores.parameter_sets import ParameterSetRegistry
 from worker.celery_app import FITTING_QUEUE, celery_app, ensure_broker, worker_id, worker_redis
 
@@ -46,7 +46,11 @@ def run_fit(tenant: str, job_id: str) -> str:
     from services.jobs.fit_job import HANDED_BACK, execute_fit_job
 
     drain_key = keys.worker_draining(worker_id())
-    lease = _LeaseKeeper(jobs, tenant, job_id, s.job_lease_s)
+    lease = LeaseKeeper(
+        lambda attempt: jobs.renew_lease(tenant, job_id, attempt, s.job_lease_s),
+        s.job_lease_s,
+        "fit",
+    )
     try:
         outcome = execute_fit_job(
             tenant,
@@ -77,37 +81,6 @@ def run_fit(tenant: str, job_id: str) -> str:
     if outcome == "succeeded":
         _audit_created_parameter_set(jobs, tenant, job_id)
     return outcome
-
-
-class _LeaseKeeper:
-    """Renews the running attempt's lease from a thread of the process doing the fit, so the
-    lease lapses exactly when that process (or its whole worker) dies; the reaper in
-    worker/celery_app.py then re-sends the job."""
-
-    def __init__(self, jobs: FitJobStore, tenant: str, job_id: str, lease_s: float) -> None:
-        self.jobs = jobs
-        self.tenant = tenant
-        self.job_id = job_id
-        self.lease_s = lease_s
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self, attempt: str) -> None:
-        def loop() -> None:
-            while not self._stop.wait(min(1.0, self.lease_s / 4)):
-                try:
-                    if not self.jobs.renew_lease(self.tenant, self.job_id, attempt, self.lease_s):
-                        return  # finished or superseded: nothing left to hold
-                except Exception as exc:  # Redis restarting: keep trying while the fit runs
-                    log.warning("fit lease renewal failed: %s", type(exc).__name__)
-
-        self._thread = threading.Thread(target=loop, name="capstan-fit-lease", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
 
 
 def _audit_created_parameter_set(jobs: FitJobStore, tenant: str, job_id: str) -> None:

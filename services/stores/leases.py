@@ -10,12 +10,17 @@ a late second delivery harmless.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import redis
+
+log = logging.getLogger("capstan.leases")
 
 KeyFn = Callable[[str, str], str]
 
@@ -57,6 +62,8 @@ class LeasedKind:
     job_key: KeyFn
     lease_key: KeyFn
     claim_key: KeyFn
+    running_status: str = "running"
+    """The job hash's ``status`` while an attempt runs (an anatomy stays ``processing``)."""
 
 
 def reap_lapsed(client: redis.Redis, kind: LeasedKind, lock_s: float) -> list[tuple[str, str]]:
@@ -74,7 +81,7 @@ def reap_lapsed(client: redis.Redis, kind: LeasedKind, lock_s: float) -> list[tu
         except ValueError:
             client.srem(kind.running_set, member)
             continue
-        if client.hget(key, "status") != "running":
+        if client.hget(key, "status") != kind.running_status:
             client.srem(kind.running_set, member)
             continue
         if client.exists(kind.lease_key(tenant, job_id)):
@@ -82,3 +89,56 @@ def reap_lapsed(client: redis.Redis, kind: LeasedKind, lock_s: float) -> list[tu
         if client.set(kind.claim_key(tenant, job_id), "1", nx=True, ex=max(1, int(lock_s))):
             out.append((tenant, job_id))
     return out
+
+
+def reap_unsent(
+    client: redis.Redis, outbox: str, job_key: KeyFn, pending_status: str, older_than_s: float
+) -> list[tuple[str, str]]:
+    """Jobs stored but whose message never reached the broker (the API died between storing
+    the job and sending it): (tenant, job_id) to send, for members of the ``outbox`` sorted
+    set older than ``older_than_s`` whose job is still ``pending_status``. ZREM is the claim:
+    one reaper wins."""
+    cutoff = time.time() - older_than_s
+    members: list[str] = client.zrangebyscore(outbox, "-inf", cutoff)  # type: ignore[assignment]
+    out = []
+    for member in members:
+        if not client.zrem(outbox, member):
+            continue  # another reaper took it
+        tenant, _, job_id = member.partition(" ")
+        try:
+            status = client.hget(job_key(tenant, job_id), "status")
+        except ValueError:
+            continue
+        if status == pending_status:
+            out.append((tenant, job_id))
+    return out
+
+
+class LeaseKeeper:
+    """Renews a running attempt's lease from a thread of the process doing the work, so the
+    lease lapses exactly when that process (or its whole worker) dies and a reaper re-sends
+    the job. ``renew(attempt)`` returns False once the attempt is finished or superseded."""
+
+    def __init__(self, renew: Callable[[str], bool], lease_s: float, name: str) -> None:
+        self.renew = renew
+        self.lease_s = lease_s
+        self.name = name
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, attempt: str) -> None:
+        def loop() -> None:
+            while not self._stop.wait(min(1.0, self.lease_s / 4)):
+                try:
+                    if not self.renew(attempt):
+                        return  # finished or superseded: nothing left to hold
+                except Exception as exc:  # Redis restarting: keep trying while the work runs
+                    log.warning("%s lease renewal failed: %s", self.name, type(exc).__name__)
+
+        self._thread = threading.Thread(target=loop, name=f"capstan-{self.name}-lease", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)

@@ -24,7 +24,7 @@ from typing import Any
 import redis
 
 from services.stores.keys import RedisKeys, get_keys, is_valid_id
-from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed
+from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed, reap_unsent
 from services.stores.pagination import index_member
 
 TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
@@ -603,18 +603,5 @@ def reap_unenqueued(
     client: redis.Redis, keys: RedisKeys, older_than_s: float
 ) -> list[tuple[str, str]]:
     """Queued jobs whose message never reached the broker (the API died between storing the
-    job and sending it): (tenant, plan_id) to enqueue. ZREM is the claim: one reaper wins."""
-    cutoff = time.time() - older_than_s
-    members: list[str] = client.zrangebyscore(keys.unenqueued_plans(), "-inf", cutoff)  # type: ignore[assignment]
-    out = []
-    for member in members:
-        if not client.zrem(keys.unenqueued_plans(), member):
-            continue  # another reaper took it
-        tenant, _, plan_id = member.partition(" ")
-        try:
-            status = client.hget(keys.plan(tenant, plan_id), "status")
-        except ValueError:
-            continue
-        if status == "queued":
-            out.append((tenant, plan_id))
-    return out
+    job and sending it): (tenant, plan_id) to enqueue."""
+    return reap_unsent(client, keys.unenqueued_plans(), keys.plan, "queued", older_than_s)
