@@ -41,7 +41,8 @@ def test_status_update_retries_after_a_concurrent_write_and_fails_after_delete(
     store = AnatomyStore(redis_client, redis_client, keys)
     rec = store.create(
         tenant, [MeshUpload(b"solid x\nendsolid x\n", "a.stl", "obstacle", "a")], [], "h"
-    )
+    ).record
+    assert rec is not None
     key = keys.anatomy(tenant, rec.id)
     writes: list[int] = []
     real_pipeline = redis_client.pipeline
@@ -61,3 +62,34 @@ def test_status_update_retries_after_a_concurrent_write_and_fails_after_delete(
     assert store.delete(tenant, rec.id)
     assert not store.set_status(tenant, rec.id, "ready")
     assert redis_client.exists(key) == 0
+
+
+def test_preparation_attempts_are_leased_fenced_and_bounded(
+    redis_client: redis.Redis, tenant: str
+) -> None:
+    """A delivery under a live lease changes nothing; each lapsed lease counts a lost attempt;
+    past the bound the anatomy is ``failed`` with the reason; a superseded attempt's finish is
+    refused."""
+    keys = RedisKeys(f"capstan-test-{tenant}")
+    store = AnatomyStore(redis_client, redis_client, keys)
+    rec = store.create(
+        tenant, [MeshUpload(b"solid x\nendsolid x\n", "a.stl", "obstacle", "a")], [], "h"
+    ).record
+    assert rec is not None
+    lease = keys.anatomy_lease(tenant, rec.id)
+    member = f"{tenant} {rec.id}"
+    assert store.start_preparation(tenant, rec.id, 3, 30.0) == ("run", "1")
+    assert store.start_preparation(tenant, rec.id, 3, 30.0) == ("leased", "")
+    assert redis_client.sismember(keys.preparing_anatomies(), member)
+    for attempt in ("2", "3"):
+        redis_client.delete(lease)  # the worker died: its lease lapsed
+        assert store.start_preparation(tenant, rec.id, 3, 30.0) == ("run", attempt)
+    assert store.finish_preparation(tenant, rec.id, "2", "ready") == "fenced"
+    redis_client.delete(lease)
+    assert store.start_preparation(tenant, rec.id, 3, 30.0) == ("exhausted", "3")
+    after = store.get(tenant, rec.id)
+    assert after is not None and after.status == "failed"
+    assert after.error is not None and "stopped unexpectedly 3 time(s)" in after.error
+    assert not redis_client.exists(lease)
+    assert not redis_client.sismember(keys.preparing_anatomies(), member)
+    assert store.start_preparation(tenant, rec.id, 3, 30.0) == ("terminal", "failed")

@@ -85,7 +85,8 @@ def test_shared_copy_in_chunks_checked_and_deleted_with_the_anatomy(
     anatomies = AnatomyStore(text, raw, keys)
     rec = anatomies.create(
         "hospital", [MeshUpload(b"solid", "m.stl", "obstacle", "v")], [], anatomy.content_hash
-    )
+    ).record
+    assert rec is not None
     store = PreparedStore(raw, LocalPreparedCache(tmp_path / "a", 10**9), keys)
     store.put("hospital", rec.id, "k", blob)
     shared = keys.anatomy_prepared("hospital", rec.id)

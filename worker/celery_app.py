@@ -269,6 +269,8 @@ def _reap(client: Any, keys: Any, ttl_s: float, queues: list[str]) -> None:
     from services.stores.plans import reap_orphans, reap_unenqueued
     from worker.tasks_planning import enqueue_plan
 
+    _reap_preparations(client, keys, ttl_s)
+
     orphans = reap_orphans(client, keys, lock_s=3 * ttl_s)
     lost = reap_unenqueued(client, keys, older_than_s=UNENQUEUED_GRACE_S)
     for why, jobs in (
@@ -279,6 +281,25 @@ def _reap(client: Any, keys: Any, ttl_s: float, queues: list[str]) -> None:
             limit = client.hget(keys.plan(tenant, plan_id), "time_limit_s")
             log.warning("re-enqueueing %s: %s", plan_id, why)
             enqueue_plan(tenant, plan_id, float(limit or 0.0))
+
+
+def _reap_preparations(client: Any, keys: Any, ttl_s: float) -> None:
+    from services.stores.anatomies import (
+        reap_orphaned_preparations,
+        reap_unenqueued_preparations,
+    )
+    from worker.tasks_planning import enqueue_prepare_anatomy
+
+    orphans = reap_orphaned_preparations(client, keys, lock_s=3 * ttl_s)
+    lost = reap_unenqueued_preparations(client, keys, older_than_s=UNENQUEUED_GRACE_S)
+    for why, anatomies in (
+        ("its lease lapsed (worker died)", orphans),
+        ("never reached the broker", lost),
+    ):
+        for tenant, anatomy_id in anatomies:
+            log.warning("re-sending the preparation of %s: %s", anatomy_id, why)
+            # the next delivery counts a lost attempt: bounded, ends `failed` with the reason
+            enqueue_prepare_anatomy(tenant, anatomy_id)
 
 
 def _reap_fits(client: Any, keys: Any, ttl_s: float) -> None:

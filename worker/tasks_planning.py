@@ -23,6 +23,7 @@ from schemas.planning import PlanningProblem, Progress, Solution
 from services.settings import get_settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
+from services.stores.leases import LeaseKeeper
 from services.stores.plans import PlanStore
 from services.stores.prepared import LocalPreparedCache, PreparedStore
 from worker.celery_app import celery_app, ensure_broker, worker_id, worker_redis
@@ -113,30 +114,56 @@ def _build_and_store(
 @celery_app.task(name=PREPARE_ANATOMY, acks_late=True, reject_on_worker_lost=True)
 def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
     """Off the request path: parse the stored meshes, prepare them for planning (distance
-    grid + exact triangle hierarchy) and store the result where every worker finds it."""
-    from services.anatomy.ingest import MeshValidationError
-    from services.anatomy.prepared import prepare_anatomy as prepare
-    from services.anatomy.prepared import to_bytes
+    grid + exact triangle hierarchy) and store the result where every worker finds it.
 
+    Runs as a leased attempt (AnatomyStore.start_preparation): a second delivery while this
+    one holds the lease does nothing, and if this process dies the lease lapses and a
+    worker's reaper sends the preparation again."""
+    s = get_settings()
     store = AnatomyStore(worker_redis(), worker_redis(binary=True))
     rec = store.get(tenant, anatomy_id)
     if rec is None or rec.status != "processing":
         return "skipped"
+    outcome, attempt = store.start_preparation(
+        tenant, anatomy_id, s.max_job_attempts, s.job_lease_s
+    )
+    if outcome == "leased":
+        log.info("anatomy %s is being prepared under a live lease: duplicate", anatomy_id)
+    if outcome != "run":
+        return outcome
+    lease = LeaseKeeper(
+        lambda a: store.renew_preparation(tenant, anatomy_id, a, s.job_lease_s),
+        s.job_lease_s,
+        "preparation",
+    )
+    lease.start(attempt)
     try:
-        anatomy = _parsed_anatomy(tenant, anatomy_id, rec.content_hash)
+        return _prepare(store, tenant, anatomy_id, rec.content_hash, attempt)
+    finally:
+        lease.stop()
+
+
+def _prepare(
+    store: AnatomyStore, tenant: str, anatomy_id: str, content_hash: str, attempt: str
+) -> str:
+    from services.anatomy.ingest import MeshValidationError
+    from services.anatomy.prepared import prepare_anatomy as prepare
+    from services.anatomy.prepared import to_bytes
+
+    fields = prepared_store()
+    try:
+        anatomy = _parsed_anatomy(tenant, anatomy_id, content_hash)
         params = preparation_parameters()
         prepared = prepare(anatomy, params)
         data = to_bytes(prepared)
-        fields = prepared_store()
         fields.put(tenant, anatomy_id, params.key(anatomy.content_hash), data)
     except MeshValidationError as exc:
-        store.set_status(tenant, anatomy_id, "failed", error=exc.message)
+        store.finish_preparation(tenant, anatomy_id, attempt, "failed", error=exc.message)
         return "failed"
     except Exception as exc:
         log.exception("anatomy preparation failed")
-        store.set_status(
-            tenant, anatomy_id, "failed", error=f"internal error ({type(exc).__name__})"
-        )
+        error = f"internal error ({type(exc).__name__})"
+        store.finish_preparation(tenant, anatomy_id, attempt, "failed", error=error)
         return "failed"
     summary = {
         "prepared": True,
@@ -146,10 +173,11 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
         "bytes": len(data),
         "build_seconds": round(float(prepared.build_seconds), 3),
     }
-    if not store.set_status(tenant, anatomy_id, "ready", grid=summary):
+    done = store.finish_preparation(tenant, anatomy_id, attempt, "ready", grid=summary)
+    if done == "missing":
         fields.delete(tenant, anatomy_id)  # deleted while it was being prepared
         return "skipped"
-    return "ready"
+    return "ready" if done == "ok" else done
 
 
 @dataclass

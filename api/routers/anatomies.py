@@ -3,10 +3,11 @@ list, delete (refused while an active plan uses the anatomy)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, Response, UploadFile
 from pydantic import BaseModel, Field, ValidationError
 
 from api.auth import Principal, audit_write, require
@@ -213,13 +214,49 @@ def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, 
     return out
 
 
+def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
+    """What an Idempotency-Key is bound to: every file's bytes, format, role, structure and
+    labels, and the name (the client's file name only through its extension)."""
+    parts = [
+        {
+            "sha256": hashlib.sha256(u.data).hexdigest(),
+            "format": u.filename.rsplit(".", 1)[-1].lower(),
+            "role": u.role,
+            "structure": u.structure,
+            "labels": sorted((u.label_names or {}).items()),
+        }
+        for u in uploads
+    ]
+    text = json.dumps({"files": parts, "name": name}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+async def _replay(
+    request: Request, response: Response, tenant: str, stored: str, body_sha: str
+) -> AnatomyOut:
+    stored_body, anatomy_id = stored.split(" ", 1)
+    if stored_body != body_sha:
+        raise ProblemError(
+            "idempotency-key-reused",
+            "this Idempotency-Key was used for a different upload; use a new key",
+            existing_anatomy=f"/v1/anatomies/{anatomy_id}",
+        )
+    rec = await in_thread(anatomy_store(request).get, tenant, anatomy_id)
+    if rec is None:
+        raise _not_found(anatomy_id)
+    response.headers["Location"] = f"/v1/anatomies/{anatomy_id}"
+    response.headers["Idempotent-Replayed"] = "true"
+    return anatomy_out(rec)
+
+
 @router.post(
     "",
     operation_id="createAnatomy",
     status_code=201,
     response_model=AnatomyOut,
-    summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name)",
-    responses=problem_responses(401, 403, 413, 422, 503),
+    summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name; "
+    "honours Idempotency-Key)",
+    responses=problem_responses(401, 403, 404, 413, 422, 503),
 )
 async def create_anatomy(
     request: Request,
@@ -239,6 +276,15 @@ async def create_anatomy(
             description="Optional, one per file: a JSON object naming the binary STL "
             'attribute words, e.g. {"1": "vessels", "2": "airways"} ("" for a file without '
             "labels); each label becomes a structure of its own"
+        ),
+    ] = None,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            max_length=200,
+            description="Same key + same upload = the same anatomy, stored once; same key + "
+            "another upload = 422",
         ),
     ] = None,
     principal: Principal = Depends(require("anatomies:write")),
@@ -267,13 +313,33 @@ async def create_anatomy(
     for f, role, structure, labels in zip(files, roles, structures, names, strict=True):
         data = await f.read()
         uploads.append(MeshUpload(data, f.filename or "", role, structure.strip(), labels))
-    meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
+    tenant = principal.tenant
     store = anatomy_store(request)
-    rec = await in_thread(store.create, principal.tenant, uploads, meta, content_hash, name)
+    body_sha = await in_thread(_upload_sha256, uploads, name)
+    idem_sha = hashlib.sha256(idempotency_key.encode()).hexdigest() if idempotency_key else None
+    if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
+        return await _replay(request, response, tenant, existing, body_sha)  # nothing parsed
+    meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
+    created = await in_thread(
+        store.create,
+        tenant,
+        uploads,
+        meta,
+        content_hash,
+        name,
+        body_sha256=body_sha,
+        idempotency_key_sha256=idem_sha,
+        idempotency_ttl_s=s.idempotency_ttl_s,
+    )
+    if created.record is None:  # a concurrent request with the same key won
+        assert created.idempotent_with
+        return await _replay(request, response, tenant, created.idempotent_with, body_sha)
+    rec = created.record
     from worker.tasks_planning import enqueue_prepare_anatomy
 
     try:
-        await in_thread(enqueue_prepare_anatomy, principal.tenant, rec.id)
+        await in_thread(enqueue_prepare_anatomy, tenant, rec.id)
+        await in_thread(store.mark_enqueued, tenant, rec.id)
     except Exception:
         await in_thread(store.delete, principal.tenant, rec.id)
         raise

@@ -5,6 +5,13 @@ preparation for planning is stored beside them (services.stores.prepared) and de
 them. Status: ``processing`` until a worker has prepared it, then ``ready`` (or ``failed``
 with a reason). Deletion is refused while an
 active plan uses the anatomy (the plan-submission script adds itself to ``anatomy_jobs``).
+
+Preparation is a job like a plan (services/stores/leases.py): the upload is stored together
+with an outbox entry (removed once the broker has the message, re-sent by a worker's reaper
+otherwise) and its idempotency key; each delivery starts an attempt that holds a renewed
+lease, so a delivery while the lease is live is a duplicate, a lapsed lease (worker killed)
+is re-sent within seconds, and an anatomy whose preparation keeps killing its worker ends
+``failed`` after the same number of attempts as a plan.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from typing import Any
 import redis
 
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, new_id
+from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed, reap_unsent
 from services.stores.pagination import index_member, page_ids
 
 STATUSES = ("processing", "ready", "failed")
@@ -57,10 +65,65 @@ if redis.call('SCARD', KEYS[2]) > 0 then return -1 end
 local n = tonumber(redis.call('HGET', KEYS[1], 'file_count') or '0')
 for i = 0, n - 1 do redis.call('DEL', KEYS[1] .. ':mesh:' .. i) end
 local member = redis.call('HGET', KEYS[1], 'index_member')
-redis.call('DEL', KEYS[1], KEYS[2], KEYS[1] .. ':prepared')
+local idem = redis.call('HGET', KEYS[1], 'idempotency_key')
+redis.call('DEL', KEYS[1], KEYS[2], KEYS[1] .. ':prepared', KEYS[1] .. ':lease')
 if member then redis.call('ZREM', KEYS[3], member) end
+if idem and idem ~= '' then redis.call('DEL', idem) end
 return 1
 """
+
+# KEYS: anatomy, lease, preparing set. ARGV: max attempts, now, lease ms, member, holder,
+# lease value known dead (or '')
+# A live lease that is not known dead belongs to a preparation running elsewhere: this
+# delivery is a duplicate ('leased', nothing changes).
+_START_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'missing', ''} end
+if st ~= 'processing' then return {'terminal', st} end
+local lease = redis.call('GET', KEYS[2])
+if lease and lease ~= ARGV[6] then return {'leased', ''} end
+local a = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
+if a > tonumber(ARGV[1]) then
+  redis.call('HSET', KEYS[1], 'status', 'failed', 'updated_at', ARGV[2], 'error',
+             'the worker preparing this anatomy stopped unexpectedly ' .. (a - 1) ..
+             ' time(s); giving up (upload simpler meshes, or ask for a larger worker)')
+  redis.call('DEL', KEYS[2])
+  redis.call('SREM', KEYS[3], ARGV[4])
+  return {'exhausted', tostring(a - 1)}
+end
+redis.call('SET', KEYS[2], a .. ' ' .. ARGV[5], 'PX', tonumber(ARGV[3]))
+redis.call('SADD', KEYS[3], ARGV[4])
+return {'run', tostring(a)}
+"""
+
+# KEYS: anatomy, lease. ARGV: attempt, lease ms, holder -> 1 renewed | 0 not ours
+_RENEW_LUA = """
+if redis.call('HGET', KEYS[1], 'status') ~= 'processing' then return 0 end
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 0 end
+redis.call('SET', KEYS[2], ARGV[1] .. ' ' .. ARGV[3], 'PX', tonumber(ARGV[2]))
+return 1
+"""
+
+# KEYS: anatomy, lease, preparing set. ARGV: attempt, member, then field/value pairs
+# -> 'ok' | 'missing' (deleted meanwhile) | 'fenced' (a later attempt owns it) | 'terminal'
+_FINISH_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return 'missing' end
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 'fenced' end
+if st ~= 'processing' then return 'terminal' end
+for i = 3, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('DEL', KEYS[2])
+redis.call('SREM', KEYS[3], ARGV[2])
+return 'ok'
+"""
+
+
+@dataclass(frozen=True)
+class CreateResult:
+    record: AnatomyRecord | None
+    """The stored anatomy; None when the Idempotency-Key was used before."""
+    idempotent_with: str | None = None
+    """``"{body_sha256} {anatomy_id}"`` stored for that key."""
 
 
 class AnatomyInUseError(Exception):
@@ -77,6 +140,9 @@ class AnatomyStore:
         self.rb = binary_client
         self.k = keys or get_keys()
         self._delete = self.r.register_script(_DELETE_LUA)
+        self._start = self.r.register_script(_START_LUA)
+        self._renew = self.r.register_script(_RENEW_LUA)
+        self._finish = self.r.register_script(_FINISH_LUA)
 
     def create(
         self,
@@ -85,8 +151,14 @@ class AnatomyStore:
         structures: list[dict[str, Any]],
         content_hash: str,
         name: str = "",
-    ) -> AnatomyRecord:
-        """Store meshes + metadata atomically (one MULTI), status ``processing``."""
+        *,
+        body_sha256: str = "",
+        idempotency_key_sha256: str | None = None,
+        idempotency_ttl_s: int = 24 * 3600,
+    ) -> CreateResult:
+        """Store meshes, metadata, the outbox entry and the idempotency key in one
+        transaction, status ``processing``. A key already used (even by a concurrent request)
+        stores nothing and answers what it is bound to."""
         anatomy_id = new_id("anatomy")
         now = time.time()
         files: list[dict[str, Any]] = [
@@ -101,30 +173,62 @@ class AnatomyStore:
             if u.label_names:
                 f["label_names"] = {str(k): v for k, v in sorted(u.label_names.items())}
         key = self.k.anatomy(tenant, anatomy_id)
-        pipe = self.rb.pipeline(transaction=True)
-        for i, u in enumerate(uploads):
-            pipe.set(self.k.anatomy_mesh(tenant, anatomy_id, i), u.data)
-        pipe.hset(
-            key,
-            mapping={
-                "id": anatomy_id,
-                "tenant": tenant,
-                "name": name,
-                "status": "processing",
-                "created_at": repr(now),
-                "updated_at": repr(now),
-                "content_hash": content_hash,
-                "structures": json.dumps(structures),
-                "files": json.dumps(files),
-                "file_count": str(len(uploads)),
-                "index_member": index_member(now, anatomy_id),
-            },
+        idem = (
+            self.k.anatomy_idempotency(tenant, idempotency_key_sha256)
+            if idempotency_key_sha256
+            else ""
         )
-        pipe.zadd(self.k.anatomy_index(tenant), {index_member(now, anatomy_id): 0})
-        pipe.execute()
+        with self.rb.pipeline(transaction=True) as pipe:
+            while True:
+                try:
+                    if idem:
+                        pipe.watch(idem)
+                        existing = pipe.get(idem)
+                        if existing is not None:
+                            text = existing if isinstance(existing, str) else existing.decode()
+                            return CreateResult(None, text)
+                    pipe.multi()
+                    for i, u in enumerate(uploads):
+                        pipe.set(self.k.anatomy_mesh(tenant, anatomy_id, i), u.data)
+                    pipe.hset(
+                        key,
+                        mapping={
+                            "id": anatomy_id,
+                            "tenant": tenant,
+                            "name": name,
+                            "status": "processing",
+                            "created_at": repr(now),
+                            "updated_at": repr(now),
+                            "content_hash": content_hash,
+                            "structures": json.dumps(structures),
+                            "files": json.dumps(files),
+                            "file_count": str(len(uploads)),
+                            "index_member": index_member(now, anatomy_id),
+                            "attempts": "0",
+                            "body_sha256": body_sha256,
+                            "idempotency_key": idem,
+                        },
+                    )
+                    pipe.zadd(self.k.anatomy_index(tenant), {index_member(now, anatomy_id): 0})
+                    pipe.zadd(self.k.unenqueued_anatomies(), {f"{tenant} {anatomy_id}": now})
+                    if idem:
+                        pipe.set(idem, f"{body_sha256} {anatomy_id}", ex=idempotency_ttl_s)
+                    pipe.execute()
+                    break
+                except redis.WatchError:
+                    continue  # the key was taken meanwhile: look again
         rec = self.get(tenant, anatomy_id)
         assert rec is not None
-        return rec
+        return CreateResult(rec)
+
+    def idempotent(self, tenant: str, key_sha256: str) -> str | None:
+        """``"{body_sha256} {anatomy_id}"`` bound to an Idempotency-Key, if any."""
+        value: str | None = self.r.get(self.k.anatomy_idempotency(tenant, key_sha256))  # type: ignore[assignment]
+        return value
+
+    def mark_enqueued(self, tenant: str, anatomy_id: str) -> None:
+        """The broker holds the preparation's message: nothing for the reaper to recover."""
+        self.r.zrem(self.k.unenqueued_anatomies(), f"{tenant} {anatomy_id}")
 
     def get(self, tenant: str, anatomy_id: str) -> AnatomyRecord | None:
         if not is_valid_id(anatomy_id, "anatomy"):
@@ -195,6 +299,65 @@ class AnatomyStore:
                     # so only a real DELETE makes this False
                     continue
 
+    def _lease_keys(self, tenant: str, anatomy_id: str) -> list[str]:
+        k = self.k
+        return [
+            k.anatomy(tenant, anatomy_id),
+            k.anatomy_lease(tenant, anatomy_id),
+            k.preparing_anatomies(),
+        ]
+
+    def start_preparation(
+        self, tenant: str, anatomy_id: str, max_attempts: int, lease_s: float
+    ) -> tuple[str, str]:
+        """('run', attempt) | ('leased', '') a duplicate delivery | ('terminal', status) |
+        ('missing', '') | ('exhausted', losses): the anatomy is now ``failed``.
+
+        A started attempt holds a lease of ``lease_s``; keep it with
+        :meth:`renew_preparation`."""
+        keys = self._lease_keys(tenant, anatomy_id)
+        lease = self.r.get(keys[1])
+        dead = lease if isinstance(lease, str) and lapsed_here(lease) else ""
+        res = self._start(
+            keys=keys,
+            args=[
+                max_attempts, repr(time.time()), int(lease_s * 1000), f"{tenant} {anatomy_id}",
+                holder_id(), dead,
+            ],
+        )  # fmt: skip
+        return str(res[0]), str(res[1])
+
+    def renew_preparation(self, tenant: str, anatomy_id: str, attempt: str, lease_s: float) -> bool:
+        """Extend the attempt's lease; False once it is finished or superseded."""
+        keys = self._lease_keys(tenant, anatomy_id)[:2]
+        return bool(self._renew(keys=keys, args=[attempt, int(lease_s * 1000), holder_id()]))
+
+    def finish_preparation(
+        self,
+        tenant: str,
+        anatomy_id: str,
+        attempt: str,
+        status: str,
+        *,
+        error: str | None = None,
+        grid: dict[str, Any] | None = None,
+    ) -> str:
+        """'ok' | 'missing' (deleted meanwhile) | 'fenced' | 'terminal'; releases the lease."""
+        assert status in ("ready", "failed")
+        args = [
+            attempt,
+            f"{tenant} {anatomy_id}",
+            "status",
+            status,
+            "updated_at",
+            repr(time.time()),
+        ]
+        if error is not None:
+            args += ["error", error]
+        if grid is not None:
+            args += ["grid", json.dumps(grid)]
+        return str(self._finish(keys=self._lease_keys(tenant, anatomy_id), args=args))
+
     def delete(self, tenant: str, anatomy_id: str) -> bool:
         """True if deleted, False if unknown; AnatomyInUseError while a plan uses it."""
         if not is_valid_id(anatomy_id, "anatomy"):
@@ -229,4 +392,28 @@ def _record(h: dict[str, str], jobs: list[str]) -> AnatomyRecord:
         error=h.get("error") or None,
         grid=json.loads(h["grid"]) if h.get("grid") else None,
         active_plans=jobs,
+    )
+
+
+def reap_orphaned_preparations(
+    client: redis.Redis, keys: RedisKeys, lock_s: float
+) -> list[tuple[str, str]]:
+    """Preparations whose lease lapsed (their worker died): (tenant, anatomy_id) to send
+    again; the next delivery counts the lost attempt."""
+    kind = LeasedKind(
+        keys.preparing_anatomies(),
+        keys.anatomy,
+        keys.anatomy_lease,
+        keys.anatomy_reap_claim,
+        running_status="processing",
+    )
+    return reap_lapsed(client, kind, lock_s)
+
+
+def reap_unenqueued_preparations(
+    client: redis.Redis, keys: RedisKeys, older_than_s: float
+) -> list[tuple[str, str]]:
+    """Uploads stored but whose preparation never reached the broker: (tenant, anatomy_id)."""
+    return reap_unsent(
+        client, keys.unenqueued_anatomies(), keys.anatomy, "processing", older_than_s
     )

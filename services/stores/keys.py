@@ -143,6 +143,21 @@ class RedisKeys:
     def anatomy_index(self, tenant: str) -> str:
         return f"{self._t(tenant)}:anatomies"
 
+    def anatomy_lease(self, tenant: str, anatomy_id: str) -> str:
+        """String ``"<attempt> <holder>"`` (with TTL) renewed by the worker preparing the
+        anatomy; when it lapses the reaper sends the preparation again. Also built as
+        ``<anatomy key> .. ':lease'`` in the anatomy's delete script."""
+        return f"{self.anatomy(tenant, anatomy_id)}:lease"
+
+    def anatomy_reap_claim(self, tenant: str, anatomy_id: str) -> str:
+        """Short-lived claim so one reaper re-sends an orphaned preparation once."""
+        return f"{self.anatomy(tenant, anatomy_id)}:reaped"
+
+    def anatomy_idempotency(self, tenant: str, key_sha256: str) -> str:
+        """String ``{body_sha256} {anatomy_id}`` for an upload's Idempotency-Key (hashed:
+        client text); deleted with the anatomy."""
+        return f"{self._t(tenant)}:anaidem:{_token(key_sha256)}"
+
     # --- parameter sets / fitting (used by services/stores/parameter_sets.py) -------------------
     def tenant_scope(self, tenant: str) -> str:
         """Base of a tenant's keys, for stores that add their own suffixes under it."""
@@ -263,6 +278,15 @@ class RedisKeys:
         """Sorted set ``"{tenant} {plan_id}"`` by submit time, removed once the broker has the
         message; entries that stay are re-sent by the reaper."""
         return f"{self.p}:plans:unenqueued"
+
+    def preparing_anatomies(self) -> str:
+        """Set of ``"{tenant} {anatomy_id}"`` being prepared (the orphan reaper scans it)."""
+        return f"{self.p}:anatomies:preparing"
+
+    def unenqueued_anatomies(self) -> str:
+        """Sorted set ``"{tenant} {anatomy_id}"`` by upload time, removed once the broker has
+        the preparation's message; entries that stay are re-sent by the reaper."""
+        return f"{self.p}:anatomies:unenqueued"
 
     def reap_claim(self, tenant: str, plan_id: str) -> str:
         """Short-lived claim so one reaper re-enqueues an orphaned job once."""
