@@ -469,8 +469,11 @@ def test_declared_response_headers_are_sent(
     planning.post(r.headers["location"] + "/cancel", headers=auth)
 
     for service, client in apps.items():
-        r = client.get("/readyz")  # no worker runs in these tests
-        check(service, "/readyz", "get", r, 503)
+        # no worker runs here, and readiness does not depend on workers; its 503 (Redis down,
+        # tests/test_observability.py) is where Retry-After is sent
+        r = client.get("/readyz")
+        assert r.status_code == 200, r.text
+        assert "Retry-After" in _declared_headers(docs[service], "/readyz", "get", 503)
     assert {("planning", "post", "Location"), ("fitting", "get", "ETag")} <= seen
 
     # Every 429 and 503 documents Retry-After; the submission documents its Idempotency-Key.
