@@ -46,7 +46,8 @@ def _setup() -> str:
         for u in uploads
     )
     store = AnatomyStore(worker_redis(), worker_redis(binary=True))
-    rec = store.create("default", uploads, [], anatomy.content_hash)
+    rec = store.create("default", uploads, [], anatomy.content_hash).record
+    assert rec is not None
     t0 = time.perf_counter()
     assert tasks_planning.prepare_anatomy("default", rec.id) == "ready"
     print(f"# prepared at upload in {time.perf_counter() - t0:.2f} s (worker task)", flush=True)
