@@ -2,8 +2,11 @@
 #   REDIS_URL=redis://REDIS_HOST:6379/0 celery -A worker.celery_app worker -Q planning -c 2
 # Every setting is an environment variable (services/settings.py): REDIS_URL plus CAPSTAN_*.
 
+# Set CAPSTAN_REDIS_PASSWORD (e.g. in an .env file next to this one): Redis refuses clients
+# without it, and compose refuses to start without it. Published ports bind to
+# CAPSTAN_BIND_ADDRESS, 127.0.0.1 unless set (put a TLS proxy in front for other hosts).
 x-capstan-env: &capstan-env
-  REDIS_URL: redis://redis:6379/0
+  REDIS_URL: redis://:${CAPSTAN_REDIS_PASSWORD:?set CAPSTAN_REDIS_PASSWORD}@redis:6379/0
   CAPSTAN_DATA_DIR: /data
   CAPSTAN_LOG_LEVEL: info
   CAPSTAN_MAX_TIME_LIMIT_S: "600"
@@ -46,6 +49,11 @@ services:
       - noeviction
       - --save
       - ""
+      - --requirepass
+      - ${CAPSTAN_REDIS_PASSWORD:?set CAPSTAN_REDIS_PASSWORD}
+    environment:
+      # redis-cli (the health check) reads the password from here
+      REDISCLI_AUTH: ${CAPSTAN_REDIS_PASSWORD:?set CAPSTAN_REDIS_PASSWORD}
     volumes:
       - redis-data:/data
     restart: unless-stopped
@@ -59,7 +67,7 @@ services:
     <<: *capstan-service
     command: ["uvicorn", "--factory", "api.planning_app:create_app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log", "--timeout-graceful-shutdown", "10"]
     ports:
-      - "8000:8000"
+      - "${CAPSTAN_BIND_ADDRESS:-127.0.0.1}:8000:8000"
     healthcheck:
       test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/livez', timeout=2).raise_for_status()"]
       interval: 10s
@@ -70,7 +78,7 @@ services:
     <<: *capstan-service
     command: ["uvicorn", "--factory", "api.fitting_app:create_app", "--host", "0.0.0.0", "--port", "8001", "--no-access-log", "--timeout-graceful-shutdown", "10"]
     ports:
-      - "8001:8001"
+      - "${CAPSTAN_BIND_ADDRESS:-127.0.0.1}:8001:8001"
     healthcheck:
       test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8001/livez', timeout=2).raise_for_status()"]
       interval: 10s
@@ -81,7 +89,11 @@ services:
     <<: *capstan-service
     command: ["celery", "-A", "worker.celery_app", "worker", "-Q", "planning", "-c", "2", "-n", "planning@%h", "--without-gossip", "--without-mingle", "-l", "info"]
     environment: *capstan-worker-env
-    stop_grace_period: 30s
+    # SIGTERM hands running plans back at once (their solutions kept, the next attempt
+    # resumes from the best cost); an anatomy preparation runs to its end, seconds at the
+    # upload caps (bench/anatomy_prep.py), and one cut short is re-sent by the reaper once
+    # its lease lapses.
+    stop_grace_period: 120s
     healthcheck:
       test: ["CMD", "python", "-m", "worker.healthcheck", "planning"]
       interval: 10s
@@ -93,6 +105,7 @@ services:
     <<: *capstan-service
     command: ["celery", "-A", "worker.celery_app", "worker", "-Q", "fitting", "-c", "1", "-n", "fitting@%h", "--without-gossip", "--without-mingle", "-l", "info"]
     environment: *capstan-worker-env
+    # SIGTERM hands a running fit back at once (see worker/tasks_fitting.py)
     stop_grace_period: 30s
     healthcheck:
       test: ["CMD", "python", "-m", "worker.healthcheck", "fitting"]

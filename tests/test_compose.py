@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import shlex
 import subprocess
 import sys
@@ -18,6 +19,20 @@ REPO = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES: dict[str, Any] = COMPOSE["services"]
 APP_SERVICES = ["api", "fitting", "worker-planning", "worker-fitting"]
+
+
+def _interpolate(value: str, env: dict[str, str]) -> str:
+    """Compose's variable substitution: ${NAME}, ${NAME:-default}, ${NAME:?error}."""
+
+    def one(m: re.Match[str]) -> str:
+        name, op, arg = m.group(1), m.group(2), m.group(3)
+        if name in env and env[name] != "":
+            return env[name]
+        if op == ":-":
+            return arg
+        raise KeyError(f"{name}: {arg}")
+
+    return re.sub(r"\$\{(\w+)(?:(:-|:\?)([^}]*))?\}", one, value)
 
 
 def _option(argv: list[str], name: str) -> str:
@@ -71,6 +86,31 @@ def test_redis_is_durable_and_never_evicts() -> None:
     assert redis["healthcheck"]["test"][1:] == ["redis-cli", "ping"]
 
 
+def test_redis_needs_a_password_and_ports_bind_to_localhost_by_default() -> None:
+    redis = SERVICES["redis"]
+    secret = {"CAPSTAN_REDIS_PASSWORD": "s3cret"}
+    password = _interpolate(_option(redis["command"], "--requirepass"), secret)
+    assert password == "s3cret"
+    assert _interpolate(redis["environment"]["REDISCLI_AUTH"], secret) == "s3cret"
+    with pytest.raises(KeyError, match="CAPSTAN_REDIS_PASSWORD"):
+        _interpolate(_option(redis["command"], "--requirepass"), {})  # compose refuses to start
+    for name in APP_SERVICES:
+        url = _interpolate(SERVICES[name]["environment"]["REDIS_URL"], secret)
+        assert url == "redis://:s3cret@redis:6379/0", name
+        for port in SERVICES[name].get("ports", []):
+            assert _interpolate(port, {}).startswith("127.0.0.1:"), (name, port)
+            assert _interpolate(port, {"CAPSTAN_BIND_ADDRESS": "0.0.0.0"}).startswith("0.0.0.0:")
+
+
+def test_workers_get_time_to_hand_their_jobs_back() -> None:
+    """SIGTERM hands plans and fits back at once; the planning worker may be finishing an
+    anatomy preparation, which takes seconds at the upload caps."""
+    for name in ("worker-planning", "worker-fitting"):
+        grace = SERVICES[name]["stop_grace_period"]
+        assert grace.endswith("s") and int(grace[:-1]) >= 30, name
+    assert int(SERVICES["worker-planning"]["stop_grace_period"][:-1]) >= 120
+
+
 @pytest.mark.parametrize("name", APP_SERVICES)
 def test_service_commands_exist(name: str) -> None:
     svc = SERVICES[name]
@@ -83,8 +123,11 @@ def test_service_commands_exist(name: str) -> None:
 
 @pytest.mark.parametrize("name", APP_SERVICES)
 def test_settings_come_from_env_and_validate(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    env: dict[str, str] = SERVICES[name]["environment"]
-    assert env["REDIS_URL"].startswith("redis://redis:")
+    env: dict[str, str] = {
+        k: _interpolate(str(v), {"CAPSTAN_REDIS_PASSWORD": "pw"})
+        for k, v in SERVICES[name]["environment"].items()
+    }
+    assert env["REDIS_URL"].startswith("redis://:pw@redis:")
     fields = set(Settings.model_fields)
     for key, value in env.items():
         if key == "REDIS_URL":
