@@ -1,5 +1,10 @@
-# One image for every Capstan service; docker-compose.yml picks the command.
+# One image for every Capstan service; docker-compose.yml picks the command. It installs only
+# the run-time lock (tests, linters and type checks are in requirements-dev.lock).
 FROM python:3.11-slim
+
+LABEL org.opencontainers.image.title="capstan" \
+      org.opencontainers.image.description="Force-aware planning backend for robotic steerable needles" \
+      org.opencontainers.image.version="0.1.0"
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
