@@ -6,6 +6,7 @@ from fastapi import APIRouter, FastAPI
 
 from api.app_factory import create_service_app
 from services.settings import Settings
+from services.version import capstan_version
 
 DESCRIPTION = (
     "Fit the shaft-to-tissue friction model to needle-robot runs and keep every result as an "
@@ -42,7 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return create_service_app(
         title="Capstan fitting API",
         description=DESCRIPTION,
-        version="1.0.0",
+        version=capstan_version(),
         routers=_routers(),
         queues=("fitting",),
         settings=settings,

@@ -6,6 +6,7 @@ from fastapi import APIRouter, FastAPI
 
 from api.app_factory import create_service_app
 from services.settings import Settings
+from services.version import capstan_version
 
 DESCRIPTION = (
     "Force-aware steerable-needle planning. Upload an anatomy, post a planning job, follow its "
@@ -34,7 +35,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return create_service_app(
         title="Capstan planning API",
         description=DESCRIPTION,
-        version="1.0.0",
+        version=capstan_version(),
         routers=_routers(),
         queues=("planning",),
         settings=settings,

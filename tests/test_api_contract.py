@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -562,3 +563,12 @@ def test_fit_jobs_say_done_and_fail_with_a_structured_error(
     }
     _assert_same_instants(failed, "created_at", "started_at", "finished_at")
     assert failed["finished_at"] is not None
+
+
+def test_both_services_report_the_project_version(docs: dict[str, Doc]) -> None:
+    import tomllib
+
+    version = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())[
+        "project"
+    ]["version"]
+    assert {d["info"]["version"] for d in docs.values()} == {version}
