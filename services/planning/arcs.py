@@ -29,6 +29,7 @@ __all__ = [
     "arc_to_point",
     "arc_to_point_py",
     "end_bend_direction",
+    "end_tangent",
     "end_tangent_of_chord",
     "is_reachable",
     "perpendicular_frame",
@@ -133,6 +134,22 @@ def end_tangent_of_chord(
     ez = c * dz - tz
     inv = 1.0 / math.sqrt(ex * ex + ey * ey + ez * ez)
     return ex * inv, ey * inv, ez * inv
+
+
+@njit(cache=True, nogil=True)
+def end_tangent(
+    tx: float,
+    ty: float,
+    tz: float,
+    nx: float,
+    ny: float,
+    nz: float,
+    theta: float,
+) -> tuple[float, float, float]:
+    """Tangent after turning by theta = k L: t cos(theta) + n sin(theta)."""
+    c = math.cos(theta)
+    s = math.sin(theta)
+    return tx * c + nx * s, ty * c + ny * s, tz * c + nz * s
 
 
 @njit(cache=True, nogil=True)

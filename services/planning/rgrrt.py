@@ -25,7 +25,14 @@ import numpy as np
 from numba import njit
 
 from services.forcemodel.kernels import extend_chain_state
-from services.planning.arcs import _offsets, arc_point_distance, arc_to_point, perpendicular_frame
+from services.planning.arcs import (
+    _offsets,
+    arc_point_distance,
+    arc_to_point,
+    end_bend_direction,
+    end_tangent,
+    perpendicular_frame,
+)
 from services.planning.collision import MeshArrays, mesh_arc_clear
 from services.planning.rng import normal, uniform
 
@@ -684,14 +691,9 @@ def try_connect(
             if F[PLEN, j] + length > max_len:
                 continue
             if prm[P_HAS_DIR] != 0.0:
-                th = k * length
-                c = math.cos(th)
-                s = math.sin(th)
                 # forward tangent at the entry = -(backward tangent at arc end)
-                tx = -(ux * c + nx * s)
-                ty = -(uy * c + ny * s)
-                tz = -(uz * c + nz * s)
-                if not direction_ok(tx, ty, tz, prm):
+                bx, by, bz = end_tangent(ux, uy, uz, nx, ny, nz, k * length)
+                if not direction_ok(-bx, -by, -bz, prm):
                     continue
             cost = _chain_cost(F, j, k, length, fparams, prm)[5]
             if cost > cmax:
@@ -785,10 +787,8 @@ def _pose_direction(
         return True, Dx, Dy, Dz
     k, length, ux, uy, uz, nx, ny, nz = _edge(F, j, ex, ey, ez, root_free)
     if math.isfinite(k):
-        th = k * length
-        sx = -(ux * math.cos(th) + nx * math.sin(th))
-        sy = -(uy * math.cos(th) + ny * math.sin(th))
-        sz = -(uz * math.cos(th) + nz * math.sin(th))
+        bx, by, bz = end_tangent(ux, uy, uz, nx, ny, nz, k * length)
+        sx, sy, sz = -bx, -by, -bz
     else:  # no single arc at all: lean toward the node
         sx = F[PX, j] - ex
         sy = F[PY, j] - ey
@@ -849,16 +849,10 @@ def _pose_candidate(
         k, length, phi, nx, ny, nz, _dist = arc_to_point(ex, ey, ez, dx, dy, dz, qx, qy, qz)
         if not (phi < 0.5 * math.pi and k <= kmax):
             return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        th = k * length
-        c = math.cos(th)
-        s = math.sin(th)
         # backward tangent at the target, and the bend toward the same centre of curvature
-        ux = -(dx * c + nx * s)
-        uy = -(dy * c + ny * s)
-        uz = -(dz * c + nz * s)
-        nbx = nx * c - dx * s
-        nby = ny * c - dy * s
-        nbz = nz * c - dz * s
+        tx, ty, tz = end_tangent(dx, dy, dz, nx, ny, nz, k * length)
+        ux, uy, uz = -tx, -ty, -tz
+        nbx, nby, nbz = end_bend_direction(dx, dy, dz, nx, ny, nz, k * length)
         k2 = k
         l2 = 0.5 * length
     else:
@@ -880,10 +874,8 @@ def _pose_candidate(
     k1, l1, u1x, u1y, u1z, n1x, n1y, n1z = _edge(F, n, ex, ey, ez, False)
     if not (k1 <= kmax and l1 > 0.0) or plen + l1 > prm[P_MAX_LEN]:
         return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    th = k1 * l1
-    c = math.cos(th)
-    s = math.sin(th)
-    if not direction_ok(-(u1x * c + n1x * s), -(u1y * c + n1y * s), -(u1z * c + n1z * s), prm):
+    bx, by, bz = end_tangent(u1x, u1y, u1z, n1x, n1y, n1z, k1 * l1)
+    if not direction_ok(-bx, -by, -bz, prm):
         return inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     cost = _chain_cost(F, n, k1, l1, fparams, prm)[5]
     if cost > prm[P_CMAX]:
@@ -944,15 +936,16 @@ def pose_connect(
             break
         costs[i] = math.inf
         e = cand[i]
-        cost, k2, l2, ux, uy, uz, nbx, nby, nbz, l1, k1 = _pose_candidate(
+        cost, k2, l2, ux, uy, uz, nbx, nby, nbz, l1, _k1 = _pose_candidate(
             F, j, n, e, shape[i], entries, prm, fparams
         )
         ex = entries[e, 0]
         ey = entries[e, 1]
         ez = entries[e, 2]
-        k1, l1b, u1x, u1y, u1z, n1x, n1y, n1z = _edge(F, n, ex, ey, ez, False)
+        # the junction -> entry arc again, for its directions (_pose_candidate returns k, L)
+        k1, _l1, u1x, u1y, u1z, n1x, n1y, n1z = _edge(F, n, ex, ey, ez, False)
         if arc_free(
-            F[PX, n], F[PY, n], F[PZ, n], u1x, u1y, u1z, n1x, n1y, n1z, k1, l1b, ex, ey, ez, 0.0,
+            F[PX, n], F[PY, n], F[PZ, n], u1x, u1y, u1z, n1x, n1y, n1z, k1, l1, ex, ey, ez, 0.0,
             spheres, mesh, prm,
         ) and arc_free(
             F[PX, j], F[PY, j], F[PZ, j], ux, uy, uz, nbx, nby, nbz, k2, l2,
