@@ -35,21 +35,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.random_spheres import NEEDLE, WORKSPACE, spheres_blocking_arc
 from schemas.planning import (
     InsertionSite,
-    Needle,
     PlanningProblem,
     SphereObstacle,
     Target,
     Workspace,
 )
-from services.planning.arcs import arc_point_distance_py, arc_to_point_py
 
 START = (50.0, 50.0, 0.0)
 DIRECTION = (0.0, 0.0, 1.0)
 GOAL = (60.0, 55.0, 120.0)
-WORKSPACE = ((0.0, 0.0, 0.0), (100.0, 100.0, 150.0))
-NEEDLE = Needle(kappa_max_per_mm=0.02, outer_diameter_mm=1.0, clearance_mm=1.0, max_length_mm=300.0)
 VARIANTS = {
     "exact": {"max_angle_deg": 0.0, "approach": None},
     "cone1": {"max_angle_deg": 1.0, "approach": None},
@@ -62,26 +59,11 @@ CHECKPOINTS_S = (0.1, 1.0, 10.0)
 
 def make_scene(index: int) -> list[tuple[tuple[float, float, float], float]]:
     """Spheres of scene ``index`` (deterministic); the last one blocks the direct arc."""
-    rng = np.random.default_rng([20261220, index])
-    req = NEEDLE.required_centreline_distance_mm
     start = np.array(START)
     goal = np.array(GOAL)
-    d = np.array(DIRECTION)
-    arc = arc_to_point_py(start, d, goal)
-    lo = np.array(WORKSPACE[0])
-    hi = np.array(WORKSPACE[1])
-    spheres: list[tuple[tuple[float, float, float], float]] = []
-    while True:
-        c = rng.uniform(lo, hi)
-        r = float(rng.uniform(2.0, 10.0))
-        if np.linalg.norm(c - start) < r + req or np.linalg.norm(c - goal) < r + req:
-            continue
-        spheres.append(((float(c[0]), float(c[1]), float(c[2])), r))
-        gap = arc_point_distance_py(
-            start, d, arc.bend_direction, arc.curvature_per_mm, arc.length_mm, c
-        )
-        if len(spheres) >= 4 and gap < r + req:
-            return spheres
+    return spheres_blocking_arc(
+        np.random.default_rng([20261220, index]), start, np.array(DIRECTION), goal, (start, goal)
+    )
 
 
 def make_problem(index: int, variant: str, budget_s: float) -> PlanningProblem:

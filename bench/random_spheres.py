@@ -56,28 +56,42 @@ WORKSPACE = ((0.0, 0.0, 0.0), (100.0, 100.0, 150.0))
 NEEDLE = Needle(kappa_max_per_mm=0.02, outer_diameter_mm=1.0, clearance_mm=1.0, max_length_mm=300.0)
 
 
-def make_environment(index: int) -> list[tuple[tuple[float, float, float], float]]:
-    """Spheres of environment ``index`` (deterministic)."""
-    rng = np.random.default_rng([20220101, index])
+def spheres_blocking_arc(
+    rng: np.random.Generator,
+    arc_start: np.ndarray,
+    arc_tangent: np.ndarray,
+    arc_end: np.ndarray,
+    keep_clear: tuple[np.ndarray, ...],
+) -> list[tuple[tuple[float, float, float], float]]:
+    """Spheres in the paper's style: radii uniform 2-10 mm, centres uniform in the workspace,
+    none holding a point of ``keep_clear`` (with the needle's clearance); at least 4, then
+    added until the last one blocks the single arc from (arc_start, arc_tangent) to arc_end."""
     req = NEEDLE.required_centreline_distance_mm
-    start = np.array(START)
-    goal = np.array(GOAL)
-    u = -np.array(HEADING)
-    arc = arc_to_point_py(goal, u, start)
+    arc = arc_to_point_py(arc_start, arc_tangent, arc_end)
     lo = np.array(WORKSPACE[0])
     hi = np.array(WORKSPACE[1])
     spheres: list[tuple[tuple[float, float, float], float]] = []
     while True:
         c = rng.uniform(lo, hi)
         r = float(rng.uniform(2.0, 10.0))
-        if np.linalg.norm(c - start) < r + req or np.linalg.norm(c - goal) < r + req:
+        if any(np.linalg.norm(c - p) < r + req for p in keep_clear):
             continue
         spheres.append(((float(c[0]), float(c[1]), float(c[2])), r))
         d = arc_point_distance_py(
-            goal, u, arc.bend_direction, arc.curvature_per_mm, arc.length_mm, c
+            arc_start, arc_tangent, arc.bend_direction, arc.curvature_per_mm, arc.length_mm, c
         )
         if len(spheres) >= 4 and d < r + req:
             return spheres
+
+
+def make_environment(index: int) -> list[tuple[tuple[float, float, float], float]]:
+    """Spheres of environment ``index`` (deterministic): the trivial plan, one arc back from
+    the goal pose to the start, is blocked."""
+    start = np.array(START)
+    goal = np.array(GOAL)
+    return spheres_blocking_arc(
+        np.random.default_rng([20220101, index]), goal, -np.array(HEADING), start, (start, goal)
+    )
 
 
 def make_problem(
