@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from api.auth import Principal, audit_write, require
 from api.deps import anatomy_store, in_thread, settings_of
+from api.idempotency import key_sha256, replayed_id
 from api.problems import ProblemError, problem_responses
 from api.response_headers import header_responses
 from schemas.planning import MeshRef
@@ -235,18 +236,14 @@ def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
 async def _replay(
     request: Request, response: Response, tenant: str, stored: str, body_sha: str
 ) -> AnatomyOut:
-    stored_body, anatomy_id = stored.split(" ", 1)
-    if stored_body != body_sha:
-        raise ProblemError(
-            "idempotency-key-reused",
-            "this Idempotency-Key was used for a different upload; use a new key",
-            existing_anatomy=f"/v1/anatomies/{anatomy_id}",
-        )
+    anatomy_id = replayed_id(
+        response, stored, body_sha, location_prefix="/v1/anatomies",
+        existing_field="existing_anatomy",
+        mismatch="this Idempotency-Key was used for a different upload; use a new key",
+    )  # fmt: skip
     rec = await in_thread(anatomy_store(request).get, tenant, anatomy_id)
     if rec is None:
         raise _not_found(anatomy_id)
-    response.headers["Location"] = f"/v1/anatomies/{anatomy_id}"
-    response.headers["Idempotent-Replayed"] = "true"
     return anatomy_out(rec)
 
 
@@ -339,7 +336,7 @@ async def create_anatomy(
     tenant = principal.tenant
     store = anatomy_store(request)
     body_sha = await in_thread(_upload_sha256, uploads, name)
-    idem_sha = hashlib.sha256(idempotency_key.encode()).hexdigest() if idempotency_key else None
+    idem_sha = key_sha256(idempotency_key)
     if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
         return await _replay(request, response, tenant, existing, body_sha)  # nothing parsed
     meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)

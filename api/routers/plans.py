@@ -26,6 +26,7 @@ from api.deps import (
     resolve_parameter_set,
     settings_of,
 )
+from api.idempotency import key_sha256, replayed_id
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from api.response_headers import header_responses
 from schemas.jobs import JobError, job_error, rfc3339
@@ -296,7 +297,7 @@ async def submit_plan(
             errors=[{"field": "body.time_limit_s", "message": msg, "code": "limit"}],
         )
     body_sha = _canonical_sha256(body)
-    idem_sha = hashlib.sha256(idempotency_key.encode()).hexdigest() if idempotency_key else None
+    idem_sha = key_sha256(idempotency_key)
     store = plan_store(request)
     if idem_sha:  # fast path for a retried request (no parameter resolution needed)
         existing = await request.app.state.aredis.get(
@@ -389,15 +390,10 @@ async def submit_plan(
 async def _replay(
     request: Request, response: Response, tenant: str, stored: str, body_sha: str
 ) -> PlanOut:
-    stored_body, plan_id = stored.split(" ", 1)
-    if stored_body != body_sha:
-        raise ProblemError(
-            "idempotency-key-reused",
-            "this Idempotency-Key was used for a different request body; use a new key",
-            existing_plan=f"/v1/plans/{plan_id}",
-        )
-    response.headers["Location"] = f"/v1/plans/{plan_id}"
-    response.headers["Idempotent-Replayed"] = "true"
+    plan_id = replayed_id(
+        response, stored, body_sha, location_prefix="/v1/plans", existing_field="existing_plan",
+        mismatch="this Idempotency-Key was used for a different request body; use a new key",
+    )  # fmt: skip
     return plan_out(await _load(request, tenant, plan_id))
 
 
