@@ -21,6 +21,7 @@ import redis
 
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import get_keys
+from tests.badinput.support import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -99,16 +100,6 @@ def upload(
         data={"roles": ["obstacle", "boundary"], "structures": ["ball", "box"], "name": name},
         headers=headers,
     )
-
-
-def wait_for(pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def anatomy(c: httpx.Client, auth: dict[str, str], anatomy_id: str) -> dict[str, Any]:
