@@ -44,7 +44,7 @@ def _solution(prep: PreparedProblem, found: FoundPlan) -> Solution:
     cert = certify_plan(prep, found.segments, claimed_cost=found.cost)
     assert cert.ok, cert.reasons
     return build_solution(
-        index=0, found_at_s=0.0, iteration=0, objective=prep.objective,
+        index=0, found_at_s=0.0, iteration=0, objective=prep.objective.name,
         segments=found.segments, cert=cert,
         kappa_max_per_mm=prep.problem.needle.kappa_max_per_mm,
     )  # fmt: skip

@@ -20,6 +20,7 @@ from celery import Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from schemas.planning import PlanningProblem, Progress, Solution
+from services.planning.objective import objective_named
 from services.settings import get_settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
@@ -246,7 +247,7 @@ class PlanJob:
         sol = sol.model_copy(update={"index": seq, "found_at_s": self.prior_s + sol.found_at_s})
         force = sol.cost.max_normal_force_mN_per_mm
         length = sol.cost.length_mm
-        cost = force if self.objective == "force" else length
+        cost = objective_named(self.objective).cost(length, force)
         assert cost is not None
         code, _ = self.store.add_solution(
             self.tenant,

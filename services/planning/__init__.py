@@ -32,6 +32,7 @@ def warmup(*, meshes: bool = True) -> float:
     from services.forcemodel.presets import get_preset
     from services.planning import rgrrt
     from services.planning.anytime import run_anytime
+    from services.planning.objective import objective_named
     from services.planning.polish import polish_chain
     from services.planning.problem import prepare
     from services.planning.search import RgRrtSearch
@@ -65,7 +66,7 @@ def warmup(*, meshes: bool = True) -> float:
             search.F[:, 0].copy(), 0.5 * (prep.root + prep.entries[0])[None, :],
             entries=prep.entries, spheres=prep.spheres_eff, mesh=prep.mesh, prm=prep.prm,
             fparams=prep.fparams,
-            rng=search.rng, n_moves=4, sigma_mm=1.0, by_force=objective == "force",
+            rng=search.rng, n_moves=4, sigma_mm=1.0, by_force=objective_named(objective).by_force,
         )  # fmt: skip
         search.drop(max(1, search.n - 1)) if search.n > 1 else None
         rgrrt.prune(search.F, search.parent, search.n, 1e9, 1e9, search.F[0, : search.n], False)

@@ -6,7 +6,7 @@
 
 With ``options.max_detour`` (force objective) a length search runs first and the force
 search then only accepts plans at most (1 + max_detour) times as long as its shortest plan
-(:func:`_run_detour_capped`).
+(:class:`_DetourCappedRun`).
 
 ALG is the native backward RG-RRT (:class:`services.planning.search.RgRrtSearch`) or an OMPL
 planner (:mod:`services.planning.ompl_alg`). Every path is certified independently
@@ -17,6 +17,7 @@ time limit (hard, honoured within ~100 ms), cancellation and progress callbacks 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -58,16 +59,49 @@ REFERENCE_SLICE_S = 0.02
 
 
 class Alg(Protocol):
+    """What Algorithm 1 asks of its bounded search (the ALG of docs/science.md, planner)."""
+
     name: str
     iterations: int
     restarts: int
     n: int
+    """Tree size (progress reports)."""
+    work: int
+    """Work units done so far (batches are sized by it); 0 for a search that does not count."""
 
-    def try_root(self) -> FoundPlan | None: ...
-    def step(self, n_iterations: int, max_work: int = ...) -> FoundPlan | None: ...
-    def set_bound(self, c_max: float, reuse: bool) -> None: ...
+    def try_root(self) -> FoundPlan | None:
+        """The one-arc plan from the target straight to an insertion candidate, if valid."""
+        ...
+
+    def step(self, n_iterations: int, max_work: int = ...) -> FoundPlan | None:
+        """Search up to ``n_iterations`` (or ``max_work``); a plan below the bound, if any."""
+        ...
+
+    def set_bound(self, c_max: float, reuse: bool) -> None:
+        """Only plans costing less than ``c_max`` count from now on (``reuse``: prune the
+        tree instead of starting a new one)."""
+        ...
+
     def restart(self) -> None: ...
-    def drop(self, node: int) -> None: ...
+    def drop(self, node: int) -> None:
+        """Forget a plan that failed certification so it is not found again."""
+        ...
+
+    def set_guide(self, points_mm: np.ndarray) -> None:
+        """Bias later samples toward the best plan's polyline (a no-op where unsupported)."""
+        ...
+
+    def chain_of(self, found: FoundPlan) -> Chain | None:
+        """The plan's waypoints for polishing; None where the search cannot polish."""
+        ...
+
+    def polish(self, chain: Chain, n_moves: int, sigma_mm: float) -> FoundPlan | None:
+        """A locally improved plan through ``chain``, or None."""
+        ...
+
+    def close(self) -> None:
+        """Release what the search holds (native objects); the search is not used again."""
+        ...
 
 
 def _make_alg(prep: PreparedProblem) -> Alg:
@@ -77,13 +111,6 @@ def _make_alg(prep: PreparedProblem) -> Alg:
     from services.planning.ompl_alg import OmplRrtSearch
 
     return OmplRrtSearch(prep, prep.problem.seed)
-
-
-def _objective_lower_bound(prep: PreparedProblem) -> float:
-    """No plan can cost less (used to stop once the optimum is provably reached)."""
-    if prep.objective == "force":
-        return 0.0
-    return float(np.min(np.linalg.norm(prep.entries - prep.root[None, :], axis=1)))
 
 
 def run_anytime(
@@ -115,24 +142,16 @@ def run_anytime(
         # the anatomy's preparation (stored at upload, or built once here): not search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
     if problem.objective == "force" and problem.options.max_detour is not None:
-        outcome = _run_detour_capped(
+        outcome = _DetourCappedRun(
             prep, mesh_fields, t0, on_solution, on_progress, should_cancel, initial_cost_bound
-        )
+        ).run()
     else:
         runner = _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound)
         outcome = runner.run()
     return _explained(outcome, prep, mesh_fields)
 
 
-def _run_detour_capped(
-    prep: PreparedProblem,
-    mesh_fields: MeshFields | None,
-    t0: float,
-    on_solution: Callable[[Solution], None] | None,
-    on_progress: Callable[[Progress], None] | None,
-    should_cancel: Callable[[], bool] | None,
-    initial_cost_bound: float,
-) -> PlanOutcome:
+class _DetourCappedRun:
     """Force objective under a detour cap: plans at most (1 + max_detour) x the shortest plan
     that a length search (the reference) has found.
 
@@ -146,15 +165,52 @@ def _run_detour_capped(
     the best so far (the first is the run's first solution). Without any reference plan the
     force search runs uncapped.
     """
-    problem = prep.problem
-    opts = problem.options
-    assert opts.max_detour is not None
-    detour = opts.max_detour
-    ref_budget_s = opts.detour_reference_share * problem.time_limit_s
 
-    def reference_progress(p: Progress) -> None:
-        assert on_progress is not None  # no plan is reported yet: none is shown
-        on_progress(
+    def __init__(
+        self,
+        prep: PreparedProblem,
+        mesh_fields: MeshFields | None,
+        t0: float,
+        on_solution: Callable[[Solution], None] | None,
+        on_progress: Callable[[Progress], None] | None,
+        should_cancel: Callable[[], bool] | None,
+        initial_cost_bound: float,
+    ) -> None:
+        problem = prep.problem
+        assert problem.options.max_detour is not None
+        self.prep = prep
+        self.problem = problem
+        self.detour = problem.options.max_detour
+        self.ref_budget_s = problem.options.detour_reference_share * problem.time_limit_s
+        self.ref_used_s = 0.0
+        self.on_solution = on_solution
+        self.on_progress = on_progress
+        self.shortest_mm = math.inf
+        self.cap_mm = problem.needle.max_length_mm
+        self.reported: list[Solution] = []
+        self.ref = _Runner(
+            prepare(problem.model_copy(update={"objective": "length"}), mesh_fields),
+            t0,
+            None,
+            self._reference_progress if on_progress is not None else None,
+            should_cancel,
+            math.inf,
+            time_limit_s=problem.time_limit_s,
+        )
+        self.force = _Runner(
+            prep,
+            t0,
+            self._forward,
+            self._forward_progress if on_progress is not None else None,
+            should_cancel,
+            initial_cost_bound,
+        )
+
+    # ------------------------------------------------------------------ callbacks
+    def _reference_progress(self, p: Progress) -> None:
+        """The reference's progress while it runs alone: no plan is reported yet."""
+        assert self.on_progress is not None
+        self.on_progress(
             p.model_copy(
                 update={
                     "solution_count": 0,
@@ -164,116 +220,98 @@ def _run_detour_capped(
             )
         )
 
-    ref = _Runner(
-        prepare(problem.model_copy(update={"objective": "length"}), mesh_fields),
-        t0,
-        None,
-        reference_progress if on_progress is not None else None,
-        should_cancel,
-        math.inf,
-        time_limit_s=problem.time_limit_s,
-    )
-    ref.start()
-    ref_used_s = 0.0
+    def _forward(self, s: Solution) -> None:
+        self.reported.append(s)
+        if self.on_solution is not None:
+            self.on_solution(s)
 
-    def run_reference(until_s: float) -> None:
-        nonlocal ref_used_s
+    def _forward_progress(self, p: Progress) -> None:
+        assert self.on_progress is not None
+        self.on_progress(_merged_progress(p, self.ref.progress(), self.reported))
+
+    # ------------------------------------------------------------------ reference
+    def _run_reference(self, until_s: float) -> None:
+        ref = self.ref
         started = ref.elapsed()
-        ref.advance(min(until_s, started + ref_budget_s - ref_used_s))
-        ref_used_s += ref.elapsed() - started
+        ref.advance(min(until_s, started + self.ref_budget_s - self.ref_used_s))
+        self.ref_used_s += ref.elapsed() - started
 
-    def reference_done() -> bool:
-        return ref.over or ref_used_s >= ref_budget_s
+    def _reference_done(self) -> bool:
+        return self.ref.over or self.ref_used_s >= self.ref_budget_s
 
-    def reference_settled() -> bool:
+    def _reference_settled(self) -> bool:
         """Its shortest plan gained less than ``max_detour`` over the last half of its time
         (it runs alone until then: a plan reported before it settles can be left above the
         final cap, where no capped plan has to beat it)."""
-        if not ref.solutions:
+        sols = self.ref.solutions
+        if not sols:
             return False
-        half_s = 0.5 * ref.elapsed()
-        earlier = [s for s in ref.solutions if s.found_at_s <= half_s]
+        half_s = 0.5 * self.ref.elapsed()
+        earlier = [s for s in sols if s.found_at_s <= half_s]
         return bool(earlier) and (
-            ref.solutions[-1].cost.length_mm >= earlier[-1].cost.length_mm * (1.0 - detour)
+            sols[-1].cost.length_mm >= earlier[-1].cost.length_mm * (1.0 - self.detour)
         )
 
-    run_reference(min(REFERENCE_HEAD_S, ref_budget_s))
-    while not reference_done() and not reference_settled():
-        run_reference(ref.elapsed() + REFERENCE_SLICE_S)
-    ref.on_progress = None
-    if ref.cancelled:
-        ref.finish()
-        notes = ["during the detour cap's reference length search", *prep.notes]
-        return _outcome([], _merged_progress(ref.progress(), None, []), True, notes)
-
-    notes = list(prep.notes)
-    shortest_mm = math.inf
-    cap_mm = problem.needle.max_length_mm
-    reported: list[Solution] = []
-
-    def forward(s: Solution) -> None:
-        reported.append(s)
-        if on_solution is not None:
-            on_solution(s)
-
-    def forward_progress(p: Progress) -> None:
-        assert on_progress is not None
-        on_progress(_merged_progress(p, ref.progress(), reported))
-
-    force = _Runner(
-        prep,
-        t0,
-        forward,
-        forward_progress if on_progress is not None else None,
-        should_cancel,
-        initial_cost_bound,
-    )
-
-    def take_reference(n_seen: int, final: bool) -> int:
+    def _take_reference(self, n_seen: int, final: bool) -> int:
         """Set the cap from the reference's plans so far; offer the gentlest within it."""
-        nonlocal shortest_mm, cap_mm
-        new = ref.solutions[n_seen:]
-        if not new and not (final and ref.solutions):
+        sols = self.ref.solutions
+        new = sols[n_seen:]
+        if not new and not (final and sols):
             return n_seen
-        shortest_mm = min(shortest_mm, ref.solutions[-1].cost.length_mm)
+        self.shortest_mm = min(self.shortest_mm, sols[-1].cost.length_mm)
         # while the reference may still shorten, plans may be no longer than its shortest one
         # (a plan reported now and later left above the final cap would be a detour that no
         # capped plan has to beat); the detour allowance is granted once the reference ends
-        allowance = detour if final else 0.0
-        new_cap = min(problem.needle.max_length_mm, shortest_mm * (1.0 + allowance))
-        if new_cap != cap_mm:
-            cap_mm = new_cap
-            force.limit_length(cap_mm)
-        within = [s for s in ref.solutions if s.cost.length_mm <= cap_mm]
+        allowance = self.detour if final else 0.0
+        new_cap = min(self.problem.needle.max_length_mm, self.shortest_mm * (1.0 + allowance))
+        if new_cap != self.cap_mm:
+            self.cap_mm = new_cap
+            self.force.limit_length(self.cap_mm)
+        within = [s for s in sols if s.cost.length_mm <= self.cap_mm]
         if within:
-            force.adopt(
+            self.force.adopt(
                 min(within, key=lambda s: float(s.cost.max_normal_force_mN_per_mm or math.inf))
             )
-        return len(ref.solutions)
+        return len(sols)
 
-    seen = take_reference(0, reference_done())
-    force.start()
-    while not force.over:
-        if reference_done():
-            force.advance(math.inf)
-            break
-        force.advance(force.elapsed() + REFERENCE_SLICE_S)
-        if force.over:
-            break
-        run_reference(ref.elapsed() + REFERENCE_SLICE_S)
-        seen = take_reference(seen, reference_done())
-    ref.finish()
-    if math.isinf(shortest_mm):
-        notes.append("detour cap not applied: the reference length search found no plan")
-    else:
-        notes.append(
-            f"detour cap: shortest plan {shortest_mm:.3f} mm after {ref_used_s:.2f} s of "
-            f"length search, plans limited to {cap_mm:.3f} mm (max_detour {detour:g})"
-        )
-    out = force.finish()
-    progress = _merged_progress(out.progress, ref.progress(), reported)
-    notes += [n for n in force.notes if n not in notes]
-    return _outcome(reported, progress, out.status == "cancelled", notes)
+    # ------------------------------------------------------------------ run
+    def run(self) -> PlanOutcome:
+        ref, force = self.ref, self.force
+        ref.start()
+        self._run_reference(min(REFERENCE_HEAD_S, self.ref_budget_s))
+        while not self._reference_done() and not self._reference_settled():
+            self._run_reference(ref.elapsed() + REFERENCE_SLICE_S)
+        ref.on_progress = None
+        if ref.cancelled:
+            ref.finish()
+            notes = ["during the detour cap's reference length search", *self.prep.notes]
+            return _outcome([], _merged_progress(ref.progress(), None, []), True, notes)
+
+        notes = list(self.prep.notes)
+        seen = self._take_reference(0, self._reference_done())
+        force.start()
+        while not force.over:
+            if self._reference_done():
+                force.advance(math.inf)
+                break
+            force.advance(force.elapsed() + REFERENCE_SLICE_S)
+            if force.over:
+                break
+            self._run_reference(ref.elapsed() + REFERENCE_SLICE_S)
+            seen = self._take_reference(seen, self._reference_done())
+        ref.finish()
+        if math.isinf(self.shortest_mm):
+            notes.append("detour cap not applied: the reference length search found no plan")
+        else:
+            notes.append(
+                f"detour cap: shortest plan {self.shortest_mm:.3f} mm after "
+                f"{self.ref_used_s:.2f} s of length search, plans limited to "
+                f"{self.cap_mm:.3f} mm (max_detour {self.detour:g})"
+            )
+        out = force.finish()
+        progress = _merged_progress(out.progress, ref.progress(), self.reported)
+        notes += [n for n in force.notes if n not in notes]
+        return _outcome(self.reported, progress, out.status == "cancelled", notes)
 
 
 def _merged_progress(p: Progress, ref: Progress | None, solutions: list[Solution]) -> Progress:
@@ -304,7 +342,9 @@ class _Runner:
         initial_cost_bound: float,
         time_limit_s: float | None = None,
     ) -> None:
-        self.prep = prep
+        # a run owns its problem and parameter vector: the detour cap lowers the length limit
+        # of the force run (limit_length) without touching the caller's or the other run's
+        self.prep = dataclasses.replace(prep, prm=prep.prm.copy())
         self.problem = prep.problem
         self.t0 = t0
         self.time_limit_s = prep.problem.time_limit_s if time_limit_s is None else time_limit_s
@@ -329,7 +369,8 @@ class _Runner:
         self.notes: list[str] = []
         """Remarks for the outcome's message (set when the run ends)."""
         # loop state (kept here so that :meth:`advance` can resume)
-        self.lower = _objective_lower_bound(prep)
+        # no plan can cost less: the run stops once the optimum is provably reached
+        self.lower = prep.objective.lower_bound(prep.root, prep.entries)
         self.cancelled = False
         self.optimal = False
         self.over = False
@@ -343,9 +384,7 @@ class _Runner:
         return time.monotonic() - self.t0
 
     def c_max(self) -> float:
-        if math.isinf(self.best_cost):
-            return math.inf
-        return self.best_cost / (1.0 + self.problem.epsilon)
+        return self.prep.objective.next_bound(self.best_cost, self.problem.epsilon)
 
     def progress(self) -> Progress:
         return Progress(
@@ -367,8 +406,7 @@ class _Runner:
         t_start = time.monotonic()
         iterations_since = self.alg.iterations - self.last_found_iteration
         self.last_found_iteration = self.alg.iterations
-        # only the native search can polish (the OMPL ALG keeps no tree of its own kind)
-        chain = self.alg.chain_of(found) if isinstance(self.alg, RgRrtSearch) else None
+        chain = self.alg.chain_of(found)
         if not self.solutions:
             if self.report(found) and chain is not None:
                 polished = self.polished(chain, iterations_since)
@@ -387,7 +425,6 @@ class _Runner:
         moves = self.problem.options.polish_moves
         if moves <= 0:
             return None
-        assert isinstance(self.alg, RgRrtSearch)  # chains come only from the native search
         n_moves = min(POLISH_MAX_FACTOR * moves, moves + iterations_since // 16)
         t_start = time.monotonic()
         out = self.alg.polish(chain, n_moves, POLISH_SIGMA_MM)
@@ -407,15 +444,13 @@ class _Runner:
             log.warning("plan rejected by certification: %s", "; ".join(cert.reasons))
             self.alg.drop(found.node)
             return False
-        value = (
-            cert.max_normal_force_mN_per_mm if self.prep.objective == "force" else cert.length_mm
-        )
-        assert value is not None
+        value = self.prep.objective.cost(cert.length_mm, cert.max_normal_force_mN_per_mm)
+        assert value is not None  # certification fails a force plan without a force model
         sol = build_solution(
             index=len(self.solutions),
             found_at_s=self.elapsed(),
             iteration=self.alg.iterations,
-            objective=self.prep.objective,
+            objective=self.prep.objective.name,
             segments=found.segments,
             cert=cert,
             kappa_max_per_mm=self.problem.needle.kappa_max_per_mm,
@@ -438,19 +473,13 @@ class _Runner:
         self.restart_limit = float(self.restart_base)
 
     def guide_along(self, points_mm: np.ndarray) -> None:
-        """Bias later samples toward this plan's polyline (if the ALG supports a guide)."""
-        set_guide = getattr(self.alg, "set_guide", None)
-        if set_guide is not None:
-            set_guide(points_mm[::4])  # ~2 mm apart
+        """Bias later samples toward this plan's polyline."""
+        self.alg.set_guide(points_mm[::4])  # ~2 mm apart
 
     def adopt(self, sol: Solution) -> bool:
         """Report a plan certified elsewhere (the detour cap's length search) if it meets this
         run's bound and limits; the search then has to beat it. False if it does not."""
-        value = (
-            sol.cost.max_normal_force_mN_per_mm
-            if self.prep.objective == "force"
-            else sol.cost.length_mm
-        )
+        value = self.prep.objective.cost(sol.cost.length_mm, sol.cost.max_normal_force_mN_per_mm)
         if value is None or not value <= self.c_max():
             return False
         if sol.cost.length_mm > self.problem.needle.max_length_mm:
@@ -458,7 +487,7 @@ class _Runner:
         adopted = sol.model_copy(
             update={
                 "index": len(self.solutions),
-                "objective": self.prep.objective,
+                "objective": self.prep.objective.name,
                 "found_at_s": self.elapsed(),
             }
         )
@@ -466,8 +495,8 @@ class _Runner:
         return True
 
     def limit_length(self, max_length_mm: float) -> None:
-        """Lower the maximum insertion length from now on (search, pruning, certification);
-        plans already reported stay as they are."""
+        """Lower the maximum insertion length from now on (search, pruning, certification) of
+        this run only; plans already reported stay as they are."""
         needle = self.problem.needle.model_copy(update={"max_length_mm": max_length_mm})
         self.problem = self.problem.model_copy(update={"needle": needle})
         self.prep.problem = self.problem
@@ -506,7 +535,7 @@ class _Runner:
                     self.handle(found)
                 continue
             it0 = alg.iterations
-            w0 = getattr(alg, "work", 0)
+            w0 = alg.work
             t_batch = time.monotonic()
             remaining = min(self.time_limit_s, until_s) - now
             target = min(BATCH_TARGET_S, max(0.001, 0.5 * remaining))
@@ -518,7 +547,7 @@ class _Runner:
             found = alg.step(min(self.batch, until_restart), max_work)
             dt = time.monotonic() - t_batch
             done = alg.iterations - it0
-            dw = getattr(alg, "work", 0) - w0
+            dw = alg.work - w0
             if dw > 0 and dt > 0.0:
                 self.work_rate = max(1e6, 0.5 * self.work_rate + 0.5 * dw / dt)
             self.since += done
@@ -537,9 +566,7 @@ class _Runner:
 
     def finish(self) -> PlanOutcome:
         progress = self.progress()
-        close = getattr(self.alg, "close", None)
-        if close is not None:
-            close()
+        self.alg.close()
         if self.on_progress is not None:
             self.on_progress(progress)
         self.notes = []

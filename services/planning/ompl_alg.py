@@ -34,7 +34,7 @@ from services.planning.arcs import _offsets, perpendicular_frame
 from services.planning.collision import MeshArrays
 from services.planning.geometry import Segment
 from services.planning.problem import PreparedProblem
-from services.planning.search import FoundPlan, RgRrtSearch
+from services.planning.search import Chain, FoundPlan, RgRrtSearch
 
 __all__ = ["OmplRrtSearch"]
 
@@ -158,6 +158,7 @@ class OmplRrtSearch:
         self.iterations = 0
         self.restarts = 0
         self.n = 1
+        self.work = 0  # OMPL does not report its effort; batches are sized by iterations
         self._c_max = math.inf
         # the native search provides the one-arc connection test and path extraction
         self._native = RgRrtSearch(prep, seed)
@@ -223,7 +224,7 @@ class OmplRrtSearch:
         length = v11 / S_AUX
         if not length <= self.prep.problem.needle.max_length_mm:
             return False
-        cost = s[10] / S_AUX if self.prep.objective == "force" else length  # type: ignore[index]
+        cost = s[10] / S_AUX if self.prep.objective.by_force else length  # type: ignore[index]
         return bool(cost <= self._c_max)
 
     def _propagate(self, state: object, control: object, duration: float, result: object) -> None:
@@ -292,6 +293,16 @@ class OmplRrtSearch:
 
     def drop(self, node: int) -> None:
         self._new_planner()
+
+    def set_guide(self, points_mm: np.ndarray) -> None:
+        """OMPL's RRT samples its own way: no guide."""
+
+    def chain_of(self, found: FoundPlan) -> Chain | None:
+        """OMPL's plans are not polished: it keeps no tree of the native search's kind."""
+        return None
+
+    def polish(self, chain: Chain, n_moves: int, sigma_mm: float) -> FoundPlan | None:
+        return None
 
     def step(self, n_iterations: int, max_work: int = 0) -> FoundPlan | None:
         """Run OMPL until about n_iterations propagations were made, or a solution."""

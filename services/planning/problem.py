@@ -17,6 +17,7 @@ from schemas.planning import PlanningProblem
 from services.forcemodel.model import FrictionModel
 from services.planning import rgrrt
 from services.planning.collision import MeshArrays, empty_mesh_arrays
+from services.planning.objective import Objective, objective_named
 
 __all__ = [
     "PLANNER_MARGIN_MM",
@@ -96,8 +97,8 @@ class PreparedProblem:
     """The anatomy's geometry (exact certification included) when meshes are used."""
 
     @property
-    def objective(self) -> str:
-        return self.problem.objective
+    def objective(self) -> Objective:
+        return objective_named(self.problem.objective)
 
     def with_cmax(self, c_max: float) -> np.ndarray:
         self.prm[rgrrt.P_CMAX] = c_max
@@ -202,7 +203,8 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
     prm[rgrrt.P_KMAX] = kmax
     prm[rgrrt.P_MAX_LEN] = needle.max_length_mm
     prm[rgrrt.P_CMAX] = math.inf
-    prm[rgrrt.P_OBJECTIVE] = rgrrt.OBJ_FORCE if problem.objective == "force" else rgrrt.OBJ_LENGTH
+    objective = objective_named(problem.objective)
+    prm[rgrrt.P_OBJECTIVE] = objective.kernel_code
     prm[rgrrt.P_GOAL_BIAS] = problem.options.goal_bias
     prm[rgrrt.P_MAX_STEP] = problem.options.max_step_mm
     prm[rgrrt.P_WLO : rgrrt.P_WLO + 3] = lo
@@ -216,7 +218,7 @@ def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) ->
         prm[rgrrt.P_POSE_CONNECT] = 1.0 if narrow else 0.0
     prm[rgrrt.P_ROOT_FREE] = 1.0 if approach is None else 0.0
     prm[rgrrt.P_GOAL_RADIUS] = GOAL_RADIUS_MM
-    informed = problem.objective == "length" and problem.options.informed_sampling
+    informed = objective.informed_sampling and problem.options.informed_sampling
     prm[rgrrt.P_INFORMED] = 1.0 if informed else 0.0
     prm[rgrrt.P_MIN_EDGE] = MIN_EDGE_MM
     prm[rgrrt.P_LB_ENTRIES] = 1.0 if entries.shape[0] <= 64 else 0.0

@@ -123,9 +123,12 @@ class RgRrtSearch:
                 np.linalg.norm(pos[:, None, :] - self.prep.entries[None, :, :], axis=2), axis=1
             )
         max_len = float(self.prep.prm[rgrrt.P_MAX_LEN])
-        is_length = self.prep.objective == "length" and self.prep.prm[rgrrt.P_INFORMED] != 0.0
+        is_length = self.prep.prm[rgrrt.P_INFORMED] != 0.0  # set for the length objective only
         self.n = int(rgrrt.prune(self.F, self.parent, self.n, c_max, max_len, lb, is_length))
         self._rebuild_grid()
+
+    def close(self) -> None:
+        """Nothing to release: the tree is plain numpy arrays."""
 
     def set_guide(self, points_mm: np.ndarray) -> None:
         """Points of the best plan so far: a fraction of the samples are drawn near them."""
@@ -240,7 +243,7 @@ class RgRrtSearch:
             chain.waypoints_mm,
             entries=p.entries, spheres=p.spheres_eff, mesh=p.mesh, prm=p.prm, fparams=p.fparams,
             rng=self.rng, n_moves=n_moves,
-            sigma_mm=sigma_mm, by_force=p.objective == "force",
+            sigma_mm=sigma_mm, by_force=p.objective.by_force,
         )  # fmt: skip
         if res is None:
             return None
@@ -256,7 +259,8 @@ class RgRrtSearch:
             node = self.n
             rgrrt.grid_insert(F, node, p.prm, self.dims, self.head, self.nxt)
             self.n += 1
-        cost = peak if p.objective == "force" else length_mm
+        cost = p.objective.cost(length_mm, peak)
+        assert cost is not None
         return self._extract(node, entry, cost)
 
     # ------------------------------------------------------------------ paths

@@ -207,7 +207,7 @@ def certify_plan(
         )
         evaluation = evaluate(path, prep.friction, samples_per_mm=1.0)
         force = evaluation.max_normal_force_mN_per_mm
-    value = force if problem.objective == "force" else length
+    value = prep.objective.cost(length, force)
     if value is None:
         reasons.append("force objective without friction parameters")
     else:
