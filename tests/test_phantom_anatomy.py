@@ -1,4 +1,4 @@
-"""Physical plausibility of the procedural lung phantom (services/anatomy/phantom.py).
+"""Physical plausibility of the procedural lung phantom (services/anatomy/phantom/).
 
 Every check here is made against the *exported meshes* with independent tools — generalized
 winding numbers (exact inside test of a closed mesh), python-fcl exact distances and
