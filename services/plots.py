@@ -30,6 +30,7 @@ from services.display import simplify_for_display
 from services.forcemodel.evaluate import ForceEvaluation
 from services.forcemodel.model import FrictionModel
 from services.forcemodel.path import SegmentPath
+from services.planning.track import force_along, sample_profile
 
 __all__ = [
     "COST_SIZE_PX",
@@ -41,6 +42,7 @@ __all__ = [
     "plan_plots",
     "planar_centreline",
     "plot_evaluation",
+    "sample_profile",
 ]
 
 DPI = 100
@@ -80,37 +82,6 @@ def _cmap_values(t: FloatArray) -> FloatArray:
 
     cmap = colormaps[CMAP]
     return np.asarray(cmap(np.clip(t, 0.0, 1.0) * CMAP_MAX), dtype=np.float64)
-
-
-def sample_profile(s_mm: FloatArray, values: FloatArray, s: FloatArray) -> FloatArray:
-    """Dense base->tip profile at arc lengths ``s``; where a segment boundary appears twice
-    (f_perp jumps) the later sample, i.e. the next segment, wins; linear in between."""
-    s_mm = np.asarray(s_mm, dtype=np.float64)
-    values = np.asarray(values, dtype=np.float64)
-    lo = np.clip(np.searchsorted(s_mm, s, side="right") - 1, 0, len(s_mm) - 1)
-    hi = np.minimum(lo + 1, len(s_mm) - 1)
-    ds = s_mm[hi] - s_mm[lo]
-    w = np.where(ds > 0, (s - s_mm[lo]) / np.where(ds > 0, ds, 1.0), 1.0)
-    out = values[lo] + (values[hi] - values[lo]) * np.clip(w, 0.0, 1.0)
-    out = np.where(s <= s_mm[0], values[0], out)
-    return np.where(s >= s_mm[-1], values[-1], out)
-
-
-def arc_lengths(points: FloatArray) -> FloatArray:
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
-def force_along(solution: Solution) -> FloatArray | None:
-    """f_perp at each of the solution's polyline points (None without a force profile)."""
-    prof = solution.profile
-    if prof is None or not prof.s_mm:
-        return None
-    pts = np.asarray(solution.points_mm, dtype=np.float64)
-    s = arc_lengths(pts)
-    total = float(s[-1])
-    scale = prof.s_mm[-1] / total if total > 0 else 0.0
-    return sample_profile(np.asarray(prof.s_mm), np.asarray(prof.normal_force_mN_per_mm), s * scale)
 
 
 def _coloured_line(
