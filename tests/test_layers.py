@@ -3,8 +3,8 @@
 Read with ``ast`` (imports inside functions count too: a lazy import is still a dependency).
 Rules:
 - the numerical core (``services/forcemodel``, ``services/planning``, ``services/anatomy``,
-  ``services/geometry.py``) imports nothing of HTTP, Redis, Celery, the stores, the API or the
-  worker;
+  ``services/geometry.py``) and the file exports drawn from it (``services/exports``) import
+  nothing of HTTP, Redis, Celery, the stores, the API or the worker;
 - inside the core, packages depend one way only: planning -> anatomy -> forcemodel (each may
   use ``services.geometry``);
 - no dependency cycle between packages (``services.X`` counts as one package, the other
@@ -19,7 +19,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("services", "api", "worker", "schemas")
-CORE = ("services.forcemodel", "services.planning", "services.anatomy", "services.geometry")
+CORE = (
+    "services.forcemodel",
+    "services.planning",
+    "services.anatomy",
+    "services.geometry",
+    "services.exports",
+)
 CORE_ORDER = ("services.planning", "services.anatomy", "services.forcemodel")
 FOREIGN = ("api", "worker", "redis", "fastapi", "starlette", "celery", "httpx", "uvicorn")
 

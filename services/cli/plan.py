@@ -1,7 +1,7 @@
 """``capstan plan``: run the anytime planner on a scene file and write every improved solution.
 
     capstan plan SCENE.json --time-limit S --objective force|length --parameter-set NAME \
-        --seed N --out RESULT.json
+        --seed N --out RESULT.json [--markups POINTS.mrk.json ...]
 
 SCENE.json is a ``schemas.planning.PlanningScene``: the problem statement with spheres inline
 and meshes as file paths (relative to the scene file) with their role and structure name.
@@ -41,6 +41,7 @@ EXIT_NO_SOLUTION = 3
 EXIT_INTERRUPTED = 130
 MAX_SCENE_BYTES = 64 * 1024 * 1024
 MAX_MESH_BYTES = 512 * 1024 * 1024
+MAX_MARKUPS_BYTES = 16 * 1024 * 1024
 MAX_TRIANGLES = 2_000_000
 DEFAULT_PARAMETER_SET = "shear-double"
 
@@ -70,8 +71,12 @@ def load_scene(
     objective: str | None,
     parameter_set: str | None,
     seed: int | None,
+    markups: list[Path] | None = None,
 ) -> tuple[Any, Any, list[str]]:
-    """Validate the scene (with overrides) and load its meshes: (problem, anatomy, notes)."""
+    """Validate the scene (with overrides) and load its meshes: (problem, anatomy, notes).
+
+    ``markups`` (3D Slicer ``.mrk.json`` files) override the scene's target position,
+    insertion point, insertion direction and entry candidates, like the other options."""
     from schemas.forcemodel import FrictionParameters
     from schemas.planning import PlanningProblem, PlanningScene
     from services.forcemodel.presets import PRESET_NAMES, get_preset
@@ -86,6 +91,8 @@ def load_scene(
         data["objective"] = objective
     if seed is not None:
         data["seed"] = seed
+    if markups:
+        data = _apply_markup_files(data, markups)
     if parameter_set is not None:
         p = Path(parameter_set)
         if parameter_set.lower() in PRESET_NAMES:
@@ -153,6 +160,24 @@ def load_scene(
     return problem, anatomy, notes
 
 
+def _apply_markup_files(data: dict[str, Any], paths: list[Path]) -> dict[str, Any]:
+    from schemas.markups import PlanMarkups
+    from services.planning.markups import MarkupsError, apply_markups, read_markups
+
+    docs = [_read_json(p, "markups file", MAX_MARKUPS_BYTES) for p in paths]
+    try:
+        markups = PlanMarkups.model_validate({"documents": docs})
+    except ValidationError as exc:
+        names = ", ".join(str(p) for p in paths)
+        raise InputError(
+            f"invalid markups ({names}): {format_validation_error(exc, 'markups')}"
+        ) from None
+    try:
+        return apply_markups(data, read_markups(markups, prefix="markups"), override=True)
+    except MarkupsError as exc:
+        raise InputError(f"--markups: {exc}") from None
+
+
 def _write_atomic(path: Path, payload: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -195,6 +220,14 @@ def plan_command(
             "--grid-cache", help="directory for prepared anatomies (reused by later runs)"
         ),
     ] = None,
+    markups: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--markups",
+            help="3D Slicer .mrk.json file (repeatable): named points set the target, the "
+            "insertion point and direction, the entry candidates (docs/exports.md)",
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress output")] = False,
     plots: Annotated[
         Path | None,
@@ -213,6 +246,7 @@ def plan_command(
             objective=objective,
             parameter_set=parameter_set,
             seed=seed,
+            markups=markups,
         )
     except InputError as exc:
         _fail(str(exc))
