@@ -13,7 +13,7 @@ import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -27,10 +27,12 @@ from api.deps import (
     settings_of,
 )
 from api.idempotency import key_sha256, replayed_id
+from api.negotiation import accepts, choose_media_type
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from api.response_headers import header_responses
 from schemas.jobs import JobError, job_error, rfc3339
-from schemas.planning import PlanningProblem, Progress, Solution
+from schemas.markups import PlanMarkups
+from schemas.planning import InsertionSite, PlanningProblem, Progress, Solution, Target, Vec3
 from services.anatomy.containment import ContainmentCache, ContainmentIndex
 from services.stores.keys import is_valid_id, new_id
 from services.stores.pagination import (
@@ -52,13 +54,29 @@ log = logging.getLogger("capstan.api.plans")
 PlanStatus = Literal["queued", "running", "succeeded", "no_solution", "failed", "cancelled"]
 
 
+class TargetRequest(Target):
+    """The target; ``position_mm`` may come from ``markups`` instead."""
+
+    position_mm: Vec3 | None = None  # type: ignore[assignment]
+
+
+class InsertionRequest(InsertionSite):
+    """The insertion site; ``position_mm`` (and ``direction``, ``candidates_mm``) may come
+    from ``markups`` instead."""
+
+    position_mm: Vec3 | None = None  # type: ignore[assignment]
+
+
 class PlanRequest(PlanningProblem):
     """A planning problem (see the planner's schema) plus where its obstacles and force
     parameters come from. Either ``anatomy_id`` (meshes uploaded to /v1/anatomies) or inline
     ``spheres`` (or both). For ``objective: force`` give ``parameter_set`` (an ID, a
     ``name/version``, an alias such as ``default``, or a name); it is resolved at submission
     to one immutable version, recorded in the job. Inline ``friction`` is accepted instead
-    for parameters that are not in the registry."""
+    for parameters that are not in the registry. ``markups`` (3D Slicer ``.mrk.json``
+    documents) may give the target position, the insertion point, the insertion direction
+    and the entry candidates by name; a value given both there and in ``target`` /
+    ``insertion`` is refused."""
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -76,8 +94,11 @@ class PlanRequest(PlanningProblem):
         }
     )
 
+    target: TargetRequest = Field(default_factory=TargetRequest)
+    insertion: InsertionRequest = Field(default_factory=InsertionRequest)
     anatomy_id: str | None = Field(default=None, max_length=64)
     parameter_set: str | None = Field(default=None, min_length=1, max_length=200)
+    markups: PlanMarkups | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> PlanRequest:  # replaces PlanningProblem's (friction comes later)
@@ -201,6 +222,28 @@ async def _load(request: Request, tenant: str, plan_id: str) -> PlanRecord:
     return rec
 
 
+def _problem_fields(body: PlanRequest) -> dict[str, Any]:
+    """The request as problem data, with the markups' points filled in (a point given both
+    ways is a 422 naming the field)."""
+    from services.planning.markups import MarkupsError, apply_markups, read_markups
+
+    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction", "markups"})
+    for part in ("target", "insertion"):
+        if fields[part].get("position_mm") is None:
+            del fields[part]["position_mm"]
+    if body.markups is None:
+        return fields
+    try:
+        points = read_markups(body.markups, prefix="body.markups")
+        return apply_markups(fields, points, override=False, prefix="body.")
+    except MarkupsError as exc:
+        raise ProblemError(
+            "validation-error",
+            str(exc),
+            errors=[{"field": exc.field, "message": exc.message, "code": "markups"}],
+        ) from None
+
+
 def _canonical_sha256(body: PlanRequest) -> str:
     text = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
@@ -313,7 +356,7 @@ async def submit_plan(
             resolve_parameter_set, request, body.parameter_set, tenant, "body.parameter_set"
         )
         friction, param_record = resolved.parameters, resolved.record
-    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction"})
+    fields = _problem_fields(body)
     try:
         problem = PlanningProblem.model_validate({**fields, "friction": friction})
     except ValidationError as exc:
@@ -506,15 +549,130 @@ async def list_solutions(
     return _json_page(items, str(start + n - 1) if more else None)
 
 
+SOLUTION_JSON = "application/json"
+ExportFormatName = Literal["json", "mrk", "vtp", "stl", "csv", "rtstruct"]
+
+
+def _export_formats() -> dict[str, Any]:
+    from services.exports import EXPORT_FORMATS
+
+    return EXPORT_FORMATS
+
+
+def _solution_content() -> dict[str, Any]:
+    """OpenAPI 200 content: the Solution JSON and every export's media type."""
+    content: dict[str, Any] = {SOLUTION_JSON: {"schema": {"$ref": "#/components/schemas/Solution"}}}
+    for f in _export_formats().values():
+        schema: dict[str, Any] = {"type": "string", "description": f.title}
+        if f.media_type.endswith("+json"):
+            schema = {"type": "object", "description": f.title}
+        elif f.media_type in ("model/stl", "application/dicom"):
+            schema["format"] = "binary"
+        content[f.media_type] = {"schema": schema}
+    return content
+
+
+_SOLUTION_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "The solution: JSON, or an export chosen by ?format= or Accept",
+        "content": _solution_content(),
+    },
+    **problem_responses(401, 403, 404, 406, 422, 503),
+}
+
+FormatQuery = Annotated[
+    ExportFormatName | None,
+    Query(
+        alias="format",
+        description="json (default), mrk (3D Slicer markups curve), vtp (VTK polyline), stl "
+        "(needle tube), csv (force profile), rtstruct (DICOM RT Structure Set); wins over Accept",
+    ),
+]
+AcceptHeader = Annotated[str | None, Header(alias="Accept", max_length=1000)]
+
+
+def _choose_format(fmt: str | None, accept: str | None) -> tuple[str, str]:
+    """(format name, response media type): ``?format=`` first, else the Accept header."""
+    formats = _export_formats()
+    if fmt is not None:
+        if fmt == "json":
+            return "json", SOLUTION_JSON
+        media = formats[fmt].media_type
+        # Markups are JSON: a client that asked for JSON by name gets that media type.
+        if fmt == "mrk" and not accepts(accept, media) and accepts(accept, SOLUTION_JSON):
+            media = SOLUTION_JSON
+        return fmt, media
+    offered = [SOLUTION_JSON, *(f.media_type for f in formats.values())]
+    chosen = choose_media_type(accept, offered)
+    if chosen is None:
+        raise ProblemError(
+            "not-acceptable",
+            f"no representation of a solution matches Accept: {accept}; this route makes "
+            + ", ".join(offered)
+            + " (or pick one with ?format=)",
+            available=offered,
+        )
+    if chosen == SOLUTION_JSON:
+        return "json", chosen
+    return next(f.name for f in formats.values() if f.media_type == chosen), chosen
+
+
+async def _solution_response(
+    request: Request,
+    tenant: str,
+    plan_id: str,
+    raw: str,
+    fmt: str | None,
+    accept: str | None,
+) -> Response:
+    name, media = _choose_format(fmt, accept)
+    if name == "json":
+        return Response(content=raw, media_type=SOLUTION_JSON, headers={"Vary": "Accept"})
+    from services.exports import needle_track, render
+
+    solution = Solution.model_validate_json(raw)
+    problem_json = await request.app.state.aredis.hget(
+        keys_of(request).plan(tenant, plan_id), "problem"
+    )
+    problem = PlanningProblem.model_validate_json(problem_json)
+    label = f"{plan_id}-solution-{solution.index}"
+
+    def build() -> bytes:
+        track = needle_track(
+            solution,
+            name=label,
+            outer_diameter_mm=problem.needle.outer_diameter_mm,
+            spheres=problem.spheres,
+        )
+        return render(track, name)
+
+    body = await in_thread(build)
+    suffix = _export_formats()[name].suffix
+    return Response(
+        content=body,
+        media_type=media,
+        headers={
+            "Content-Disposition": f'attachment; filename="{label}{suffix}"',
+            "Cache-Control": "no-store",
+            "Vary": "Accept",
+        },
+    )
+
+
 @router.get(
     "/{plan_id}/solutions/best",
     operation_id="getBestSolution",
-    response_model=Solution,
-    summary="The best solution so far (the last one found)",
-    responses=problem_responses(401, 403, 404, 503),
+    summary="The best solution so far (the last one found), as JSON or an export",
+    description="The format is ?format= if given, else negotiated from Accept; "
+    "see docs/exports.md.",
+    responses=_SOLUTION_RESPONSES,
 )
 async def best_solution(
-    request: Request, plan_id: str, principal: Principal = Depends(require("plans:read"))
+    request: Request,
+    plan_id: str,
+    fmt: FormatQuery = None,
+    accept: AcceptHeader = None,
+    principal: Principal = Depends(require("plans:read")),
 ) -> Response:
     rec = await _load(request, principal.tenant, plan_id)
     raw = await request.app.state.aredis.lindex(
@@ -522,7 +680,35 @@ async def best_solution(
     )
     if raw is None:
         raise ProblemError("not-found", f"plan {plan_id} has no solution yet (status {rec.status})")
-    return Response(content=raw, media_type="application/json")
+    return await _solution_response(request, principal.tenant, plan_id, raw, fmt, accept)
+
+
+@router.get(
+    "/{plan_id}/solutions/{index}",
+    operation_id="getSolution",
+    summary="One solution by its index (0 = the first found), as JSON or an export",
+    description="The format is ?format= if given, else negotiated from Accept; "
+    "see docs/exports.md.",
+    responses=_SOLUTION_RESPONSES,
+)
+async def get_solution(
+    request: Request,
+    plan_id: str,
+    index: Annotated[int, Path(ge=0, le=1_000_000)],
+    fmt: FormatQuery = None,
+    accept: AcceptHeader = None,
+    principal: Principal = Depends(require("plans:read")),
+) -> Response:
+    rec = await _load(request, principal.tenant, plan_id)
+    raw = await request.app.state.aredis.lindex(
+        keys_of(request).plan_solutions(principal.tenant, plan_id), index
+    )
+    if raw is None:
+        raise ProblemError(
+            "not-found",
+            f"plan {plan_id} has no solution {index} ({rec.solution_count} so far)",
+        )
+    return await _solution_response(request, principal.tenant, plan_id, raw, fmt, accept)
 
 
 @router.post(

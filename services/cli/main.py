@@ -63,10 +63,11 @@ def _root() -> None:
 
 
 # Subcommands live in their own modules; each module is imported only here.
-from services.cli import evaluate, fit, keys, phantom, plan, serve, synth  # noqa: E402
+from services.cli import evaluate, export, fit, keys, phantom, plan, serve, synth  # noqa: E402
 
 app.command(name="evaluate")(evaluate.evaluate_command)
 app.command(name="plan")(plan.plan_command)
+app.command(name="export")(export.export_command)
 serve.register(app)  # serve, demo
 keys.register(app)  # keys create/revoke/list
 app.command(name="synth")(synth.synth_command)
