@@ -137,6 +137,14 @@ def test_plan_viewer_live(
             "return [...document.querySelectorAll('.legend-row')].map(r => r.dataset.structure);"
         )
         assert sorted(rows) == ["lung surface", "spheres (1)", "vessel"]
+        # Each structure in the colour of what its name says it is (anatomyColours.ts).
+        swatches = browser.execute(
+            "return Object.fromEntries([...document.querySelectorAll('.legend-row')].map(r =>"
+            " [r.dataset.structure, [r.dataset.kind,"
+            " getComputedStyle(r.querySelector('.swatch')).backgroundColor]]));"
+        )
+        assert swatches["vessel"] == ["vessel", "rgb(176, 74, 140)"]
+        assert swatches["lung surface"] == ["pleura", "rgb(231, 163, 181)"]
         drawn = frames(browser)
         browser.click(".legend-row[data-structure=vessel] input[type=checkbox]")
         browser.wait_for(f"Number(document.querySelector('.viewbox').dataset.frames) > {drawn}")

@@ -3,6 +3,7 @@
 
 import { ApiError, followEvents, getAll, getJson, request, setApiKey, type SseEvent, type StreamState } from "./api";
 import { lineChart } from "./chart";
+import { structureStyle } from "./anatomyColours";
 import { forceAlong, maxOf } from "./profile";
 import { SceneView } from "./scene3d";
 import type { PlanOut, Progress, Scene, Solution } from "./types";
@@ -163,8 +164,10 @@ export class PlanPage {
           const [a, b] = s.bounds_mm;
           const encloses = [0, 1, 2].every((k) => a[k] <= ws.min_mm[k] && b[k] >= ws.max_mm[k]);
           const faint = encloses || s.name === scene.insertion.entry_structure;
-          const layer = this.view.addStl(await resp.arrayBuffer(), s.role, s.name, faint ? 0.05 : undefined);
-          this.legend.add(s.name, s.role, layer, simplified ? `${s.triangle_count.toLocaleString("en")} triangles, simplified for display` : undefined);
+          const style = structureStyle(s.name, s.role);
+          const layer = this.view.addStl(await resp.arrayBuffer(), s.role, s.name, style.colour, faint ? 0.05 : undefined);
+          const note = simplified ? `${s.triangle_count.toLocaleString("en")} triangles, simplified for display` : undefined;
+          this.legend.add(s.name, s.role, layer, note, style);
           loaded += 1;
         } catch (err) {
           banner(this.root, `could not load structure ${s.name}: ${(err as Error).message}`);

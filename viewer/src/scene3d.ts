@@ -1,4 +1,4 @@
-// The 3D view: anatomy (translucent, by role), spheres, target and entry, and needle paths as
+// The 3D view: anatomy (translucent, coloured by structure), spheres, target and entry, and needle paths as
 // tubes whose vertex colours are f_perp along the path (dark = low, light = high).
 
 import * as THREE from "three";
@@ -125,13 +125,13 @@ export class SceneView {
     this.requestRender();
   }
 
-  /** A translucent anatomy structure; the handle lets the page show, hide and fade it. */
-  addStl(buffer: ArrayBuffer, role: "obstacle" | "boundary", name: string, opacity?: number): Layer {
+  /** A translucent anatomy structure in ``colourHex`` (anatomyColours.ts); the handle lets the page show, hide and fade it. */
+  addStl(buffer: ArrayBuffer, role: "obstacle" | "boundary", name: string, colourHex: number, opacity?: number): Layer {
     const geometry = new STLLoader().parse(buffer);
     geometry.computeVertexNormals();
     const style = ROLE_STYLE[role];
     const material = new THREE.MeshLambertMaterial({
-      color: style.colour,
+      color: colourHex,
       transparent: true,
       opacity: opacity ?? style.opacity,
       depthWrite: false,

@@ -1,6 +1,7 @@
 // Tiny DOM helpers and the shared page pieces (header, colour bar, key form, messages).
 
 import { formatNumber, niceTicks } from "./chart";
+import { hexColour, type StructureStyle } from "./anatomyColours";
 import { cssColour } from "./colormap";
 import type { Layer } from "./scene3d";
 
@@ -107,17 +108,18 @@ export class Legend {
     this.root.hidden = true;
   }
 
-  add(name: string, role: "obstacle" | "boundary", layer: Layer, note?: string): void {
+  add(name: string, role: "obstacle" | "boundary", layer: Layer, note?: string, style?: StructureStyle): void {
     this.root.hidden = false;
     this.count += 1;
     const id = `layer-${this.count}`;
     const box = h("input", { type: "checkbox", id, checked: "" });
     const slider = h("input", { type: "range", min: "0", max: "1", step: "0.02", value: String(layer.opacity), "aria-label": `${name} opacity` });
     const swatch = h("span", { class: "swatch" });
-    swatch.style.background = ROLE_SWATCH[role];
+    swatch.style.background = style ? hexColour(style.colour) : ROLE_SWATCH[role];
+    const kind = style && style.kind !== role ? `${style.kind}, ` : "";
     box.addEventListener("change", () => layer.setVisible(box.checked));
     slider.addEventListener("input", () => layer.setOpacity(Number(slider.value)));
-    const label = h("label", { for: id, title: `${role}${note ? `; ${note}` : ""}` }, swatch, name);
-    this.list.append(h("div", { class: "legend-row", "data-structure": name }, box, label, slider));
+    const label = h("label", { for: id, title: `${kind}${role}${note ? `; ${note}` : ""}` }, swatch, name);
+    this.list.append(h("div", { class: "legend-row", "data-structure": name, "data-kind": style?.kind ?? role }, box, label, slider));
   }
 }
