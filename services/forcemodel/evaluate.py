@@ -111,10 +111,32 @@ def evaluate(
     samples_per_mm: float = DEFAULT_SAMPLES_PER_MM,
 ) -> ForceEvaluation:
     """Evaluate the force model on a whole path (the final shape of an insertion)."""
+    mr, fr, mn, fn = _friction_arrays(path, model)
+    return evaluate_arrays(
+        path, model.kernel_params(), mr, fr, mn, fn, samples_per_mm=samples_per_mm
+    )
+
+
+def evaluate_arrays(
+    path: SegmentPath,
+    params: np.ndarray,
+    mu_rot: np.ndarray,
+    f_c_rot_mN_per_mm: np.ndarray,
+    mu_norot: np.ndarray,
+    f_c_norot_mN_per_mm: np.ndarray,
+    *,
+    samples_per_mm: float = DEFAULT_SAMPLES_PER_MM,
+) -> ForceEvaluation:
+    """:func:`evaluate` with the per-segment friction and the kernel parameters given.
+
+    The one evaluation body behind :func:`evaluate` and the tissue-aware evaluation of
+    :mod:`services.forcemodel.tissues`, so a path in one tissue goes through exactly the
+    same arithmetic either way. ``path``'s own friction overrides are ignored here.
+    """
     if not (math.isfinite(samples_per_mm) and samples_per_mm > 0.0):
         raise ValueError(f"samples_per_mm must be finite and > 0, got {samples_per_mm!r}")
-    params = model.kernel_params()
-    mr, fr, mn, fn = _friction_arrays(path, model)
+    mr, fr, mn, fn = mu_rot, f_c_rot_mN_per_mm, mu_norot, f_c_norot_mN_per_mm
+    is_double = params[kernels.P_IS_DOUBLE] != 0.0
     lengths = path.length_mm
     curv = path.curvature_per_mm
     n_dist, _n_prox, active, seg_peak, peak = kernels.chain_states(
@@ -130,7 +152,7 @@ def evaluate(
     s, n_chains, seg_index = kernels.dense_profile(
         lengths, curv, mr, fr, mn, fn, n_dist, active, intervals
     )
-    if model.is_double:
+    if is_double:
         n_rot = n_chains[0]
         n_norot = n_chains[1]
         # At least one chain is active on every segment (the thresholds overlap).
