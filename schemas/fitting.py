@@ -29,18 +29,22 @@ from services.fitting.fit import (
 from services.fitting.ranking import RankingResult
 from services.fitting.runs import RunData, RunValidationError, ShearStatus
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
+from services.forcemodel.tissues import DEFAULT_TISSUE, MAX_TISSUES
 
 MAX_RUNS = 10_000
 MAX_SEGMENTS_PER_RUN = 1_000
 MAX_SAMPLES_PER_RUN = 200_000
 RUN_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$"
 NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
+TISSUE_PATTERN = NAME_PATTERN
+"""Tissue names follow parameter-set names (services/forcemodel/tissues.py checks the same)."""
 DEFAULT_F_SHEAR_MN_PER_MM = 17.6
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 ShearStatusWire = Literal["sheared", "not_sheared", "unknown"]
+TissueName = Annotated[str, Field(pattern=TISSUE_PATTERN)]
 MethodWire = Literal["force-single", "force-double", "shear-single", "shear-double"]
 
 
@@ -132,6 +136,11 @@ class DatasetIn(_Strict):
 
     name: str = Field(min_length=1, max_length=200)
     description: str | None = Field(default=None, max_length=4000)
+    tissue: TissueName | None = Field(
+        default=None,
+        description="The tissue the runs were made in (e.g. 'tumour'), so that fits can be "
+        "run per tissue and combined into a tissue table.",
+    )
     runs: list[RunIn] = Field(min_length=1, max_length=MAX_RUNS)
     provenance: dict[str, Any] | None = Field(
         default=None, description="Free JSON describing how the data were obtained."
@@ -260,6 +269,7 @@ class DatasetOut(_Strict):
     created_at: float = Field(description="Unix time (s).")
     created_by: str
     provenance: dict[str, Any] | None = None
+    tissue: str | None = None
 
 
 class DatasetPage(_Strict):
@@ -625,11 +635,57 @@ class ParameterSetCreate(_Strict):
 
     name: str = Field(pattern=NAME_PATTERN)
     parameters: ManualParameters
+    tissues: dict[TissueName, ManualParameters] | None = Field(
+        default=None,
+        max_length=MAX_TISSUES,
+        description="Optional named tissues over `parameters` (the default tissue): a "
+        "tissue table. Same kind and kappa_max_per_mm as `parameters`.",
+    )
+    note: str | None = Field(default=None, max_length=2000)
+
+    @model_validator(mode="after")
+    def _tissue_table(self) -> Self:
+        if self.tissues and DEFAULT_TISSUE in self.tissues:
+            raise ValueError(
+                f"'{DEFAULT_TISSUE}' is the table's default entry (`parameters`), not a named "
+                "tissue"
+            )
+        return self
+
+
+class TissueTableCreate(_Strict):
+    """A tissue table built from existing versions (lineage source 'tissue-table')."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "lung-biopsy",
+                    "default": "lung-parenchyma/3",
+                    "tissues": {"chest-wall": "chest-wall-fit/1", "tumour": "tumour-fit/2"},
+                    "note": "per-tissue fits of the 2026 ex-vivo series",
+                }
+            ]
+        }
+    )
+
+    name: str = Field(pattern=NAME_PATTERN)
+    default: str = Field(
+        min_length=1,
+        max_length=200,
+        description="Reference (ID, 'name/version', alias or name) of the version whose "
+        "numbers are the default tissue.",
+    )
+    tissues: dict[TissueName, Annotated[str, Field(min_length=1, max_length=200)]] = Field(
+        min_length=1,
+        max_length=MAX_TISSUES,
+        description="Tissue name -> reference of the version whose numbers it uses.",
+    )
     note: str | None = Field(default=None, max_length=2000)
 
 
 class LineageOut(_Strict):
-    source: Literal["literature", "fit", "manual"]
+    source: Literal["literature", "fit", "manual", "tissue-table"]
     dataset_id: str | None
     dataset_sha256: str | None
     method: str | None
@@ -638,6 +694,14 @@ class LineageOut(_Strict):
     metrics: dict[str, Any] | None
     reference: str | None
     note: str | None
+    sources: dict[str, str] | None = Field(
+        default=None,
+        description="Tissue tables: tissue name ('default' included) -> ID of the version "
+        "the entry's numbers come from.",
+    )
+    tissue: str | None = Field(
+        default=None, description="Fits: the tissue tag of the dataset fitted."
+    )
 
 
 class DeprecationOut(_Strict):
@@ -655,6 +719,11 @@ class ParameterSetOut(_Strict):
     ref: str = Field(description="'name/version'")
     scope: Literal["literature", "tenant"]
     parameters: FrictionParameters
+    tissues: dict[str, FrictionParameters] | None = Field(
+        default=None,
+        description="Named tissues over `parameters` (the default tissue); null for a "
+        "one-tissue set.",
+    )
     lineage: LineageOut
     created_at: float
     created_by: str

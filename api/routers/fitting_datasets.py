@@ -19,6 +19,7 @@ from api.routers.fitting_common import (
 )
 from schemas.fitting import (
     MAX_RUNS,
+    TISSUE_PATTERN,
     DatasetIn,
     DatasetOut,
     DatasetPage,
@@ -62,6 +63,7 @@ def _store(
     runs: list[RunData],
     upload_format: str,
     provenance: dict[str, object] | None,
+    tissue: str | None,
 ) -> Response:
     meta = datasets(request).create(
         principal.tenant,
@@ -72,6 +74,7 @@ def _store(
         upload_format=upload_format,
         provenance=provenance,
         created_by=principal.key_id,
+        tissue=tissue,
     )
     record_write(request, principal, "dataset.create", meta.id)
     return JSONResponse(
@@ -107,6 +110,7 @@ def create_dataset(
         runs=runs,
         upload_format="json",
         provenance=body.provenance,
+        tissue=body.tissue,
     )
 
 
@@ -138,6 +142,10 @@ async def create_dataset_csv(
     name: Annotated[str, Form(min_length=1, max_length=200)],
     files: Annotated[list[UploadFile], File(description="One or more CSV files.")],
     description: Annotated[str | None, Form(max_length=4000)] = None,
+    tissue: Annotated[
+        str | None,
+        Form(pattern=TISSUE_PATTERN, description="The tissue the runs were made in."),
+    ] = None,
     principal: Principal = Depends(require(WRITE)),
 ) -> Response:
     if len(files) > MAX_RUNS:
@@ -162,6 +170,7 @@ async def create_dataset_csv(
         runs=runs,
         upload_format="csv",
         provenance=None,
+        tissue=tissue,
     )
 
 
@@ -222,9 +231,14 @@ def get_dataset_content(
         raise ProblemError("internal-error", str(exc)) from None
     import json
 
-    head = json.dumps(
-        {"name": meta.name, "description": meta.description, "provenance": meta.provenance}
-    )
+    head_fields: dict[str, object] = {
+        "name": meta.name,
+        "description": meta.description,
+        "provenance": meta.provenance,
+    }
+    if meta.tissue is not None:
+        head_fields["tissue"] = meta.tissue
+    head = json.dumps(head_fields)
     body = head[:-1] + ', "runs": ' + runs_json + "}"
     return Response(
         body,

@@ -28,6 +28,7 @@ from schemas.fitting import (
     ParameterSetCreate,
     ParameterSetOut,
     ParameterSetPage,
+    TissueTableCreate,
     parameters_from_model,
 )
 from services.stores.parameter_sets import (
@@ -36,6 +37,7 @@ from services.stores.parameter_sets import (
     Page,
     ParameterSetRecord,
     RegistryError,
+    TissueEntry,
 )
 
 router = APIRouter(tags=["parameter sets"])
@@ -65,6 +67,9 @@ def parameter_set_out(rec: ParameterSetRecord) -> ParameterSetOut:
         ref=rec.ref,
         scope="literature" if rec.tenant is None else "tenant",
         parameters=parameters_from_model(rec.model),
+        tissues={t.name: parameters_from_model(t.model) for t in rec.tissues}
+        if rec.tissues
+        else None,
         lineage=LineageOut(**rec.lineage.to_json()),
         created_at=rec.created_at,
         created_by=rec.created_by,
@@ -116,7 +121,8 @@ def list_parameter_sets(
     response_model=ParameterSetOut,
     summary="Create a parameter set from hand-entered values",
     description="Writes the next version of `name` (lineage source `manual`). Values must be "
-    "strictly positive, and double models ordered (F_p,rot <= F_p,norot, mu_rot <= mu_norot).",
+    "strictly positive, and double models ordered (F_p,rot <= F_p,norot, mu_rot <= mu_norot). "
+    "Optional `tissues` make it a tissue table over `parameters` (docs/tissues.md).",
     responses={
         **problem_responses(401, 403, 409, 422),
         **header_responses(201, "Location", "ETag"),
@@ -132,16 +138,57 @@ def create_parameter_set(
             body.parameters.to_model(),
             Lineage(source="manual", note=body.note),
             created_by=principal.key_id,
+            tissues=[
+                TissueEntry(tissue, params.to_model())
+                for tissue, params in (body.tissues or {}).items()
+            ],
         )
     except RegistryError as exc:
         raise registry_problem(exc) from None
     record_write(request, principal, "parameter_set.create", rec.id)
+    return _created(rec)
+
+
+def _created(rec: ParameterSetRecord) -> Response:
     out = parameter_set_out(rec)
     return JSONResponse(
         out.model_dump(mode="json"),
         status_code=201,
         headers={"Location": f"/v1/parameter-sets/{rec.id}", "ETag": f'"{rec.content_sha256}"'},
     )
+
+
+@router.post(
+    "/v1/parameter-sets/tissue-tables",
+    operation_id="createTissueTable",
+    status_code=201,
+    response_model=ParameterSetOut,
+    summary="Create a tissue table from existing versions",
+    description="Writes the next version of `name` whose default tissue copies the numbers "
+    "of the `default` version and each named tissue those of its version (lineage source "
+    "`tissue-table`, `sources` names every version used). Each reference must resolve to a "
+    "current one-tissue version; all must share the model kind and kappa_max_per_mm.",
+    responses={
+        **problem_responses(401, 403, 409, 422),
+        **header_responses(201, "Location", "ETag"),
+    },
+)
+def create_tissue_table(
+    body: TissueTableCreate, request: Request, principal: Principal = Depends(require(WRITE))
+) -> Response:
+    try:
+        rec = registry(request).create_tissue_table(
+            principal.tenant,
+            body.name,
+            body.default,
+            body.tissues,
+            created_by=principal.key_id,
+            note=body.note,
+        )
+    except RegistryError as exc:
+        raise registry_problem(exc) from None
+    record_write(request, principal, "parameter_set.create", rec.id)
+    return _created(rec)
 
 
 @router.get(

@@ -130,6 +130,7 @@ def execute_fit_job(
                 fit_options=req.model_dump(mode="json"),
                 metrics=result.metrics(),
                 note=req.note,
+                tissue=meta.tissue,
             ),
             created_by=job.created_by,
             idempotency_token=f"fit.{job_id}",

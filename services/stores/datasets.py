@@ -74,6 +74,7 @@ class DatasetStore:
         upload_format: str,
         provenance: dict[str, Any] | None,
         created_by: str,
+        tissue: str | None = None,
     ) -> DatasetOut:
         sha = hashlib.sha256(canonical_runs.encode()).hexdigest()
         dataset_id = new_id("dataset")
@@ -93,6 +94,7 @@ class DatasetStore:
             created_at=time.time(),
             created_by=created_by,
             provenance=provenance,
+            tissue=tissue,
         )
         key = self.k.dataset(tenant, dataset_id)
         with self.r.pipeline(transaction=True) as pipe:

@@ -28,7 +28,7 @@ import dataclasses
 import hashlib
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -36,6 +36,7 @@ import redis
 
 from services.forcemodel.model import FrictionModel
 from services.forcemodel.presets import PRESETS
+from services.forcemodel.tissues import DEFAULT_TISSUE, TissueTable, is_valid_tissue_name
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, is_valid_name, new_id
 from services.stores.pagination import MAX_LIST_INDEX
 
@@ -50,7 +51,7 @@ LITERATURE_CREATOR = "literature"
 _SEEDED_FLAG_VERSION = "v1"
 _MAX_CREATE_ATTEMPTS = 10_000
 
-Source = Literal["literature", "fit", "manual"]
+Source = Literal["literature", "fit", "manual", "tissue-table"]
 
 
 # ------------------------------------------------------------------------------ errors
@@ -111,8 +112,17 @@ class Lineage:
     metrics: Mapping[str, Any] | None = None
     reference: str | None = None
     note: str | None = None
+    sources: Mapping[str, str] | None = None
+    """Tissue-table versions: tissue name ('default' included) -> ID of the version whose
+    numbers that entry copies."""
+    tissue: str | None = None
+    """Fits: the tissue tag of the dataset that was fitted."""
 
     def to_json(self) -> dict[str, Any]:
+        # The tissue fields only when set, so the stored body of other lineages is unchanged.
+        extra: dict[str, Any] = {} if self.sources is None else {"sources": dict(self.sources)}
+        if self.tissue is not None:
+            extra["tissue"] = self.tissue
         return {
             "source": self.source,
             "dataset_id": self.dataset_id,
@@ -123,12 +133,22 @@ class Lineage:
             "metrics": dict(self.metrics) if self.metrics is not None else None,
             "reference": self.reference,
             "note": self.note,
+            **extra,
         }
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> Lineage:
         values: dict[str, Any] = {f.name: data.get(f.name) for f in dataclasses.fields(cls)}
         return cls(**values)
+
+
+@dataclass(frozen=True)
+class TissueEntry:
+    """One named tissue of a parameter set's tissue table (the default is the record's
+    ``model``)."""
+
+    name: str
+    model: FrictionModel
 
 
 @dataclass(frozen=True)
@@ -152,10 +172,17 @@ class ParameterSetRecord:
     created_by: str
     content_sha256: str
     deprecation: Deprecation | None = None
+    tissues: tuple[TissueEntry, ...] = ()
+    """Named tissues over the default ``model``; empty for a one-tissue set."""
 
     @property
     def deprecated(self) -> bool:
         return self.deprecation is not None
+
+    @property
+    def tissue_table(self) -> TissueTable:
+        """The default ``model`` plus the named tissues, for tissue-aware evaluation."""
+        return TissueTable(default=self.model, tissues={t.name: t.model for t in self.tissues})
 
     @property
     def ref(self) -> str:
@@ -181,6 +208,17 @@ class Alias:
 class Page:
     items: tuple[ParameterSetRecord, ...]
     next_cursor: str | None
+
+
+def _check_tissues(model: FrictionModel, tissues: Sequence[TissueEntry]) -> None:
+    names = [t.name for t in tissues]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise InvalidReferenceError(f"tissue '{dup}' appears twice in the tissue table")
+    try:
+        TissueTable(default=model, tissues={t.name: t.model for t in tissues})
+    except ValueError as exc:
+        raise InvalidReferenceError(f"invalid tissue table: {exc}") from None
 
 
 def _model_json(model: FrictionModel) -> dict[str, Any]:
@@ -312,13 +350,17 @@ class ParameterSetRegistry:
         *,
         created_by: str,
         idempotency_token: str | None = None,
+        tissues: Sequence[TissueEntry] = (),
     ) -> ParameterSetRecord:
         """Write the next version of ``name`` for ``tenant``; returns the stored record.
 
         With ``idempotency_token`` (e.g. a fit job ID) a repeated call returns the version
         created the first time instead of a new one (at-least-once task delivery).
+        ``tissues``: named tissue entries over ``model`` (the default tissue); they must
+        form a valid :class:`TissueTable` (one kind, one kappa_max, distinct names).
         """
         self.ensure_presets()
+        _check_tissues(model, tissues)
         if not is_valid_name(name):
             raise InvalidReferenceError(
                 "name must be 1-64 chars of lowercase letters, digits, '.', '_' or '-', "
@@ -338,6 +380,71 @@ class ParameterSetRegistry:
             created_by=created_by,
             idempotency_token=idempotency_token,
             created_at=time.time(),
+            tissues=tuple(tissues),
+        )
+
+    def create_tissue_table(
+        self,
+        tenant: str,
+        name: str,
+        default_ref: str,
+        tissue_refs: Mapping[str, str],
+        *,
+        created_by: str,
+        note: str | None = None,
+    ) -> ParameterSetRecord:
+        """A new version of ``name`` whose tissue table copies existing versions' numbers.
+
+        ``default_ref`` and every value of ``tissue_refs`` (tissue name -> reference) are
+        resolved like a planning job's reference; each must be a current (not deprecated)
+        one-tissue version. The lineage keeps the ID of every source version.
+        """
+        self.ensure_presets()
+        if not tissue_refs:
+            raise InvalidReferenceError("a tissue table needs at least one named tissue")
+        if DEFAULT_TISSUE in tissue_refs:
+            raise InvalidReferenceError(
+                f"'{DEFAULT_TISSUE}' is the table's default entry; give it as the default "
+                "reference, not as a named tissue"
+            )
+        for tissue in tissue_refs:
+            if not is_valid_tissue_name(tissue):
+                raise InvalidReferenceError(
+                    f"tissue name {tissue!r} must be 1-64 chars of lowercase letters, digits, "
+                    "'.', '_' or '-', starting with a letter or digit"
+                )
+        sources: dict[str, str] = {}
+        resolved: dict[str, ParameterSetRecord] = {}
+        for tissue, ref in ((DEFAULT_TISSUE, default_ref), *tissue_refs.items()):
+            try:
+                rec = self.resolve(ref, tenant)
+            except ParameterSetNotFoundError as exc:
+                raise InvalidReferenceError(f"tissue '{tissue}': {exc.message}") from None
+            except InvalidReferenceError as exc:
+                raise InvalidReferenceError(f"tissue '{tissue}': {exc.message}") from None
+            if rec.deprecated:
+                raise InvalidReferenceError(
+                    f"tissue '{tissue}': {rec.ref} is deprecated; choose a current version"
+                )
+            if rec.tissues:
+                raise InvalidReferenceError(
+                    f"tissue '{tissue}': {rec.ref} has a tissue table itself; reference a "
+                    "one-tissue version"
+                )
+            resolved[tissue] = rec
+            sources[tissue] = rec.id
+        entries = [
+            TissueEntry(tissue, rec.model)
+            for tissue, rec in resolved.items()
+            if tissue != DEFAULT_TISSUE
+        ]
+        return self.create(
+            tenant,
+            name,
+            resolved[DEFAULT_TISSUE].model,
+            Lineage(source="tissue-table", note=note, sources=sources),
+            created_by=created_by,
+            tissues=entries,
         )
 
     def _create_version(
@@ -350,8 +457,15 @@ class ParameterSetRegistry:
         created_by: str,
         idempotency_token: str | None,
         created_at: float,
+        tissues: tuple[TissueEntry, ...] = (),
     ) -> ParameterSetRecord:
         pset_id = new_id("pset")
+        # ``tissues`` only when there are some, so one-tissue bodies stay as they were.
+        tissue_json = (
+            {"tissues": [{"name": t.name, "model": _model_json(t.model)} for t in tissues]}
+            if tissues
+            else {}
+        )
         versions_key = self.k.pset_versions(tenant, name)
         keys = [
             versions_key,
@@ -374,6 +488,7 @@ class ParameterSetRegistry:
                     "lineage": lineage.to_json(),
                     "created_at": created_at,
                     "created_by": created_by,
+                    **tissue_json,
                 }
             )
             status, value = self._create(
@@ -517,6 +632,10 @@ class ParameterSetRegistry:
             created_by=data["created_by"],
             content_sha256=sha,
             deprecation=dep,
+            tissues=tuple(
+                TissueEntry(str(t["name"]), FrictionModel(**t["model"]))
+                for t in data.get("tissues", ())
+            ),
         )
 
     def _load(self, tenant: str | None, pset_id: str) -> ParameterSetRecord | None:
