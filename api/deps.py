@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from fastapi import Request
@@ -63,6 +63,8 @@ class ResolvedParameters:
     parameters: FrictionParameters
     record: dict[str, Any]
     """What the job records: id, name, version, ref, tenant scope, content hash, reference."""
+    tissues: dict[str, FrictionParameters] = field(default_factory=dict)
+    """The version's named tissues over ``parameters`` (its default tissue); often none."""
 
 
 def resolve_parameter_set(
@@ -94,6 +96,7 @@ def resolve_parameter_set(
         )
     return ResolvedParameters(
         parameters=FrictionParameters.from_model(rec.model),
+        tissues={t.name: FrictionParameters.from_model(t.model) for t in rec.tissues},
         record={
             "requested": ref,
             "id": rec.id,

@@ -15,6 +15,13 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
 from services.forcemodel.evaluate import ForceEvaluation
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
 from services.forcemodel.path import SegmentPath
+from services.forcemodel.tissues import (
+    DEFAULT_TISSUE,
+    MAX_TISSUES,
+    TissueEvaluation,
+    TissueInterval,
+    TissueTable,
+)
 
 MAX_SEGMENTS = 10_000
 MAX_PATH_LENGTH_MM = 5000.0
@@ -23,8 +30,12 @@ MAX_CURVATURE_PER_MM = 10.0
 """Tightest bend evaluated (radius 0.1 mm), the planner's bound on kappa_max_per_mm; real
 steerable needles bend at most ~0.05 1/mm."""
 
+MAX_TISSUE_INTERVALS = 10_000
+TISSUE_NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
+
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+TissueName = Annotated[str, Field(pattern=TISSUE_NAME_PATTERN)]
 
 
 class _Strict(BaseModel):
@@ -164,6 +175,71 @@ class FrictionParameters(_Strict):
         )
 
 
+class TissueIntervalIn(_Strict):
+    """The tissue on one stretch of arc length; a list of them covers the path base -> tip."""
+
+    s_start_mm: NonNegativeFloat = Field(le=MAX_PATH_LENGTH_MM)
+    s_end_mm: PositiveFloat = Field(le=MAX_PATH_LENGTH_MM)
+    tissue: TissueName = Field(description="'default' or a named tissue of the table.")
+
+    def to_domain(self) -> TissueInterval:
+        return TissueInterval(self.s_start_mm, self.s_end_mm, self.tissue)
+
+
+TissueIntervals = Annotated[
+    list[TissueIntervalIn],
+    Field(
+        min_length=1,
+        max_length=MAX_TISSUE_INTERVALS,
+        description="Contiguous intervals from s = 0 to the path's length, each naming its "
+        "tissue (docs/tissues.md).",
+    ),
+]
+NamedTissues = Annotated[
+    dict[TissueName, FrictionParameters],
+    Field(max_length=MAX_TISSUES, description="Named tissues over the default parameters."),
+]
+
+
+def tissue_table(default: FrictionModel, tissues: dict[str, FrictionParameters]) -> TissueTable:
+    """The domain table; ValueError (kind, kappa_max, 'default' as a name) as the core says."""
+    if DEFAULT_TISSUE in tissues:
+        raise ValueError(f"'{DEFAULT_TISSUE}' is the default entry, not a named tissue")
+    return TissueTable(default=default, tissues={k: v.to_model() for k, v in tissues.items()})
+
+
+class TissuesAlongIn(_Strict):
+    """A tissue file for ``capstan evaluate --tissues``: named tissues over the chosen
+    parameter set, and the intervals along the path."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "tissues": {
+                        "tumour": {
+                            "kind": "single",
+                            "pierce_force_rot_mN": 400.0,
+                            "pierce_force_norot_mN": 400.0,
+                            "mu_rot": 0.3,
+                            "mu_norot": 0.3,
+                            "f_c_rot_mN_per_mm": 40.0,
+                            "f_c_norot_mN_per_mm": 40.0,
+                        }
+                    },
+                    "intervals": [
+                        {"s_start_mm": 0, "s_end_mm": 55, "tissue": "default"},
+                        {"s_start_mm": 55, "s_end_mm": 70, "tissue": "tumour"},
+                    ],
+                }
+            ]
+        }
+    )
+
+    tissues: NamedTissues = Field(default_factory=dict)
+    intervals: TissueIntervals
+
+
 def _nan_to_none(values: np.ndarray) -> list[float | None]:
     return [None if math.isnan(v) else v for v in values.tolist()]
 
@@ -183,6 +259,11 @@ class ForceProfileSamplesOut(BaseModel):
     normal_force_mN_per_mm: list[float]
     n_rot_mN: list[float | None] | None = None
     n_norot_mN: list[float | None] | None = None
+    tissue: list[str] | None = Field(
+        default=None,
+        description="Tissue at each sample (a sample on a crossing appears once per side); "
+        "only when tissue intervals were given.",
+    )
 
 
 class ForceEvaluationOut(BaseModel):
@@ -196,6 +277,33 @@ class ForceEvaluationOut(BaseModel):
     total_length_mm: float
     parameters: FrictionParameters
     profile: ForceProfileSamplesOut
+    force_margin: float | None = Field(
+        default=None,
+        description="Peak over s of f_perp(s) / f_shear(tissue at s); above 1 the model "
+        "predicts shearing. Null if a tissue on the path has no f_shear.",
+    )
+    tissues: dict[str, FrictionParameters] | None = Field(
+        default=None,
+        description="The named tissues used over `parameters` (the default tissue); only "
+        "when tissue intervals were given.",
+    )
+    tip_tissue: str | None = Field(
+        default=None, description="The tissue at the tip, whose F_p the evaluation used."
+    )
+
+    @classmethod
+    def from_tissue_evaluation(
+        cls, tev: TissueEvaluation, table: TissueTable, *, report_tissues: bool
+    ) -> ForceEvaluationOut:
+        """The evaluation's numbers, the margin and, with ``report_tissues``, the tissue
+        along the profile and the table used."""
+        out = cls.from_evaluation(tev.evaluation, table.default)
+        out.force_margin = tev.force_margin
+        if report_tissues:
+            out.profile.tissue = tev.sample_tissue()
+            out.tissues = {k: FrictionParameters.from_model(m) for k, m in table.tissues.items()}
+            out.tip_tissue = tev.tip_tissue
+        return out
 
     @classmethod
     def from_evaluation(cls, ev: ForceEvaluation, model: FrictionModel) -> ForceEvaluationOut:

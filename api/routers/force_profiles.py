@@ -11,14 +11,25 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from api.auth import Principal, require
 from api.deps import in_thread, resolve_parameter_set
 from api.problems import ProblemError, problem_responses
-from schemas.forcemodel import ForceEvaluationOut, FrictionParameters, PathIn
+from schemas.forcemodel import (
+    ForceEvaluationOut,
+    FrictionParameters,
+    NamedTissues,
+    PathIn,
+    TissueIntervals,
+    tissue_table,
+)
 
 router = APIRouter(prefix="/v1/force-profiles", tags=["force model"])
 
 
 class ForceProfileRequest(BaseModel):
     """A path (segments base -> tip) and the parameters to evaluate it with: a registry
-    ``parameter_set`` reference (ID, name/version, alias, name) or inline ``friction``."""
+    ``parameter_set`` reference (ID, name/version, alias, name) or inline ``friction``.
+
+    ``tissue_intervals`` name the tissue along the path; the tissues come from the
+    parameter set's tissue table, or with inline ``friction`` (the default tissue) from
+    ``tissues``."""
 
     model_config = ConfigDict(
         extra="forbid",
@@ -40,11 +51,17 @@ class ForceProfileRequest(BaseModel):
     path: PathIn
     parameter_set: str | None = Field(default=None, min_length=1, max_length=200)
     friction: FrictionParameters | None = None
+    tissues: NamedTissues | None = None
+    tissue_intervals: TissueIntervals | None = None
 
     @model_validator(mode="after")
     def _one_source(self) -> ForceProfileRequest:
         if (self.parameter_set is None) == (self.friction is None):
             raise ValueError('give exactly one of parameter_set (e.g. "default") or friction')
+        if self.tissues is not None and self.friction is None:
+            raise ValueError(
+                "tissues go with inline friction; a parameter set brings its own tissue table"
+            )
         return self
 
 
@@ -55,14 +72,54 @@ class ForceProfileOut(ForceEvaluationOut):
     """The exact registry version used (None for inline friction)."""
 
 
-def _evaluate(req: ForceProfileRequest, friction: FrictionParameters) -> ForceEvaluationOut:
+def _field_problem(field: str, exc: ValueError) -> ProblemError:
+    return ProblemError(
+        "validation-error",
+        f"{field}: {exc}",
+        errors=[{"field": field, "message": str(exc), "code": "invalid"}],
+    )
+
+
+def _evaluate(
+    req: ForceProfileRequest,
+    friction: FrictionParameters,
+    tissues: dict[str, FrictionParameters],
+) -> ForceEvaluationOut:
     from services.forcemodel.evaluate import evaluate
+    from services.forcemodel.tissues import evaluate_tissues
 
     model = friction.to_model()
     try:
-        ev = evaluate(req.path.to_domain(), model)
+        table = tissue_table(model, tissues)
     except ValueError as exc:
-        raise ProblemError("validation-error", f"body.path: {exc}") from None
+        raise _field_problem("body.tissues", exc) from None
+    path = req.path.to_domain()
+    intervals = req.tissue_intervals
+    if path.heterogeneous:
+        if intervals is not None:
+            raise _field_problem(
+                "body.tissue_intervals",
+                ValueError(
+                    "a path with per-segment mu/f_c cannot also take tissue intervals; "
+                    "give one or the other"
+                ),
+            )
+        try:
+            ev = evaluate(path, model)
+        except ValueError as exc:
+            raise ProblemError("validation-error", f"body.path: {exc}") from None
+        out = ForceEvaluationOut.from_evaluation(ev, model)
+    else:
+        try:
+            tev = evaluate_tissues(
+                path, table, None if intervals is None else [iv.to_domain() for iv in intervals]
+            )
+        except ValueError as exc:
+            raise _field_problem("body.tissue_intervals", exc) from None
+        ev = tev.evaluation
+        out = ForceEvaluationOut.from_tissue_evaluation(
+            tev, table, report_tissues=intervals is not None
+        )
     # Friction grows exponentially with the angle the shaft turns through (capstan), so a
     # long, tightly bent path within the schema's bounds can still exceed the float range.
     if not (
@@ -79,7 +136,7 @@ def _evaluate(req: ForceProfileRequest, friction: FrictionParameters) -> ForceEv
             f"body.path: {msg}",
             errors=[{"field": "body.path", "message": msg, "code": "overflow"}],
         )
-    return ForceEvaluationOut.from_evaluation(ev, model)
+    return out
 
 
 @router.post(
@@ -96,6 +153,7 @@ async def force_profile(
 ) -> ForceProfileOut:
     record = None
     friction = body.friction
+    tissues = body.tissues or {}
     if body.parameter_set is not None:
         resolved = await in_thread(
             resolve_parameter_set,
@@ -105,6 +163,7 @@ async def force_profile(
             "body.parameter_set",
         )
         friction, record = resolved.parameters, resolved.record
+        tissues = resolved.tissues
     assert friction is not None
-    out = await in_thread(_evaluate, body, friction)
+    out = await in_thread(_evaluate, body, friction, tissues)
     return ForceProfileOut(**out.model_dump(), parameter_set=record)

@@ -14,9 +14,10 @@ from typing import Annotated, Any, NoReturn
 import typer
 from pydantic import ValidationError
 
-from schemas.forcemodel import ForceEvaluationOut, PathIn
+from schemas.forcemodel import ForceEvaluationOut, PathIn, TissuesAlongIn, tissue_table
 from services.forcemodel.evaluate import DEFAULT_SAMPLES_PER_MM, evaluate
 from services.forcemodel.presets import PRESET_NAMES, get_preset
+from services.forcemodel.tissues import evaluate_tissues
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -48,8 +49,7 @@ def format_validation_error(exc: ValidationError, root: str = "input") -> str:
     return f"{loc}: {msg}{suffix}"
 
 
-def load_path_json(source: str) -> PathIn:
-    """Read and validate a path document from a file name, or '-' for stdin."""
+def _read_json(source: str) -> Any:
     try:
         if source == "-":
             raw = sys.stdin.buffer.read(MAX_INPUT_BYTES + 1)
@@ -72,10 +72,25 @@ def load_path_json(source: str) -> PathIn:
         ) from None
     except RecursionError:
         raise InputError(f"{source} is not valid JSON: nested too deeply") from None
+    return data
+
+
+def load_path_json(source: str) -> PathIn:
+    """Read and validate a path document from a file name, or '-' for stdin."""
+    data = _read_json(source)
     try:
         return PathIn.model_validate(data)
     except ValidationError as exc:
         raise InputError(f"invalid path in {source}: {format_validation_error(exc)}") from None
+
+
+def load_tissues_json(source: str) -> TissuesAlongIn:
+    """Read and validate a tissue file (named tissues and intervals along the path)."""
+    data = _read_json(source)
+    try:
+        return TissuesAlongIn.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(f"invalid tissue file {source}: {format_validation_error(exc)}") from None
 
 
 def evaluate_command(
@@ -109,6 +124,17 @@ def evaluate_command(
         float,
         typer.Option("--samples-per-mm", help="Density of the returned profile."),
     ] = DEFAULT_SAMPLES_PER_MM,
+    tissues: Annotated[
+        str | None,
+        typer.Option(
+            "--tissues",
+            metavar="TISSUES.json",
+            help='Tissue file {"tissues": {name: parameters}, "intervals": [{"s_start_mm", '
+            '"s_end_mm", "tissue"}]}: the preset is the default tissue, the intervals cover '
+            "the path base -> tip (docs/tissues.md). --kappa-max applies to every tissue.",
+            show_default=False,
+        ),
+    ] = None,
     plot: Annotated[
         Path | None,
         typer.Option(
@@ -122,8 +148,33 @@ def evaluate_command(
         if kappa_max is not None:
             model = model.with_kappa_max(kappa_max)
         path = load_path_json(path_json).to_domain()
-        result = evaluate(path, model, samples_per_mm=samples_per_mm)
-        out = ForceEvaluationOut.from_evaluation(result, model)
+        if tissues is None:
+            result = evaluate(path, model, samples_per_mm=samples_per_mm)
+            out = ForceEvaluationOut.from_evaluation(result, model)
+        else:
+            along = load_tissues_json(tissues)
+            named = along.tissues
+            if kappa_max is not None:
+                named = {
+                    k: v.model_copy(update={"kappa_max_per_mm": kappa_max})
+                    for k, v in named.items()
+                }
+            try:
+                table = tissue_table(model, named)
+            except ValueError as exc:
+                raise InputError(f"{tissues}: {exc}") from None
+            try:
+                tev = evaluate_tissues(
+                    path,
+                    table,
+                    [iv.to_domain() for iv in along.intervals],
+                    samples_per_mm=samples_per_mm,
+                )
+            except ValueError as exc:
+                raise InputError(f"{tissues}: intervals: {exc}") from None
+            result = tev.evaluation
+            out = ForceEvaluationOut.from_tissue_evaluation(tev, table, report_tissues=True)
+            path = tev.split.pieces  # the profile indexes pieces; same shape as the path
         if plot is not None:
             from services.plots import plot_evaluation
 
