@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -118,14 +116,19 @@ def get_preset_params(name: str) -> dict[str, Any]:
 
 
 def test_cli_evaluate_with_a_tissue_file(tmp_path: Path) -> None:
+    # In-process (the same command function a subprocess runs; tests/test_cli_evaluate.py
+    # covers the process contract), so no second interpreter start.
+    from typer.testing import CliRunner
+
+    from services.cli.main import app
+
     path_file = REPO / "examples" / "paths" / "fig4c_curve_near_tip.json"
     tissue_file = REPO / "examples" / "tissues" / "fig4c_tumour_at_tip.json"
-    res = subprocess.run(
-        [sys.executable, "-m", "services.cli.main", "evaluate", str(path_file),
-         "-p", "shear-double", "--tissues", str(tissue_file)],
-        capture_output=True, text=True, cwd=REPO, timeout=300,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
+    runner = CliRunner()
+    res = runner.invoke(
+        app, ["evaluate", str(path_file), "-p", "shear-double", "--tissues", str(tissue_file)]
+    )
+    assert res.exit_code == 0, res.stderr
     out = json.loads(res.stdout)
     along = TissuesAlongIn.model_validate_json(tissue_file.read_text())
     segs = json.loads(path_file.read_text())["segments"]
@@ -139,15 +142,10 @@ def test_cli_evaluate_with_a_tissue_file(tmp_path: Path) -> None:
     assert out["profile"]["tissue"] == want.sample_tissue()
     assert out["tip_tissue"] == "tumour" and out["force_margin"] == want.force_margin
 
-    # Bad input, in-process (same command, no second interpreter start): exit 2, one line.
-    from typer.testing import CliRunner
-
-    from services.cli.main import app
-
     short = tmp_path / "short.json"
     data = json.loads(tissue_file.read_text())
     data["intervals"][-1]["s_end_mm"] = 90.0
     short.write_text(json.dumps(data))
-    res2 = CliRunner().invoke(app, ["evaluate", str(path_file), "--tissues", str(short)])
+    res2 = runner.invoke(app, ["evaluate", str(path_file), "--tissues", str(short)])
     assert res2.exit_code == 2 and res2.stdout == ""
     assert res2.stderr.count("\n") == 1 and "cover the whole path" in res2.stderr

@@ -221,3 +221,37 @@ def test_tissue_tables_and_tagged_datasets_over_http(
     assert r.status_code == 201, r.text
     assert r.json()["tissues"] == {"tumour": _params(TUMOUR)}
     assert r.json()["lineage"]["source"] == "manual"
+
+
+@pytest.mark.slow
+def test_a_fit_of_a_tagged_dataset_records_the_tissue(
+    redis_client: redis.Redis, tenant: str
+) -> None:
+    from schemas.fitting import FitRequest, canonical_runs_json
+    from services.fitting.synthetic import SynthConfig, simulate_dataset
+    from services.jobs.fit_job import execute_fit_job
+    from services.stores.datasets import DatasetStore, FitJobStore
+
+    keys = RedisKeys(f"test{uuid.uuid4().hex[:8]}")
+    runs = simulate_dataset(SynthConfig(n_runs=2, seed=3, model=PRESETS["force-single"]))
+    datasets = DatasetStore(redis_client, keys)
+    meta = datasets.create(
+        tenant, name="tumour-bench", description=None, runs=runs,
+        canonical_runs=canonical_runs_json(runs), upload_format="json", provenance=None,
+        created_by="k", tissue="tumour",
+    )  # fmt: skip
+    jobs = FitJobStore(redis_client, keys)
+    req = FitRequest(
+        dataset_id=meta.id, method="force-single", parameter_set_name="tumour-fit",
+        n_permutations=10, n_starts=1,
+    )  # fmt: skip
+    job = jobs.create(tenant, req, created_by="k")
+    reg = ParameterSetRegistry(redis_client, keys)
+    status = execute_fit_job(
+        tenant, job.id, jobs=jobs, datasets=datasets, registry=reg, max_attempts=1,
+        max_time_limit_s=60.0,
+    )  # fmt: skip
+    assert status == "succeeded"
+    rec = reg.resolve("tumour-fit", tenant)
+    assert rec.lineage.source == "fit" and rec.lineage.tissue == "tumour"
+    assert rec.lineage.dataset_id == meta.id and rec.tissues == ()
