@@ -19,6 +19,10 @@ so a planning job must be able to name *one* exact, never-changing record.
   tenant, seeded idempotently as version 1 of their names, with alias ``default`` ->
   ``shear-double/1`` (the paper's planning model). A tenant alias of the same name
   overrides the shared one; tenants cannot create versions under preset names.
+* A version may carry a tissue table (named tissues over its default ``model``, see
+  docs/tissues.md), stored in the same hashed body; one-tissue bodies have no ``tissues``
+  key at all, so their bytes (and hashes) are what they were before tables existed. A table
+  composed from other versions names each source version's ID in its lineage.
 """
 
 from __future__ import annotations
