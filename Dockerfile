@@ -1,5 +1,6 @@
 # One image for every Capstan service; docker-compose.yml picks the command. It installs only
-# the run-time lock (tests, linters and type checks are in requirements-dev.lock).
+# the run-time lock (tests, linters and type checks are in requirements-dev.lock), every file
+# checked against the lock's hashes (tools/lock.py writes them).
 FROM python:3.11-slim
 
 LABEL org.opencontainers.image.title="capstan" \
@@ -14,7 +15,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /app
 COPY requirements.lock pyproject.toml README.md ./
-RUN pip install -r requirements.lock
+RUN pip install --require-hashes -r requirements.lock
 COPY services ./services
 COPY api ./api
 COPY worker ./worker
