@@ -13,12 +13,9 @@ import difflib
 import gc
 import importlib
 import json
-import logging
-import sys
 import time
-import traceback
 import uuid
-from collections.abc import AsyncIterator, Iterable, MutableMapping, Sequence
+from collections.abc import AsyncIterator, Iterable, Sequence
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -41,79 +38,12 @@ from api.problems import (
     unhandled_exception_response,
 )
 from api.response_headers import RESPONSE_HEADERS
+from services.observability.logs import configure_logging
+from services.observability.tracing import api_telemetry, configure_tracing
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
 from services.stores.redis_conn import get_redis, make_async_redis
-
-_logging_configured = False
-
-
-def _traceback_without_messages(
-    _: Any, __: str, event: MutableMapping[str, Any]
-) -> MutableMapping[str, Any]:
-    """Render ``exc_info`` as exception type + stack frames only: an exception's message may
-    quote request content (names, free text), which must never reach the logs."""
-    exc_info = event.pop("exc_info", None)
-    if exc_info is True:
-        exc_info = sys.exc_info()
-    elif isinstance(exc_info, BaseException):
-        exc_info = (type(exc_info), exc_info, exc_info.__traceback__)
-    if isinstance(exc_info, tuple) and exc_info[0] is not None:
-        frames = "".join(traceback.format_list(traceback.extract_tb(exc_info[2])))
-        event["exception"] = f"{exc_info[0].__qualname__} (message withheld)\n{frames}"
-    return event
-
-
-def configure_logging(level: str = "info") -> None:
-    """JSON lines via structlog; the ``capstan.*`` stdlib loggers go through the same
-    processors, so every line carries the request id and no exception message."""
-    global _logging_configured
-    if _logging_configured:
-        return
-    _logging_configured = True
-    lvl = getattr(logging, level.upper(), logging.INFO)
-    shared: list[Any] = [
-        structlog.contextvars.merge_contextvars,
-        structlog.processors.add_log_level,
-        structlog.processors.TimeStamper(fmt="iso", utc=True),
-    ]
-    structlog.configure(
-        processors=[*shared, _traceback_without_messages, structlog.processors.JSONRenderer()],
-        wrapper_class=structlog.make_filtering_bound_logger(lvl),
-        cache_logger_on_first_use=True,
-    )
-    handler = logging.StreamHandler(sys.stdout)
-    handler.setFormatter(
-        structlog.stdlib.ProcessorFormatter(
-            foreign_pre_chain=[*shared, structlog.stdlib.add_logger_name],
-            processors=[
-                structlog.stdlib.ProcessorFormatter.remove_processors_meta,
-                _traceback_without_messages,
-                structlog.processors.JSONRenderer(),
-            ],
-        )
-    )
-    stdlib = logging.getLogger("capstan")
-    stdlib.handlers = [handler]
-    stdlib.propagate = False
-    stdlib.setLevel(lvl)
-    _route_foreign_loggers(handler)
-    # uvicorn's own access log would print raw query strings; ours replaces it.
-    logging.getLogger("uvicorn.access").disabled = True
-
-
-def _route_foreign_loggers(handler: logging.Handler) -> None:
-    """Send uvicorn's error log and every library logging through the root logger to the same
-    redacting handler. uvicorn configures its ``uvicorn`` logger (parent of ``uvicorn.error``,
-    which logs "Exception in ASGI application" with the exception) with a plain formatter that
-    prints the exception's message; and a logger without handlers falls back to Python's
-    last-resort handler, which does the same. Levels stay as uvicorn's ``--log-level`` set them.
-    """
-    logging.getLogger("uvicorn").handlers = [handler]
-    root = logging.getLogger()
-    if handler not in root.handlers:
-        root.addHandler(handler)
 
 
 class BodyLimitMiddleware:
@@ -280,7 +210,7 @@ class RequestContextMiddleware:
                 status=status,
                 duration_ms=round((time.perf_counter() - t0) * 1000, 2),
             )
-            structlog.contextvars.unbind_contextvars("request_id")
+            structlog.contextvars.unbind_contextvars("request_id", "tenant")
 
 
 HEALTH_TAG = {"name": "health", "description": "Liveness and readiness probes (no API key)."}
@@ -514,6 +444,7 @@ def create_service_app(
     ``/metrics``."""
     s = settings or get_settings()
     configure_logging(s.log_level)
+    provider = configure_tracing(s, f"capstan-{'-'.join(queues) or 'service'}-api")
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -533,6 +464,7 @@ def create_service_app(
             app.state.redis_bin.close()
 
     app = FastAPI(
+        telemetry=api_telemetry(provider),  # type: ignore[arg-type]
         title=title,
         description=description,
         version=version,

@@ -17,6 +17,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import NoReturn
 
+import structlog
 from fastapi import Depends, Request
 from redis.exceptions import RedisError
 
@@ -117,6 +118,7 @@ async def authenticate(request: Request) -> Principal:
     if settings.auth_disabled:
         p = Principal("anonymous", settings.default_tenant, ALL_SCOPES)
         request.state.principal = p
+        structlog.contextvars.bind_contextvars(tenant=p.tenant)
         return p
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
@@ -171,6 +173,8 @@ async def authenticate(request: Request) -> Principal:
             headers={"Retry-After": _retry_after_s(window)},
         )
     request.state.principal = principal
+    # the request's log lines (the access line included) and the jobs it enqueues carry it
+    structlog.contextvars.bind_contextvars(tenant=principal.tenant)
     return principal
 
 

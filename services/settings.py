@@ -89,6 +89,21 @@ class Settings(BaseSettings):
     worker_metrics_host: str = Field(
         default="127.0.0.1", description="address the worker's exporter binds to"
     )
+    tracing: Literal["off", "otlp", "console"] = Field(
+        default="off",
+        description="OpenTelemetry traces: off; otlp (to CAPSTAN_OTLP_TRACES_ENDPOINT); console "
+        "(one JSON line per span on stderr)",
+    )
+    otlp_traces_endpoint: str = Field(
+        default="http://127.0.0.1:4318/v1/traces",
+        description="an OpenTelemetry collector's OTLP/HTTP traces endpoint",
+    )
+    tracing_sample_ratio: float = Field(
+        default=1.0,
+        ge=0,
+        le=1,
+        description="share of new traces kept; a request or task with a sampled parent is kept",
+    )
 
     # --- Security ------------------------------------------------------------------------------
     auth_disabled: bool = Field(

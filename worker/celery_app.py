@@ -20,6 +20,7 @@ from typing import Any
 from celery import Celery, signals
 from kombu import Queue
 
+from services.observability import logs, tracing
 from services.settings import get_settings
 from services.stores import workers as worker_store
 from services.stores.keys import get_keys
@@ -33,6 +34,14 @@ FITTING_QUEUE = "fitting"
 _UNSET_BROKER = "redis://redis-url-not-set.invalid:6379/0"
 
 log = logging.getLogger("capstan.worker")
+
+REQUEST_ID_HEADER = "capstan_request_id"
+"""Message header carrying the id of the HTTP request that enqueued the task (Celery makes a
+message's headers attributes of ``task.request`` in the worker)."""
+
+JOB_ID_FIELDS: dict[str, str] = {}
+"""Task name -> the log field its job id fills (``plan_id``, ``anatomy_id``, ``fit_id``); every
+job task takes ``(tenant, job_id)``. Each task module registers its own tasks."""
 
 
 def _includes() -> list[str]:
@@ -171,6 +180,63 @@ def worker_redis(binary: bool = False) -> Any:
     return client
 
 
+# --- one log stream, traces ----------------------------------------------------------------------
+
+
+@signals.setup_logging.connect
+def _on_setup_logging(loglevel: int | None = None, **_: Any) -> None:
+    """Celery's own logging replaced by the APIs' JSON pipeline (services/observability/logs.py).
+
+    Connecting this signal is what stops Celery from installing its plain-text handlers (it
+    then sends no ``after_setup_logger`` / ``after_setup_task_logger`` either): its loggers,
+    the task loggers included, reach our handler through the root logger, at the worker's
+    ``-l`` level. Whatever is printed to stdout/stderr (a library's warning) becomes a log line
+    too, instead of a line of plain text in the stream."""
+    logs.configure_logging(get_settings().log_level, root_level=loglevel)
+    celery_app.log.redirect_stdouts_to_logger(
+        logging.getLogger("celery.redirected"), loglevel=logging.WARNING
+    )
+
+
+@signals.celeryd_after_setup.connect
+def _no_banner(sender: Any = None, instance: Any = None, **_: Any) -> None:
+    """Celery prints a multi-line plain-text banner next; the same facts go out as one JSON
+    line when the worker is ready (``_on_worker_ready``)."""
+    if instance is not None:
+        instance.quiet = True
+
+
+@signals.before_task_publish.connect
+def _send_request_id(headers: dict[str, Any] | None = None, **_: Any) -> None:
+    """Enqueued from inside an HTTP request: the task's log lines will carry its request id.
+    (The trace context travels in the same headers, put there by the Celery instrumentation
+    when tracing is on.)"""
+    rid = logs.current_request_id()
+    if rid is not None and headers is not None:
+        headers.setdefault(REQUEST_ID_HEADER, rid)
+
+
+@signals.task_prerun.connect
+def _bind_task_context(task: Any = None, args: Any = None, **_: Any) -> None:
+    """Every log line of a job's delivery carries its tenant, its id and, when an HTTP request
+    enqueued it, that request's id."""
+    field_name = JOB_ID_FIELDS.get(task.name) if task is not None else None
+    if field_name is None or not args or len(args) < 2:
+        logs.clear_job_context()
+        return
+    rid = task.request.get(REQUEST_ID_HEADER)
+    logs.bind_job_context(
+        request_id=rid if logs.is_request_id(rid) else "",
+        tenant=str(args[0]),
+        **{field_name: str(args[1])},
+    )
+
+
+@signals.task_postrun.connect
+def _clear_task_context(**_: Any) -> None:
+    logs.clear_job_context()
+
+
 @signals.worker_init.connect
 def _on_worker_init(sender: Any = None, **_: Any) -> None:
     os.environ[_WORKER_ID_ENV] = (
@@ -180,6 +246,7 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
     # anatomy kernels, which start a thread pool; the children warm those themselves) and
     # the metrics' multiprocess directory.
     worker_metrics.setup(get_settings())
+    tracing.configure_tracing(get_settings(), "capstan-worker")
     warmup_numerics(meshes=False)
 
 

@@ -22,11 +22,19 @@ from services.stores.keys import get_keys
 from services.stores.leases import LeaseKeeper
 from services.stores.parameter_sets import ParameterSetRegistry
 from worker import metrics
-from worker.celery_app import FITTING_QUEUE, celery_app, ensure_broker, worker_id, worker_redis
+from worker.celery_app import (
+    FITTING_QUEUE,
+    JOB_ID_FIELDS,
+    celery_app,
+    ensure_broker,
+    worker_id,
+    worker_redis,
+)
 
 log = logging.getLogger("capstan.worker.fitting")
 
 RUN_FIT = "capstan.fitting.run_fit"
+JOB_ID_FIELDS[RUN_FIT] = "fit_id"
 
 
 @signals.worker_init.connect
@@ -83,7 +91,10 @@ def run_fit(tenant: str, job_id: str) -> str:
         return "failed"
     finally:
         lease.stop()
-        _count_fit(lease.attempt, outcome, time.monotonic() - t0, failure_reason)
+        duration_s = time.monotonic() - t0
+        if lease.attempt is not None:
+            log.info("fit delivery ended: %s after %.2f s", outcome, duration_s)
+        _count_fit(lease.attempt, outcome, duration_s, failure_reason)
     if outcome == HANDED_BACK:
         # warm shutdown (SIGTERM): the message goes back to the queue for another worker
         raise Reject("worker shutting down; fit handed back", requeue=True)

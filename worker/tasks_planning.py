@@ -20,6 +20,7 @@ from celery import Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from schemas.planning import PlanningProblem, Progress, Solution
+from services.observability import logs, tracing
 from services.settings import get_settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import get_keys
@@ -27,12 +28,14 @@ from services.stores.leases import LeaseKeeper
 from services.stores.plans import PlanStore
 from services.stores.prepared import LocalPreparedCache, PreparedStore
 from worker import metrics
-from worker.celery_app import celery_app, ensure_broker, worker_id, worker_redis
+from worker.celery_app import JOB_ID_FIELDS, celery_app, ensure_broker, worker_id, worker_redis
 
 log = logging.getLogger("capstan.worker.planning")
 
 RUN_PLAN = "capstan.planning.run_plan"
 PREPARE_ANATOMY = "capstan.planning.prepare_anatomy"
+JOB_ID_FIELDS[RUN_PLAN] = "plan_id"
+JOB_ID_FIELDS[PREPARE_ANATOMY] = "anatomy_id"
 
 
 @lru_cache(maxsize=8)
@@ -140,6 +143,7 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
         on_renewed=lambda: metrics.lease_renewed("anatomy_preparation"),
     )
     lease.start(attempt)
+    log.info("anatomy preparation started: attempt %s", attempt)
     t0 = time.monotonic()
     status = "failed"
     try:
@@ -147,7 +151,9 @@ def prepare_anatomy(tenant: str, anatomy_id: str) -> str:
         return status
     finally:
         lease.stop()
-        metrics.preparation_finished(status, time.monotonic() - t0)
+        duration_s = time.monotonic() - t0
+        log.info("anatomy preparation ended: %s after %.2f s", status, duration_s)
+        metrics.preparation_finished(status, duration_s)
 
 
 def _prepare(
@@ -216,9 +222,15 @@ class PlanJob:
         self.objective = "force"
         self.last_elapsed_s = 0.0
         self.failure_reason = ""
+        # the delivery's log context (request id, tenant, plan id), for the watcher thread
+        self.log_context = {k: str(v) for k, v in logs.structlog_context().items()}
 
     def _watch(self) -> None:
-        """Poll cancel flag, fencing token and the worker's drain flag (one round trip)."""
+        """Poll cancel flag, fencing token and the worker's drain flag (one round trip).
+
+        Runs in its own thread, outside the task's trace: a span per poll (20 a second) would
+        bury the job's own spans; its log lines carry the job's context all the same."""
+        logs.bind_job_context(**self.log_context)
         drain_key = get_keys().worker_draining(self.worker)
         lease_s = self.settings.job_lease_s
         renewed = time.monotonic()
@@ -248,17 +260,21 @@ class PlanJob:
         length = sol.cost.length_mm
         cost = force if self.objective == "force" else length
         assert cost is not None
-        code, _ = self.store.add_solution(
-            self.tenant,
-            self.plan_id,
-            self.attempt,
-            seq,
-            cost,
-            sol.model_dump_json(),
-            force,
-            length,
-            found_at,
-        )
+        with tracing.tracer().start_as_current_span(
+            "capstan.solution.write", attributes={"capstan.solution.index": seq}
+        ) as span:
+            code, _ = self.store.add_solution(
+                self.tenant,
+                self.plan_id,
+                self.attempt,
+                seq,
+                cost,
+                sol.model_dump_json(),
+                force,
+                length,
+                found_at,
+            )
+            span.set_attribute("capstan.solution.stored", code == 1)
         if code == 1:
             self.next_seq = seq + 1
             if seq == 0:
@@ -277,12 +293,11 @@ class PlanJob:
 
     def on_progress(self, p: Progress) -> None:
         self.last_elapsed_s = p.elapsed_s
-        if (
-            self.store.progress(
+        with tracing.untraced():
+            code = self.store.progress(
                 self.tenant, self.plan_id, self.attempt, self._progress_json(p), p.elapsed_s
             )
-            == -1
-        ):
+        if code == -1:
             self.flags.superseded = True
 
     def run(self) -> str:
@@ -299,7 +314,14 @@ class PlanJob:
             raise
         finally:
             if self.attempt:  # this delivery ran the job
-                metrics.plan_finished(self.objective, status, time.monotonic() - t0, self.next_seq)
+                duration_s = time.monotonic() - t0
+                log.info(
+                    "plan delivery ended: %s after %.2f s, %d solution(s)",
+                    status,
+                    duration_s,
+                    self.next_seq,
+                )
+                metrics.plan_finished(self.objective, status, duration_s, self.next_seq)
             if status == "exhausted":
                 metrics.failed("plan", "attempts_exhausted")
             elif status == "failed":
@@ -328,6 +350,9 @@ class PlanJob:
         if started.outcome != "run":
             return started.outcome
         self.attempt = started.attempt
+        log.info(
+            "plan started: attempt %d, %d solution(s) stored", self.attempt, started.solution_count
+        )
         self.next_seq = started.solution_count
         self.prior_s = started.run_s_prior
         self.objective = plan.objective
