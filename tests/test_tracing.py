@@ -158,3 +158,21 @@ def test_one_trace_from_the_request_through_the_task_to_each_solution_write(
     exported = "\n".join(s.to_json() for s in spans)
     assert MARKER.lower() not in exported.lower()
     assert json.loads(refused_spans[0].to_json())["attributes"].get("url.path")
+
+
+def test_a_job_sent_outside_any_request_starts_a_trace_of_its_own(
+    traced: InMemorySpanExporter,
+) -> None:
+    """What the reaper's re-send does (from its heartbeat thread, no request around it): the
+    publish span is a root, the message carries its trace and no request id."""
+    from worker.celery_app import REQUEST_ID_HEADER
+    from worker.tasks_planning import enqueue_plan
+
+    enqueue_plan("default", "pln_resent0000000000000000", 1.0)
+    message = _take_one_message("planning")
+    message.ack()  # not run: the plan does not exist
+    (publish,) = [s for s in traced.get_finished_spans() if s.kind == SpanKind.PRODUCER]
+    assert publish.parent is None and publish.context is not None
+    trace_id = message.headers["traceparent"].split("-")[1]
+    assert trace_id == format(publish.context.trace_id, "032x")
+    assert REQUEST_ID_HEADER not in message.headers
