@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -141,6 +142,7 @@ def test_no_patient_data_in_any_log(
         r = c.post("/v1/plans", json=scene, headers={**auth, "Idempotency-Key": MARKER})
         assert r.status_code == 202, r.text
         plan_id = r.json()["id"]
+        plan_request_id = r.headers["x-request-id"]
         # refused plans echo the marker back to the client (that is fine) but not to logs
         bad = sphere_scene("length", time_limit_s=1.0)
         bad["spheres"][0]["name"] = MARKER
@@ -186,6 +188,7 @@ def test_no_patient_data_in_any_log(
         )
         assert r.status_code == 202, r.text
         fit_id = r.json()["id"]
+        fit_request_id = r.headers["x-request-id"]
         fit = wait_for(
             lambda: (
                 (j := c.get(f"/v1/fits/{fit_id}", headers=auth).json())["status"]
@@ -229,6 +232,43 @@ def test_no_patient_data_in_any_log(
     upload = [ln for ln in access if ln["request_id"] == upload_request_id]
     assert upload and upload[0]["route"] == "/v1/anatomies" and upload[0]["status"] == 201
     assert not [ln for ln in outputs["planning API"].splitlines() if "Traceback" in ln]
+
+    # one log stream: every line of the worker (Celery's own included) is a JSON object, and
+    # each job's lines carry the job's id, its tenant and the id of the request that sent it
+    stream = _without_celery_notices(outputs["worker"])
+    worker_lines = [json.loads(ln) for ln in stream.splitlines() if ln.strip()]
+    assert all(isinstance(ln, dict) and "event" in ln for ln in worker_lines)
+    assert {ln.get("logger", "").split(".")[0] for ln in worker_lines} >= {"celery", "capstan"}
+    assert any(ln["event"].startswith("worker shutting down") for ln in worker_lines)
+    for field, job_id, request_id in (
+        ("plan_id", plan_id, plan_request_id),
+        ("anatomy_id", anatomy_id, upload_request_id),
+        ("fit_id", fit_id, fit_request_id),
+    ):
+        job_lines = [ln for ln in worker_lines if ln.get(field) == job_id]
+        assert any("ended" in ln["event"] for ln in job_lines), (field, job_lines)
+        for ln in job_lines:
+            assert (ln.get("request_id"), ln.get("tenant")) == (request_id, "logs"), ln
+
+
+_ROOT_WARNING = re.compile(
+    r"^\S+platforms\.py:\d+: SecurityWarning: You're running the worker with superuser "
+    r"privileges.*?^\s+_warn_or_raise_security_error\(.*?$\n?",
+    re.MULTILINE | re.DOTALL,
+)
+
+
+_SHUTDOWN_NOTICE = re.compile(r"^worker: (Warm|Cold) shutdown \(MainProcess\)$\n?", re.MULTILINE)
+
+
+def _without_celery_notices(text: str) -> str:
+    """The two things Celery writes to the terminal itself, outside logging: its warning that
+    it runs as root (the tests do, the image does not), raised before it sets up any logging,
+    and the one-line shutdown notice its signal handler writes (the worker logs the same as
+    JSON)."""
+    if os.geteuid() == 0:
+        text = _ROOT_WARNING.sub("", text, count=1)
+    return _SHUTDOWN_NOTICE.sub("", text, count=1)
 
 
 def create_failing_app() -> FastAPI:

@@ -193,6 +193,9 @@ def _on_setup_logging(loglevel: int | None = None, **_: Any) -> None:
     ``-l`` level. Whatever is printed to stdout/stderr (a library's warning) becomes a log line
     too, instead of a line of plain text in the stream."""
     logs.configure_logging(get_settings().log_level, root_level=loglevel)
+    # numba logs each compilation step at DEBUG (bytecode and IR dumps): nothing an operator
+    # reads, and hundreds of thousands of lines when a worker at -l debug compiles afresh
+    logging.getLogger("numba").setLevel(max(loglevel or logging.INFO, logging.INFO))
     celery_app.log.redirect_stdouts_to_logger(
         logging.getLogger("celery.redirected"), loglevel=logging.WARNING
     )
@@ -389,9 +392,10 @@ def _reap_fits(client: Any, keys: Any, ttl_s: float) -> None:
 
 
 @signals.worker_shutting_down.connect
-def _on_worker_shutting_down(**_: Any) -> None:
+def _on_worker_shutting_down(how: str = "", **_: Any) -> None:
     """Warm shutdown: tell our running jobs to hand themselves back (they requeue at once
     instead of being waited for, and resume elsewhere from the stored best cost)."""
+    log.info("worker shutting down (%s)", how.lower() or "warm")
     try:
         worker_redis().set(get_keys().worker_draining(worker_id()), "1", ex=3600)
     except Exception as exc:
