@@ -536,6 +536,10 @@ class FitJobOut(_Strict):
     finished_at: float | None = None
     finished_at_rfc3339: str | None = None
     attempts: int = 0
+    cancel_requested: bool = Field(
+        default=False,
+        description="A cancel was requested; a running fit stays `running` until it stops.",
+    )
     progress: FitProgressOut | None = None
     result: FitResultOut | None = None
     parameter_set_id: str | None = None

@@ -176,6 +176,7 @@ def test_plan_events_declare_only_an_event_stream_with_its_events(
         "status": "cancelled",
         "message": "cancelled before the job started",
         "final": True,
+        "cancel_requested": True,
     }
 
 

@@ -370,6 +370,9 @@ async def submit_plan(
             "(CAPSTAN_MAX_QUEUED_JOBS_PER_TENANT); wait for some to finish",
             headers={"Retry-After": "5"},
         )
+    # Read before the broker has the message: a worker may claim the job the moment it is
+    # sent, and the answer to this request is the job as submitted (``queued``).
+    submitted = await _load(request, tenant, plan_id)
     from worker.tasks_planning import enqueue_plan
 
     try:
@@ -384,7 +387,7 @@ async def submit_plan(
         raise
     await audit_write(request, principal, "plan.create", plan_id)
     response.headers["Location"] = f"/v1/plans/{plan_id}"
-    return plan_out(await _load(request, tenant, plan_id))
+    return plan_out(submitted)
 
 
 async def _replay(
@@ -531,6 +534,12 @@ async def best_solution(
     status_code=202,
     response_model=PlanOut,
     summary="Cancel a plan (stops within 1 s; solutions found so far are kept)",
+    description=(
+        "A queued plan is `cancelled` at once. A running plan answers `running` with "
+        "`cancel_requested: true` (and a `status` event says so) until its worker stops, "
+        "within 1 s, and writes `cancelled`. Cancelling a cancelled plan answers it again; "
+        "any other final status is a 409."
+    ),
     responses=problem_responses(401, 403, 404, 409, 503),
 )
 async def cancel_plan(
@@ -552,11 +561,16 @@ async def cancel_plan(
 
 
 class PlanStatusEvent(BaseModel):
-    """`data` of a `status` event: the job changed state; `final: true` ends the stream."""
+    """`data` of a `status` event: the job changed state (or a cancel was requested);
+    `final: true` ends the stream. `status`, `message` and `cancel_requested` are what
+    GET /v1/plans/{plan_id} answered at that moment."""
 
     status: PlanStatus
     message: str
     final: bool
+    cancel_requested: bool = Field(
+        description="A cancel was requested; a running job stays `running` until it stops."
+    )
 
 
 class EventStreamResponse(StreamingResponse):

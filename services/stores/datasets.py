@@ -259,6 +259,7 @@ class FitJobStore:
             started_at=opt_float("started_at"),
             finished_at=opt_float("finished_at"),
             attempts=int(raw.get("attempts", 0)),
+            cancel_requested=bool(raw.get("cancel_requested_at")),
             progress=FitProgressOut.model_validate_json(raw["progress"])
             if raw.get("progress")
             else None,
@@ -343,10 +344,15 @@ class FitJobStore:
         return None if raw is None else FitResultOut.model_validate_json(str(raw))
 
     def request_cancel(self, tenant: str, job_id: str) -> FitJobOut:
+        """A queued fit is ``cancelled`` at once; a running one keeps ``running`` with
+        ``cancel_requested`` until its worker sees the flag and writes ``cancelled``."""
         job = self.get(tenant, job_id)
         if job.status in TERMINAL:
             return job
-        self.r.set(self.k.fit_cancel(tenant, job_id), "1", ex=7 * 24 * 3600)
+        with self.r.pipeline(transaction=True) as pipe:
+            pipe.set(self.k.fit_cancel(tenant, job_id), "1", ex=7 * 24 * 3600)
+            pipe.hsetnx(self.k.fit_job(tenant, job_id), "cancel_requested_at", f"{time.time():.6f}")
+            pipe.execute()
         if job.status == "queued":
             self.finish(tenant, job_id, "queued", "cancelled")
         return self.get(tenant, job_id)

@@ -32,8 +32,13 @@ STATUSES = ("queued", "running", *TERMINAL)
 
 _LUA_COMMON = """
 local TERMINAL = {succeeded=true, no_solution=true, failed=true, cancelled=true}
-local function status_event(stream, status, message, final)
-  local data = cjson.encode({status=status, message=message, final=final})
+-- Every status event carries what GET /v1/plans/{id} answers at that moment: the status,
+-- the message (also written to the hash) and whether a cancel was requested.
+local function status_event(job, stream, status, message, final)
+  redis.call('HSET', job, 'message', message)
+  local cancel_requested = redis.call('HEXISTS', job, 'cancel_requested_at') == 1
+  local data = cjson.encode({status=status, message=message, final=final,
+                             cancel_requested=cancel_requested})
   return redis.call('XADD', stream, '*', 'type', 'status', 'data', data)
 end
 -- KEYS: job, events, active, anatomy_jobs(or ''), cancel, running (global set of
@@ -41,7 +46,7 @@ end
 local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status, message, now)
   redis.call('HSET', job, 'status', status, 'message', message, 'finished_at', now,
              'updated_at', now)
-  local xid = status_event(events, status, message, true)
+  local xid = status_event(job, events, status, message, true)
   redis.call('SREM', active, plan_id)
   if anatomy_jobs ~= '' then redis.call('SREM', anatomy_jobs, plan_id) end
   redis.call('DEL', cancel, job .. ':lease')
@@ -70,7 +75,7 @@ local n = tonumber(ARGV[9])
 local fields = {}
 for i = 1, n * 2 do fields[i] = ARGV[9 + i] end
 redis.call('HSET', KEYS[1], unpack(fields))
-local xid = status_event(KEYS[2], 'queued', 'accepted', false)
+local xid = status_event(KEYS[1], KEYS[2], 'queued', 'queued', false)
 redis.call('ZADD', KEYS[3], 0, ARGV[2])
 redis.call('SADD', KEYS[4], ARGV[1])
 if ARGV[7] == '1' then redis.call('SADD', KEYS[7], ARGV[1]) end
@@ -119,7 +124,7 @@ redis.call('HSET', KEYS[1], 'status', 'running', 'worker', ARGV[3], 'updated_at'
 if not redis.call('HGET', KEYS[1], 'started_at') then
   redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
 end
-status_event(KEYS[2], 'running', 'attempt ' .. attempt, false)
+status_event(KEYS[1], KEYS[2], 'running', 'attempt ' .. attempt, false)
 redis.call('SET', KEYS[1] .. ':lease', attempt .. ' ' .. ARGV[6], 'PX', tonumber(ARGV[5]))
 redis.call('SADD', KEYS[6], redis.call('HGET', KEYS[1], 'tenant') .. ' ' .. ARGV[1])
 return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') or '0',
@@ -177,7 +182,7 @@ if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
 redis.call('HSET', KEYS[1], 'status', 'queued', 'updated_at', ARGV[3], 'run_s_current', ARGV[4])
 redis.call('SREM', KEYS[3], ARGV[5])
 redis.call('DEL', KEYS[1] .. ':lease')
-status_event(KEYS[2], 'queued', ARGV[2], false)
+status_event(KEYS[1], KEYS[2], 'queued', ARGV[2], false)
 return 1
 """
 )
@@ -189,14 +194,19 @@ _CANCEL = (
 local st = redis.call('HGET', KEYS[1], 'status')
 if not st then return {'missing', ''} end
 if TERMINAL[st] then return {'terminal', st} end
+local first = not redis.call('HGET', KEYS[1], 'cancel_requested_at')
+if first then redis.call('HSET', KEYS[1], 'cancel_requested_at', ARGV[2]) end
+redis.call('HSET', KEYS[1], 'updated_at', ARGV[2])
 if st == 'queued' then
   finish(KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], ARGV[1], 'cancelled',
          'cancelled before the job started', ARGV[2])
   return {'cancelled', 'cancelled'}
 end
 redis.call('SET', KEYS[5], ARGV[2])
-if not redis.call('HGET', KEYS[1], 'cancel_requested_at') then
-  redis.call('HSET', KEYS[1], 'cancel_requested_at', ARGV[2])
+-- Running: the status stays 'running' (with cancel_requested) until the worker stops and
+-- writes 'cancelled'; one status event tells SSE clients the request was taken.
+if first then
+  status_event(KEYS[1], KEYS[2], 'running', 'cancel requested; stopping', false)
 end
 return {'requested', st}
 """
