@@ -145,7 +145,7 @@ def test_plan_events_declare_only_an_event_stream_with_its_events(
     assert list(content) == ["text/event-stream"]
     stream = content["text/event-stream"]
     assert stream["schema"]["type"] == "string" and stream["schema"]["description"]
-    branches = stream["itemSchema"]["oneOf"]
+    branches = stream["x-itemSchema"]["oneOf"]
     assert all(b.get("description") for b in branches)
     by_event = {
         b["properties"]["event"]["const"]: b["properties"]["data"]

@@ -242,12 +242,16 @@ def _immutable(pset_id: str) -> NoReturn:
     )
 
 
+# PUT, PATCH and DELETE answer 405 with the reason but stay out of the OpenAPI document: an
+# operation that can only fail is not one, and generated clients would grow methods that
+# always raise.
 @router.put(
     "/v1/parameter-sets/{pset_id}",
     operation_id="replaceParameterSet",
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
+    include_in_schema=False,
 )
 def put_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE))) -> None:
     _immutable(pset_id)
@@ -259,6 +263,7 @@ def put_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE
     summary="Not allowed: versions are immutable",
     responses=problem_responses(405),
     status_code=405,
+    include_in_schema=False,
 )
 def patch_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE))) -> None:
     _immutable(pset_id)
@@ -270,6 +275,7 @@ def patch_parameter_set(pset_id: str, principal: Principal = Depends(require(WRI
     summary="Not allowed: versions are never deleted (deprecate instead)",
     responses=problem_responses(405),
     status_code=405,
+    include_in_schema=False,
 )
 def delete_parameter_set(pset_id: str, principal: Principal = Depends(require(WRITE))) -> None:
     _immutable(pset_id)

@@ -608,12 +608,13 @@ EVENT_STREAM_CONTENT: dict[str, Any] = {
         "description": (
             "A WHATWG Server-Sent Events stream: a `retry` line first, then `status`, "
             "`progress` and `solution` events (each with `id`, `event` and one JSON `data` "
-            "line, described by `itemSchema`) and `:` comment heartbeats, up to the `status` "
-            "event with `final: true`."
+            "line, described by `x-itemSchema`) and `:` comment heartbeats, up to the "
+            "`status` event with `final: true`."
         ),
     },
-    # One event of the stream (OpenAPI 3.2 itemSchema, as FastAPI writes for SSE routes).
-    "itemSchema": {
+    # One event of the stream. OpenAPI 3.2 calls this ``itemSchema``; these documents are
+    # 3.1, where a Media Type Object admits no such field, so it is carried as an extension.
+    "x-itemSchema": {
         "oneOf": [
             {
                 "type": "object",
