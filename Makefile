@@ -12,7 +12,24 @@ $(STAMP): requirements.lock requirements-dev.lock pyproject.toml
 	$(BIN)/pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
-install: $(STAMP)
+# Tools the contract tests run (tests/test_openapi_lint.py, tests/test_generated_client.py),
+# each pinned in its own lock file and installed once per change of it.
+LINT_DIR := tools/openapi-lint
+NPM_STAMP := $(LINT_DIR)/node_modules/.installed
+GEN_DIR := tools/openapi-client
+GEN_STAMP := $(GEN_DIR)/.venv/.installed
+
+$(NPM_STAMP): $(LINT_DIR)/package.json $(LINT_DIR)/package-lock.json
+	@if command -v npm >/dev/null; then \
+	  cd $(LINT_DIR) && npm ci --no-audit --no-fund --loglevel=error >/dev/null && touch node_modules/.installed; \
+	else echo "note: npm not found; the OpenAPI lint test will be skipped"; fi
+
+$(GEN_STAMP): $(GEN_DIR)/requirements.lock
+	test -x $(GEN_DIR)/.venv/bin/python || $(PYTHON) -m venv $(GEN_DIR)/.venv
+	$(GEN_DIR)/.venv/bin/pip install --quiet -r $(GEN_DIR)/requirements.lock
+	touch $(GEN_STAMP)
+
+install: $(STAMP) $(NPM_STAMP) $(GEN_STAMP)
 
 ## Debian's Chromium + ChromeDriver for the viewer's browser tests (best effort: root + apt only).
 browsers:
@@ -26,7 +43,7 @@ demo: $(STAMP)
 	$(BIN)/capstan demo
 
 ## Installs, lints (ruff + mypy) and runs the whole test suite (what CI runs through .ci/run).
-test: $(STAMP) browsers lint
+test: install browsers lint
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
