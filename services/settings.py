@@ -12,7 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import AliasChoices, Field, model_validator
+from pydantic import AliasChoices, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ALL_SCOPES: frozenset[str] = frozenset(
@@ -171,3 +171,27 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """Process-wide settings; tests call ``get_settings.cache_clear()`` after changing env."""
     return Settings()
+
+
+class ClientSettings(BaseSettings):
+    """Where the client commands (``capstan submit|watch|get``) find the planning API.
+
+    Kept apart from :class:`Settings`: these describe a remote service from the caller's side,
+    and a service process must never pick up a caller's key from its environment.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="CAPSTAN_", extra="ignore", frozen=True)
+
+    api_url: str = Field(
+        default="http://127.0.0.1:8000",
+        description="Base URL of the planning API (the `api:` line `capstan serve` prints).",
+    )
+    api_key: SecretStr | None = Field(
+        default=None, description="Bearer API key (cap_key_...) sent with every request."
+    )
+    request_timeout_s: float = Field(default=30.0, gt=0)
+
+
+def get_client_settings() -> ClientSettings:
+    """Read afresh on every call: a command line runs once, and tests change the env."""
+    return ClientSettings()

@@ -4,6 +4,10 @@
 capture it (``KEY=$(capstan keys create ...)``); everything else goes to stderr. Only the
 sha256 of the secret is stored: a lost key cannot be recovered, only revoked and replaced.
 Both writes land in the audit trail (actor ``cli``). Bad input exits 2, an unknown key 1.
+
+``create --admin`` is the first key of a deployment (scope ``admin``, the default tenant). It
+refuses while a live admin key exists, unless ``--force``: a second admin key made by
+mistake is one more all-powerful secret to lose.
 """
 
 from __future__ import annotations
@@ -67,15 +71,47 @@ def _key_id(value: str) -> str:
 
 @keys_app.command("create")
 def create_command(
-    tenant: Annotated[str, typer.Option(help="Tenant (hospital) the key acts for.")],
+    tenant: Annotated[
+        str | None,
+        typer.Option(help="Tenant (hospital) the key acts for (with --admin: 'default')."),
+    ] = None,
     scopes: Annotated[
-        str, typer.Option(help=f"Comma-separated scopes: {', '.join(sorted(ALL_SCOPES))}.")
-    ],
+        str | None,
+        typer.Option(help=f"Comma-separated scopes: {', '.join(sorted(ALL_SCOPES))}."),
+    ] = None,
+    admin: Annotated[
+        bool,
+        typer.Option(
+            "--admin",
+            help="The first key of a deployment: scope admin (every scope) for the default "
+            "tenant (CAPSTAN_DEFAULT_TENANT) unless --tenant says otherwise.",
+        ),
+    ] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="With --admin: create one even if admin keys exist.")
+    ] = False,
     label: Annotated[
         str, typer.Option(help="Operator note (who/what uses the key); no patient data.")
     ] = "",
 ) -> None:
-    """Create an API key; prints it once on stdout (only its hash is stored)."""
+    """Create an API key; prints it once on stdout (only its hash is stored).
+
+    \b
+    Examples:
+      capstan keys create --admin                       # the first key of a deployment
+      capstan keys create --tenant clinic-a --scopes plans:read,plans:write --label viewer
+      export CAPSTAN_API_KEY=$(capstan keys create --admin)
+    """
+    if admin:
+        if scopes is not None and scopes.strip() != "admin":
+            _fail("--admin already means --scopes admin; give one or the other")
+        scopes = "admin"
+        get_settings.cache_clear()
+        tenant = tenant or get_settings().default_tenant
+    elif tenant is None or scopes is None:
+        _fail("give --tenant and --scopes (or --admin for the first, all-scopes key)")
+    elif force:
+        _fail("--force only applies to --admin")
     wanted = {s.strip() for s in scopes.split(",") if s.strip()}
     unknown = wanted - ALL_SCOPES
     if unknown:
@@ -83,13 +119,22 @@ def create_command(
     if len(label) > 200:
         _fail("--label must be at most 200 characters")
     with _client() as client:
+        store = ApiKeyStore(client, get_keys())
+        if admin and not force:
+            live = [r.key_id for r in store.list() if "admin" in r.scopes and r.revoked_at is None]
+            if live:
+                _fail(
+                    f"live admin key(s) exist already ({', '.join(live)}); use one of them, "
+                    "revoke it, or pass --force to create another"
+                )
         try:
-            token, rec = ApiKeyStore(client, get_keys()).create(tenant, wanted, label=label)
+            token, rec = store.create(tenant, wanted, label=label or ("admin" if admin else ""))
         except ApiKeyError as exc:
             _fail(f"--tenant/--scopes: {exc}")
         audit.record(client, CLI_ACTOR, rec.tenant, "apikey.create", rec.key_id, keys=get_keys())
     typer.echo(
-        f"created {rec.key_id} for tenant {rec.tenant} with scopes {','.join(sorted(rec.scopes))}",
+        f"created {rec.key_id} for tenant {rec.tenant} with scopes {','.join(sorted(rec.scopes))}"
+        "; it is shown only this once: store it now",
         err=True,
     )
     sys.stdout.write(token + "\n")

@@ -63,12 +63,13 @@ def _root() -> None:
 
 
 # Subcommands live in their own modules; each module is imported only here.
-from services.cli import evaluate, fit, keys, phantom, plan, serve, synth  # noqa: E402
+from services.cli import client, evaluate, fit, keys, phantom, plan, serve, synth  # noqa: E402
 
 app.command(name="evaluate")(evaluate.evaluate_command)
 app.command(name="plan")(plan.plan_command)
 serve.register(app)  # serve, demo
 keys.register(app)  # keys create/revoke/list
+client.register(app)  # submit, watch, get (over HTTP)
 app.command(name="synth")(synth.synth_command)
 app.command(name="fit")(fit.fit_command)
 app.command(name="phantom")(phantom.phantom_command)
