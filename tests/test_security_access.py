@@ -46,6 +46,16 @@ PUBLIC = {
     ("GET", "/v1/force-profiles/viewer"),  # send Bearer on navigation; its fetches do
 }
 
+# Served but left out of the OpenAPI documents (they answer 405: versions are immutable);
+# their authentication is checked like every documented route's.
+UNDOCUMENTED = {
+    "fitting": [
+        ("PUT", "/v1/parameter-sets/{pset_id}"),
+        ("PATCH", "/v1/parameter-sets/{pset_id}"),
+        ("DELETE", "/v1/parameter-sets/{pset_id}"),
+    ]
+}
+
 # The scope each route needs: an independent table, so an unexpected change shows up.
 EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("POST", "/v1/anatomies"): "anatomies:write",
@@ -157,6 +167,8 @@ def stack(
     for svc, url in urls.items():
         doc = httpx.get(url + "/openapi.json").json()
         routes[svc] = [(m.upper(), p) for p, ops in doc["paths"].items() for m in ops]
+        assert not set(UNDOCUMENTED.get(svc, [])) & set(routes[svc])
+        routes[svc] += UNDOCUMENTED.get(svc, [])
     st = Stack(server.url, urls, routes, t0=time.time())
     st.a_key = make_key(server.url, "hospital-a", ALL)
     st.a_admin = make_key(server.url, "hospital-a", "admin")
