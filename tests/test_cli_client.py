@@ -186,3 +186,37 @@ def test_keys_create_admin_is_the_first_key_and_only_once(redis_url: str) -> Non
     refused = _capstan("keys", "create", "--admin", "--scopes", "plans:read", env=env)
     assert refused.returncode == 2 and len(store.list()) == 2
     client.close()
+
+
+def test_a_server_that_is_not_the_planning_api_is_a_server_error(tmp_path: Path) -> None:
+    """An --api-url pointing at some other web server: one line and exit 3 (a 200 that is
+    not JSON or not an event stream) or 2 (its 404), never a traceback."""
+    import functools
+    import threading
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    plan_id = "pln_" + "1" * 24
+    (tmp_path / "v1" / "plans").mkdir(parents=True)
+    (tmp_path / "v1" / "plans" / plan_id).write_text("<html>not an API</html>")
+
+    class Quiet(SimpleHTTPRequestHandler):
+        def log_message(self, format: str, *args: Any) -> None:  # stderr is the command's
+            pass
+
+    handler = functools.partial(Quiet, directory=str(tmp_path))
+    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        env = _env(f"http://127.0.0.1:{server.server_address[1]}", "cap_key_x")
+        for args, code, needle in [
+            (["get", plan_id], 3, "did not answer JSON"),
+            (["get", plan_id, "--best"], 2, "HTTP 404"),
+            (["watch", plan_id], 2, "HTTP 404"),
+        ]:
+            out = _capstan(*args, env=env)
+            assert out.returncode == code, (args, out.stdout, out.stderr)
+            err = out.stderr.strip().splitlines()
+            assert len(err) == 1 and needle in err[0], (args, err)
+    finally:
+        server.shutdown()
+        server.server_close()

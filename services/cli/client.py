@@ -126,7 +126,12 @@ def _call(api: Api, method: str, path: str, **kwargs: Any) -> Any:
             ) from None
     if r.is_error:
         raise _refusal(r)
-    return r.json()
+    try:
+        return r.json()
+    except ValueError:
+        raise ClientError(
+            f"{api.url}{path} did not answer JSON; is --api-url the planning API?", EXIT_SERVER
+        ) from None
 
 
 def _print_json(value: Any) -> None:
@@ -219,10 +224,16 @@ def _sse_events(lines: Iterator[str]) -> Iterator[Event]:
     for line in lines:
         if not line:
             if "data" in fields:
+                try:
+                    data = json.loads("\n".join(fields["data"]))
+                except ValueError:
+                    raise ClientError(
+                        "the event stream sent an event that is not JSON", EXIT_SERVER
+                    ) from None
                 yield Event(
                     "".join(fields.get("id", [""])),
                     "".join(fields.get("event", ["message"])),
-                    json.loads("\n".join(fields["data"])),
+                    data if isinstance(data, dict) else {"value": data},
                 )
             fields = {}
             continue
@@ -246,6 +257,12 @@ def _follow(api: Api, plan_id: str, last_event_id: str | None) -> Iterator[Event
                     if r.is_error:
                         r.read()
                         raise _refusal(r)
+                    if not r.headers.get("content-type", "").startswith("text/event-stream"):
+                        raise ClientError(
+                            f"{api.url} did not answer an event stream; is --api-url the "
+                            "planning API?",
+                            EXIT_SERVER,
+                        )
                     for ev in _sse_events(r.iter_lines()):
                         last_event_id = ev.id or last_event_id
                         yield ev
@@ -396,8 +413,14 @@ def get_command(
         typer.echo(_solution_text(value) if best else _plan_text(value))
 
 
+EXIT_STATUS_HELP = (
+    "Exit status: 0 success (watch: the plan succeeded), 1 the job did not succeed, "
+    "2 usage error or a request the API refused (4xx), 3 server or network error."
+)
+
+
 def register(app: typer.Typer) -> None:
     """Called from services/cli/main.py (one line)."""
-    app.command(name="submit")(submit_command)
-    app.command(name="watch")(watch_command)
-    app.command(name="get")(get_command)
+    app.command(name="submit", epilog=EXIT_STATUS_HELP)(submit_command)
+    app.command(name="watch", epilog=EXIT_STATUS_HELP)(watch_command)
+    app.command(name="get", epilog=EXIT_STATUS_HELP)(get_command)
