@@ -40,11 +40,12 @@ def npx() -> str:
     return npx
 
 
-def _live_documents() -> dict[str, dict[str, Any]]:
-    from api.fitting_app import create_app as fitting_app
-    from api.planning_app import create_app as planning_app
-
-    return {"planning": planning_app().openapi(), "fitting": fitting_app().openapi()}
+def _live_document(service: str) -> dict[str, Any]:
+    if service == "planning":
+        from api.planning_app import create_app
+    else:
+        from api.fitting_app import create_app
+    return create_app().openapi()
 
 
 @pytest.mark.parametrize("service", ["planning", "fitting"])
@@ -52,7 +53,7 @@ def test_openapi_document_is_lint_clean(
     service: str, npx: str, service_settings: None, tmp_path: Path
 ) -> None:
     path = tmp_path / f"{service}.json"
-    path.write_text(json.dumps(_live_documents()[service]))
+    path.write_text(json.dumps(_live_document(service)))
     proc = subprocess.run(
         [npx, "--no", "redocly", "lint", "--config", "redocly.yaml", "--format", "json", str(path)],
         cwd=LINT_DIR,
