@@ -41,6 +41,7 @@ from api.problems import (
     unhandled_exception_response,
 )
 from api.response_headers import RESPONSE_HEADERS
+from api.shutdown import ShutdownNotice
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
@@ -518,6 +519,8 @@ def create_service_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.aredis = make_async_redis(s)
+        # installed after the server's own signal handlers, so it can chain to them
+        uninstall_shutdown_notice = app.state.shutdown.install()
         # Import what requests will need now, then move every object alive at startup out of
         # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of
         # numpy/numba/pydantic and stalls every in-flight request for 100+ ms.
@@ -528,6 +531,7 @@ def create_service_app(
         try:
             yield
         finally:
+            uninstall_shutdown_notice()
             await app.state.aredis.aclose()
             app.state.redis.close()
             app.state.redis_bin.close()
@@ -545,6 +549,7 @@ def create_service_app(
         openapi_tags=[*openapi_tags, HEALTH_TAG, OPERATIONS_TAG],
     )
     app.state.settings = s
+    app.state.shutdown = ShutdownNotice()
     app.state.query_names = {}
     app.state.keys = get_keys()
     app.state.redis = get_redis(s)

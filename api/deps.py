@@ -10,6 +10,7 @@ from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
 from api.problems import ProblemError
+from api.shutdown import ShutdownNotice
 from schemas.forcemodel import FrictionParameters
 from services.settings import Settings
 from services.stores.anatomies import AnatomyStore
@@ -27,6 +28,11 @@ def settings_of(request: Request) -> Settings:
 def keys_of(request: Request) -> RedisKeys:
     k: RedisKeys = request.app.state.keys
     return k
+
+
+def shutdown_of(request: Request) -> ShutdownNotice:
+    n: ShutdownNotice = request.app.state.shutdown
+    return n
 
 
 def app_state_store(request: Request, name: str, make: Callable[[], T]) -> T:

@@ -152,7 +152,7 @@ def test_plan_events_declare_only_an_event_stream_with_its_events(
         for b in branches
         if "event" in b["properties"]
     }
-    assert set(by_event) == {"status", "progress", "solution"}
+    assert set(by_event) == {"status", "progress", "solution", "reconnect"}
     for data in by_event.values():
         assert data["contentMediaType"] == "application/json"
         for ref in _refs(data["contentSchema"]):
@@ -177,6 +177,20 @@ def test_plan_events_declare_only_an_event_stream_with_its_events(
         "message": "cancelled before the job started",
         "final": True,
     }
+
+    # A server shutting down ends the stream of a job that is not final with `reconnect`.
+    r = client.post("/v1/plans", json=sphere_scene("length"), headers=auth)
+    assert r.status_code == 202, r.text
+    client.app.state.shutdown.set()  # type: ignore[attr-defined]
+    events = list(sse(client, f"/v1/plans/{r.json()['id']}/events", auth, timeout_s=10))
+    assert [e["event"] for e in events] == ["status", "reconnect"]
+    reconnect = events[-1]
+    assert "id" not in reconnect and reconnect["retry"] == "1000"
+    reconnect_branch = next(b for b in branches if b["title"] == "reconnect event")
+    assert set(reconnect_branch["required"]) == set(reconnect)
+    data = json.loads(reconnect["data"])
+    _assert_conforms(doc, by_event["reconnect"]["contentSchema"], data, "data")
+    assert data == {"reason": "the server is shutting down", "retry_ms": 1000}
 
 
 def test_operation_ids_are_short_stable_and_unique_across_both_services(

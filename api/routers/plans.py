@@ -25,6 +25,7 @@ from api.deps import (
     plan_store,
     resolve_parameter_set,
     settings_of,
+    shutdown_of,
 )
 from api.idempotency import key_sha256, replayed_id
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
@@ -559,6 +560,19 @@ class PlanStatusEvent(BaseModel):
     final: bool
 
 
+class PlanReconnectEvent(BaseModel):
+    """`data` of a `reconnect` event: this server is shutting down before the job's final
+    event; reconnect (after the `retry` it carries) with the last event ID you saw to resume
+    on a server that is up."""
+
+    reason: str
+    retry_ms: int
+
+
+RECONNECT_RETRY_MS = 1000
+"""How long a client waits before reconnecting after a `reconnect` event."""
+
+
 class EventStreamResponse(StreamingResponse):
     """An SSE body. As the route's ``response_class`` it makes ``text/event-stream`` the only
     200 media type in the OpenAPI document: the JSON default would tell generated clients to
@@ -595,7 +609,8 @@ EVENT_STREAM_CONTENT: dict[str, Any] = {
             "A WHATWG Server-Sent Events stream: a `retry` line first, then `status`, "
             "`progress` and `solution` events (each with `id`, `event` and one JSON `data` "
             "line, described by `itemSchema`) and `:` comment heartbeats, up to the `status` "
-            "event with `final: true`."
+            "event with `final: true`; or, when the server shuts down first, up to a "
+            "`reconnect` event (no `id`, so Last-Event-ID stays the last entry seen)."
         ),
     },
     # One event of the stream (OpenAPI 3.2 itemSchema, as FastAPI writes for SSE routes).
@@ -623,6 +638,24 @@ EVENT_STREAM_CONTENT: dict[str, Any] = {
                 {"$ref": "#/components/schemas/Solution"},
                 "An improved solution, as GET /v1/plans/{plan_id}/solutions lists it.",
             ),
+            {
+                "type": "object",
+                "title": "reconnect event",
+                "description": (
+                    "The server is shutting down before the final `status` event: reconnect "
+                    "after `retry` milliseconds with Last-Event-ID = the last `id` received."
+                ),
+                "required": ["retry", "event", "data"],
+                "properties": {
+                    "retry": {"type": "integer", "minimum": 0},
+                    "event": {"type": "string", "const": "reconnect"},
+                    "data": {
+                        "type": "string",
+                        "contentMediaType": "application/json",
+                        "contentSchema": PlanReconnectEvent.model_json_schema(),
+                    },
+                },
+            },
         ]
     },
 }
@@ -632,6 +665,12 @@ def _sse(entry_id: str, event: str, data: str) -> bytes:
     return f"id: {entry_id}\nevent: {event}\ndata: {data}\n\n".encode()
 
 
+def _reconnect_frame(reason: str) -> bytes:
+    """No ``id:`` line: a client's Last-Event-ID stays the last stream entry it got."""
+    data = PlanReconnectEvent(reason=reason, retry_ms=RECONNECT_RETRY_MS).model_dump_json()
+    return f"retry: {RECONNECT_RETRY_MS}\nevent: reconnect\ndata: {data}\n\n".encode()
+
+
 async def _event_stream(
     request: Request, tenant: str, plan_id: str, last_id: str
 ) -> AsyncIterator[bytes]:
@@ -639,13 +678,16 @@ async def _event_stream(
 
     Blocks at most ``_BLOCK_MS`` per read (below the client's socket timeout) and sends a
     comment heartbeat after ``sse_heartbeat_s`` of silence. A Redis outage ends the stream;
-    the client reconnects with Last-Event-ID and loses nothing.
+    the client reconnects with Last-Event-ID and loses nothing. When the server is asked to
+    stop, the stream ends within one read with a ``reconnect`` event, well inside uvicorn's
+    graceful-shutdown timeout (which would otherwise cancel it mid-body).
     """
     r = request.app.state.aredis
     k = keys_of(request)
+    shutdown = shutdown_of(request)
     stream = k.plan_events(tenant, plan_id)
     heartbeat_s = settings_of(request).sse_heartbeat_s
-    yield b"retry: 1000\n\n"
+    yield f"retry: {RECONNECT_RETRY_MS}\n\n".encode()
     cursor = last_id
     quiet_since = time.monotonic()
     try:
@@ -660,6 +702,10 @@ async def _event_stream(
                     if kind == "status" and json.loads(data).get("final"):
                         return
                 quiet_since = time.monotonic()
+            if shutdown.is_set():  # after what was read: the client resumes past it
+                yield _reconnect_frame("the server is shutting down")
+                return
+            if resp:
                 continue
             status = await r.hget(k.plan(tenant, plan_id), "status")
             if status is None or status in TERMINAL:
@@ -683,7 +729,10 @@ async def _event_stream(
     description=(
         "Each event's `id` is its Redis stream entry ID. Reconnect with `Last-Event-ID` (or "
         "`?last_event_id=`) to resume without gaps or duplicates. Comment heartbeats keep idle "
-        "connections open; the stream ends after the final `status` event (`final: true`)."
+        "connections open; the stream ends after the final `status` event (`final: true`). "
+        "A server shutting down ends open streams with a `reconnect` event (and a `retry`): "
+        "reconnect then with the last `id` received; the job itself is handed back to the "
+        "queue with its solutions and continues on the next worker."
     ),
     response_class=EventStreamResponse,
     responses={
