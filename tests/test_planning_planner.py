@@ -165,6 +165,23 @@ def test_initial_cost_bound_suppresses_solutions_that_do_not_beat_it() -> None:
         assert s.cost.max_normal_force_mN_per_mm < bound
 
 
+def test_a_resumed_run_starts_from_the_stored_best_plan_and_only_improves_on_it() -> None:
+    """A job resumed after its worker stopped gets the best stored plan: the new attempt
+    reports a better version of it before searching at all, and nothing that is not better."""
+    incumbent = run_anytime(_problem("force", 0.3)).solutions[0]  # as RG-RRT found it
+    bound = incumbent.cost.max_normal_force_mN_per_mm
+    assert bound is not None
+    problem = _problem("force", 0.3, seed=12)
+    again = run_anytime(problem, initial_cost_bound=bound, incumbent=incumbent)
+    assert again.solutions
+    assert again.solutions[0].iteration == 0  # from the incumbent, not from a new tree
+    for s in again.solutions:
+        assert check_solution(s, problem) == []
+        assert s.cost.max_normal_force_mN_per_mm is not None
+        assert s.cost.max_normal_force_mN_per_mm < bound
+    assert improvement_failures(again.solutions, "force") == []
+
+
 def test_infeasible_problem_ends_with_no_solution_not_a_hang() -> None:
     # the needle must leave the entry heading away from the target and a narrow workspace
     # leaves no room to turn around (radius of curvature 50 mm)

@@ -29,6 +29,7 @@ from schemas.planning import PlanningProblem, PlanOutcome, Progress, Solution
 from services.anatomy.certify import Certifier
 from services.anatomy.prepared import PreparedAnatomy
 from services.planning import rgrrt
+from services.planning.geometry import Segment
 from services.planning.meshes import MeshFields
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
@@ -53,6 +54,8 @@ REFERENCE_HEAD_S = 0.04
 """Detour cap: the length search runs alone at least this long before the force search
 starts, then until it has settled (on the random-sphere scenes its first plan comes within
 ~3 ms; three in four have settled after 40 ms, nine in ten after 80 ms)."""
+INCUMBENT_POLISH_ITERATIONS = 1 << 12
+"""An earlier run's best plan is polished as hard as a plan that cost this many iterations."""
 REFERENCE_SLICE_S = 0.02
 """Detour cap: the two searches then alternate in slices of this length."""
 
@@ -96,8 +99,15 @@ def run_anytime(
     initial_cost_bound: float = math.inf,
     prepared: PreparedAnatomy | None = None,
     certifier: Certifier | None = None,
+    incumbent: Solution | None = None,
 ) -> PlanOutcome:
     """Plan until the time limit; report each strictly improved certified solution.
+
+    ``initial_cost_bound`` and ``incumbent``: where an earlier run of the same problem got to
+    (a job resumed after its worker stopped). The search then only reports plans below that
+    bound, and starts from the incumbent plan (the best one stored) rather than from nothing:
+    it polishes it first and draws part of its samples near it, so a short remaining time
+    still improves on it.
 
     The time limit (and ``found_at_s``) counts from the end of preparation: ``prepared`` is
     the anatomy's stored preparation (:mod:`services.anatomy.prepared`, built at upload); when
@@ -120,6 +130,7 @@ def run_anytime(
         )
     else:
         runner = _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound)
+        runner.incumbent = incumbent
         outcome = runner.run()
     return _explained(outcome, prep, mesh_fields)
 
@@ -328,6 +339,8 @@ class _Runner:
         self.polish_s = 0.0
         self.notes: list[str] = []
         """Remarks for the outcome's message (set when the run ends)."""
+        self.incumbent: Solution | None = None
+        """The best plan of an earlier run of this problem, to start from (see run_anytime)."""
         # loop state (kept here so that :meth:`advance` can resume)
         self.lower = _objective_lower_bound(prep)
         self.cancelled = False
@@ -482,7 +495,33 @@ class _Runner:
 
     def start(self) -> None:
         self.alg.set_bound(self.c_max(), True)
+        if self.incumbent is not None:
+            self.start_from(self.incumbent)
         self.next_progress = self.elapsed() + PROGRESS_INTERVAL_S
+
+    def start_from(self, incumbent: Solution) -> None:
+        """Continue from an earlier run's best plan: sample near it and polish it once (the
+        polished plan is reported only if it beats the bound and passes certification)."""
+        self.guide_along(np.asarray(incumbent.points_mm, dtype=float))
+        if not isinstance(self.alg, RgRrtSearch):
+            return
+        chain = self.alg.chain_through(
+            [
+                Segment(
+                    np.asarray(s.start_position_mm, dtype=float),
+                    np.asarray(s.start_tangent, dtype=float),
+                    np.asarray(s.bend_direction, dtype=float),
+                    s.curvature_per_mm,
+                    s.length_mm,
+                )
+                for s in incumbent.segments
+            ]
+        )
+        if chain is None:
+            return
+        polished = self.polished(chain, INCUMBENT_POLISH_ITERATIONS)
+        if polished is not None and polished.cost <= self.c_max():
+            self.report(polished)
 
     def advance(self, until_s: float) -> bool:
         """Search until ``until_s`` (from ``t0``) or the end of the run; True once it has ended

@@ -228,6 +228,18 @@ class RgRrtSearch:
             root[rgrrt.UX : rgrrt.UZ + 1] = -segment_end(last_segment)[1]
         return Chain(root, F[rgrrt.PX : rgrrt.PZ + 1, nodes].T.copy())
 
+    def chain_through(self, segments: list[Segment]) -> Chain | None:
+        """The chain of a plan for this problem that another run found (segments base -> tip,
+        as reported), so that this search can polish it; None for a one-arc plan (nothing to
+        move). Its junctions become the waypoints, tip outward, from this tree's root."""
+        if len(segments) < 2:
+            return None
+        root = self.F[:, 0].copy()
+        if self.prep.approach is None:
+            root[rgrrt.UX : rgrrt.UZ + 1] = -segment_end(segments[-1])[1]
+        waypoints_mm = np.array([seg.start_mm for seg in reversed(segments[1:])], dtype=float)
+        return Chain(root, waypoints_mm)
+
     def polish(self, chain: Chain, n_moves: int, sigma_mm: float) -> FoundPlan | None:
         """A locally improved version of the plan through ``chain``
         (:mod:`services.planning.polish`), adopted into the tree as new nodes; None if no move
