@@ -3,7 +3,8 @@
 ``run_plan`` claims the job (fencing attempt), runs :func:`services.planning.anytime.run_anytime`
 and streams each improved solution to Redis from inside the planner's callback (one Lua call,
 well under 10 ms). Redelivery is safe: the planner is given the best stored cost as its initial
-bound and the store refuses a solution whose sequence number or cost is not the next one.
+bound (and the best stored plan to continue from) and the store refuses a solution whose
+sequence number or cost is not the next one.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from functools import lru_cache
 from typing import Any
 
 from celery import Task
-from celery.exceptions import Reject, SoftTimeLimitExceeded
+from celery.exceptions import SoftTimeLimitExceeded
 
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.settings import get_settings
@@ -285,15 +286,39 @@ class PlanJob:
         ):
             self.flags.superseded = True
 
+    def _hand_back(self, time_limit_s: float, elapsed_s: float) -> str:
+        """The worker is shutting down: requeue the job now, progress kept, instead of being
+        waited for. A new message rather than a rejected one: Celery logs a rejection with a
+        traceback, and the store's outbox covers a death between the two steps."""
+        handed = self.store.hand_back(
+            self.tenant, self.plan_id, self.attempt, "handed back: worker shutting down", elapsed_s
+        )
+        if handed != 1:
+            return "superseded"
+        try:
+            enqueue_plan(self.tenant, self.plan_id, time_limit_s)
+        except Exception as exc:  # the reaper sends it from the outbox
+            log.warning("could not re-send handed-back plan %s: %s", self.plan_id, exc)
+            return "handed_back"
+        self.store.mark_enqueued(self.tenant, self.plan_id)
+        log.info("plan %s handed back: worker shutting down", self.plan_id)
+        return "handed_back"
+
+    def _stored_best(self) -> Solution | None:
+        """The best solution earlier attempts stored (the last: each improves on the one
+        before), for the planner to continue from; None on a first attempt."""
+        if self.next_seq == 0:
+            return None
+        raw = self.store.solutions(self.tenant, self.plan_id, self.next_seq - 1, 1)
+        return Solution.model_validate_json(raw[0]) if raw else None
+
     def run(self) -> str:
-        """One delivery, timed and counted (worker/metrics.py); a hand-back re-raises."""
+        """One delivery, timed and counted (worker/metrics.py)."""
         t0 = time.monotonic()
-        status = "handed_back"
+        status = "failed"
         try:
             status = self._run()
             return status
-        except Reject:
-            raise
         except BaseException:
             status, self.failure_reason = "failed", "worker_error"
             raise
@@ -368,6 +393,7 @@ class PlanJob:
                 initial_cost_bound=started.best_cost if started.best_cost is not None else math.inf,
                 prepared=prepared,
                 certifier=certifier,
+                incumbent=self._stored_best(),
             )
         except InvalidProblemError as exc:
             self.failure_reason = "invalid_problem"
@@ -396,14 +422,7 @@ class PlanJob:
             return "superseded"
         progress_json = self._progress_json(outcome.progress)
         if self.flags.draining and not self.flags.cancel:
-            self.store.hand_back(
-                self.tenant,
-                self.plan_id,
-                self.attempt,
-                "handed back: worker shutting down",
-                outcome.progress.elapsed_s,
-            )
-            raise Reject("worker shutting down; job handed back", requeue=True)
+            return self._hand_back(plan.time_limit_s, outcome.progress.elapsed_s)
         status = outcome.status
         message = outcome.message + loaded
         if status == "cancelled":

@@ -115,7 +115,8 @@ if redis.call('EXISTS', KEYS[5]) == 1 then
   return {'cancelled'}
 end
 local attempt = redis.call('HINCRBY', KEYS[1], 'attempt', 1)
-redis.call('HSET', KEYS[1], 'status', 'running', 'worker', ARGV[3], 'updated_at', ARGV[4])
+redis.call('HSET', KEYS[1], 'status', 'running', 'message', 'attempt ' .. attempt,
+           'worker', ARGV[3], 'updated_at', ARGV[4])
 if not redis.call('HGET', KEYS[1], 'started_at') then
   redis.call('HSET', KEYS[1], 'started_at', ARGV[4])
 end
@@ -168,14 +169,16 @@ return 1
 """
 )
 
-# KEYS: job, events, running   ARGV: attempt, message, now, elapsed_s, member
+# KEYS: job, events, running, unenqueued   ARGV: attempt, message, now, elapsed_s, member
 _HAND_BACK = (
     _LUA_COMMON
     + """
 if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return -1 end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return 0 end
-redis.call('HSET', KEYS[1], 'status', 'queued', 'updated_at', ARGV[3], 'run_s_current', ARGV[4])
+redis.call('HSET', KEYS[1], 'status', 'queued', 'message', ARGV[2], 'updated_at', ARGV[3],
+           'run_s_current', ARGV[4])
 redis.call('SREM', KEYS[3], ARGV[5])
+redis.call('ZADD', KEYS[4], tonumber(ARGV[3]), ARGV[5])
 redis.call('DEL', KEYS[1] .. ':lease')
 status_event(KEYS[2], 'queued', ARGV[2], false)
 return 1
@@ -551,10 +554,19 @@ class PlanStore:
     def hand_back(
         self, tenant: str, plan_id: str, attempt: int, message: str, elapsed_s: float
     ) -> int:
+        """Back to ``queued`` with its solutions and run time kept, and recorded as not yet
+        sent (like a new job): the caller sends it again and calls :meth:`mark_enqueued`; if
+        it dies first, the reaper sends it (``reap_unenqueued``). 1 handed back; 0 not
+        running; -1 superseded attempt."""
         k = self.k
         return int(
             self._hand_back(
-                keys=[k.plan(tenant, plan_id), k.plan_events(tenant, plan_id), k.running_jobs()],
+                keys=[
+                    k.plan(tenant, plan_id),
+                    k.plan_events(tenant, plan_id),
+                    k.running_jobs(),
+                    k.unenqueued_plans(),
+                ],
                 args=[
                     str(attempt),
                     message,
