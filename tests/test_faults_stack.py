@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import io
 import json
-import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import httpx
@@ -35,6 +34,7 @@ from services.forcemodel.presets import get_preset
 from services.stores.embedded import EmbeddedRedis
 from services.stores.keys import get_keys
 from tests.badinput.support import (
+    Follower,
     assert_problem,
     assert_strictly_improving,
     bearer,
@@ -80,54 +80,6 @@ def stack(
     planning.stop()
     fitting.stop()
     server.stop()
-
-
-@dataclass
-class Follower:
-    """An SSE client in a thread that reconnects with Last-Event-ID until the final event."""
-
-    url: str
-    auth: dict[str, str]
-    events: list[dict[str, str]] = field(default_factory=list)
-    connections: int = 0
-    refused: list[int] = field(default_factory=list)
-    done: threading.Event = field(default_factory=threading.Event)
-
-    def start(self, deadline_s: float = 90) -> Follower:
-        threading.Thread(target=self._run, args=(deadline_s,), daemon=True).start()
-        return self
-
-    def _run(self, deadline_s: float) -> None:
-        end = time.monotonic() + deadline_s
-        with httpx.Client(timeout=httpx.Timeout(10, read=30)) as c:
-            while time.monotonic() < end:
-                headers = dict(self.auth)
-                if self.events:
-                    headers["Last-Event-ID"] = self.events[-1]["id"]
-                try:
-                    with c.stream("GET", self.url, headers=headers) as r:
-                        if r.status_code != 200:
-                            self.refused.append(r.status_code)
-                            time.sleep(0.3)
-                            continue
-                        self.connections += 1
-                        ev: dict[str, str] = {}
-                        for line in r.iter_lines():
-                            if line == "":
-                                if "data" in ev:
-                                    self.events.append(ev)
-                                    if (
-                                        ev.get("event") == "status"
-                                        and json.loads(ev["data"])["final"]
-                                    ):
-                                        self.done.set()
-                                        return
-                                ev = {}
-                            elif not line.startswith(":"):
-                                name, _, value = line.partition(": ")
-                                ev[name] = value
-                except httpx.HTTPError:
-                    time.sleep(0.3)
 
 
 def _plan(st: Stack, plan_id: str) -> dict[str, Any]:

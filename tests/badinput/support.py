@@ -10,8 +10,10 @@ from __future__ import annotations
 import fnmatch
 import itertools
 import json
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
@@ -193,3 +195,55 @@ def assert_strictly_improving(solutions: list[dict[str, Any]], objective: str) -
     assert all(b < a for a, b in itertools.pairwise(costs)), costs
     paths = [json.dumps(s["points_mm"]) for s in solutions]
     assert len(set(paths)) == len(paths), "a solution was stored twice"
+
+
+@dataclass
+class Follower:
+    """An SSE client in a thread that reconnects with Last-Event-ID until the final event."""
+
+    url: str
+    auth: dict[str, str]
+    events: list[dict[str, str]] = field(default_factory=list)
+    """Every stream entry received (``reconnect`` events are kept apart: they have no id)."""
+    reconnects: list[dict[str, str]] = field(default_factory=list)
+    connections: int = 0
+    refused: list[int] = field(default_factory=list)
+    done: threading.Event = field(default_factory=threading.Event)
+
+    def start(self, deadline_s: float = 90) -> Follower:
+        threading.Thread(target=self._run, args=(deadline_s,), daemon=True).start()
+        return self
+
+    def _run(self, deadline_s: float) -> None:
+        end = time.monotonic() + deadline_s
+        with httpx.Client(timeout=httpx.Timeout(10, read=30)) as c:
+            while time.monotonic() < end:
+                headers = dict(self.auth)
+                if self.events:
+                    headers["Last-Event-ID"] = self.events[-1]["id"]
+                try:
+                    with c.stream("GET", self.url, headers=headers) as r:
+                        if r.status_code != 200:
+                            self.refused.append(r.status_code)
+                            time.sleep(0.3)
+                            continue
+                        self.connections += 1
+                        ev: dict[str, str] = {}
+                        for line in r.iter_lines():
+                            if line == "":
+                                if ev.get("event") == "reconnect":
+                                    self.reconnects.append(ev)
+                                elif "data" in ev:
+                                    self.events.append(ev)
+                                    if (
+                                        ev.get("event") == "status"
+                                        and json.loads(ev["data"])["final"]
+                                    ):
+                                        self.done.set()
+                                        return
+                                ev = {}
+                            elif not line.startswith(":"):
+                                name, _, value = line.partition(": ")
+                                ev[name] = value
+                except httpx.HTTPError:
+                    time.sleep(0.3)
