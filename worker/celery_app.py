@@ -18,6 +18,7 @@ import threading
 from typing import Any
 
 from celery import Celery, signals
+from celery.exceptions import Reject
 from kombu import Queue
 
 from services.settings import get_settings
@@ -33,6 +34,20 @@ FITTING_QUEUE = "fitting"
 _UNSET_BROKER = "redis://redis-url-not-set.invalid:6379/0"
 
 log = logging.getLogger("capstan.worker")
+
+
+class _HandBackIsNotAnError(logging.Filter):
+    """Celery logs every rejected task with a traceback; a job handed back on shutdown
+    (``Reject`` with requeue) is the planned drain, so its line keeps the reason only."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and isinstance(record.exc_info[1], Reject):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+logging.getLogger("celery.app.trace").addFilter(_HandBackIsNotAnError())
 
 
 def _includes() -> list[str]:
