@@ -38,6 +38,7 @@ from api.problems import (
     unhandled_exception_response,
 )
 from api.response_headers import RESPONSE_HEADERS
+from api.shutdown import ShutdownNotice
 from services.observability.logs import configure_logging
 from services.observability.tracing import api_telemetry, configure_tracing
 from services.settings import Settings, get_settings
@@ -449,6 +450,8 @@ def create_service_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.aredis = make_async_redis(s)
+        # installed after the server's own signal handlers, so it can chain to them
+        uninstall_shutdown_notice = app.state.shutdown.install()
         # Import what requests will need now, then move every object alive at startup out of
         # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of
         # numpy/numba/pydantic and stalls every in-flight request for 100+ ms.
@@ -459,6 +462,7 @@ def create_service_app(
         try:
             yield
         finally:
+            uninstall_shutdown_notice()
             await app.state.aredis.aclose()
             app.state.redis.close()
             app.state.redis_bin.close()
@@ -477,6 +481,7 @@ def create_service_app(
         openapi_tags=[*openapi_tags, HEALTH_TAG, OPERATIONS_TAG],
     )
     app.state.settings = s
+    app.state.shutdown = ShutdownNotice()
     app.state.query_names = {}
     app.state.keys = get_keys()
     app.state.redis = get_redis(s)

@@ -18,6 +18,7 @@ import threading
 from typing import Any
 
 from celery import Celery, signals
+from celery.exceptions import Reject
 from kombu import Queue
 
 from services.observability import logs, tracing
@@ -42,6 +43,20 @@ message's headers attributes of ``task.request`` in the worker)."""
 JOB_ID_FIELDS: dict[str, str] = {}
 """Task name -> the log field its job id fills (``plan_id``, ``anatomy_id``, ``fit_id``); every
 job task takes ``(tenant, job_id)``. Each task module registers its own tasks."""
+
+
+class _HandBackIsNotAnError(logging.Filter):
+    """Celery logs every rejected task with a traceback; a job handed back on shutdown
+    (``Reject`` with requeue) is the planned drain, so its line keeps the reason only."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and isinstance(record.exc_info[1], Reject):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+logging.getLogger("celery.app.trace").addFilter(_HandBackIsNotAnError())
 
 
 def _includes() -> list[str]:
