@@ -33,6 +33,7 @@ from api.metrics import OPERATIONS_TAG, ApiMetrics, MetricsMiddleware, metrics_r
 from api.problems import (
     PROBLEM_KINDS,
     PROBLEM_MEDIA_TYPE,
+    STORAGE_FULL_RETRY_AFTER_S,
     ProblemError,
     install_problem_handlers,
     is_outage,
@@ -44,7 +45,7 @@ from api.response_headers import RESPONSE_HEADERS
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
-from services.stores.redis_conn import get_redis, make_async_redis
+from services.stores.redis_conn import get_redis, is_storage_full, make_async_redis
 
 _logging_configured = False
 
@@ -293,7 +294,9 @@ def health_router() -> APIRouter:
     ``/readyz``: this API can serve, i.e. Redis answers and accepts a write. Workers are not
     checked: jobs wait in the queue while none is alive, and an API taken out of rotation for
     that would only turn queued jobs into connection errors. Worker health is
-    ``GET /v1/admin/workers`` and the ``capstan_workers_alive`` metric."""
+    ``GET /v1/admin/workers`` and the ``capstan_workers_alive`` metric. A full Redis
+    (``maxmemory`` reached) answers 503 ``storage-full`` with that reason: reads would still be
+    served, but every write would be refused, so the API should leave rotation."""
     router = APIRouter(tags=[HEALTH_TAG["name"]])
 
     @router.get("/livez", summary="Liveness: the process is up", operation_id="getLiveness")
@@ -324,16 +327,19 @@ def health_router() -> APIRouter:
         except Exception as exc:
             if not (is_outage(exc) or isinstance(exc, RedisError)):
                 raise
-            if checks.get("redis") == "reachable":
+            if is_storage_full(exc):
+                checks["redis"] = "storage full (maxmemory reached, writes refused)"
+            elif checks.get("redis") == "reachable":
                 checks["redis"] = f"refuses writes ({type(exc).__name__})"
             else:
                 checks["redis"] = "unreachable"
         if checks["redis"] == "ok":
             return JSONResponse({"status": "ready", "checks": checks})
+        full = checks["redis"].startswith("storage full")
         return problem_response(
-            "service-unavailable",
+            "storage-full" if full else "service-unavailable",
             f"not ready: redis {checks['redis']}",
-            headers={"Retry-After": "2"},
+            headers={"Retry-After": str(STORAGE_FULL_RETRY_AFTER_S if full else 2)},
             checks=checks,
         )
 

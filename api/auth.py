@@ -11,6 +11,7 @@ a key.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
@@ -20,10 +21,13 @@ from typing import NoReturn
 from fastapi import Depends, Request
 from redis.exceptions import RedisError
 
-from api.problems import ProblemError
+from api.problems import ProblemError, storage_full_error
 from services.settings import ALL_SCOPES, Settings
 from services.stores import audit
 from services.stores.api_keys import ApiKeyStore, is_live_match, parse_token, secret_digest
+from services.stores.redis_conn import is_storage_full
+
+log = logging.getLogger("capstan.api.auth")
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,40 @@ async def _refuse(request: Request, message: str) -> NoReturn:
     raise ProblemError("unauthorized", message, headers=_CHALLENGE)
 
 
+_READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+# (key_id, minute window) -> requests counted in this process while Redis refused the count.
+_local_counts: dict[tuple[str, int], int] = {}
+
+
+def _counted(request: Request, key_id: str, window: int, counted: object) -> int:
+    """This minute's request count for the key, from the pipeline's INCR result.
+
+    When Redis is full (``maxmemory``, ``noeviction``) it refuses the INCR. A write would be
+    refused a moment later anyway, so it is answered ``storage-full`` now, before it touches
+    anything. A read needs no write to be served, so it must not fail because its count could
+    not be stored: it is counted in this process instead (same limit, per process rather than
+    per deployment while Redis is full), with a warning and
+    ``capstan_rate_limit_unrecorded_total``. Any other Redis error propagates as before.
+    """
+    if isinstance(counted, Exception):
+        if not is_storage_full(counted):
+            raise counted
+        if request.method not in _READ_METHODS:
+            raise storage_full_error()
+        if len(_local_counts) > _CACHE_MAX:
+            _local_counts.clear()
+        for stale in [w for w in _local_counts if w[1] < window]:
+            del _local_counts[stale]
+        n = _local_counts.get((key_id, window), 0) + 1
+        _local_counts[(key_id, window)] = n
+        if n == 1:
+            log.warning("rate limit counted in process: redis is full and refuses the count")
+        request.app.state.metrics.rate_limit_unrecorded.inc()
+        return n
+    return int(str(counted))
+
+
 async def authenticate(request: Request) -> Principal:
     """Bearer API key -> Principal; 401 if missing/invalid/revoked, 429 past the rate limit.
 
@@ -151,7 +189,8 @@ async def authenticate(request: Request) -> Principal:
             async with r.pipeline(transaction=False) as pipe:
                 pipe.incr(k.rate_window(key_id, window))
                 pipe.expire(k.rate_window(key_id, window), 120)
-                count, _ = await pipe.execute()
+                counted, _ = await pipe.execute(raise_on_error=False)
+            count = _counted(request, key_id, window, counted)
     elif limit:
         # The rate limit costs a round trip anyway: re-check revocation in it for free. The
         # cache holds only (key ID, digest) pairs that were verified, so this counts only the
@@ -160,11 +199,15 @@ async def authenticate(request: Request) -> Principal:
             pipe.hmget(k.api_key(key_id), ["sha256", "revoked_at"])
             pipe.incr(k.rate_window(key_id, window))
             pipe.expire(k.rate_window(key_id, window), 120)
-            (stored_sha, revoked_at), count, _ = await pipe.execute()
+            fields, counted, _ = await pipe.execute(raise_on_error=False)
+        if isinstance(fields, Exception):
+            raise fields
+        stored_sha, revoked_at = fields
         if not is_live_match(stored_sha, revoked_at, digest):
             _verified.pop((key_id, digest), None)
             await _refuse(request, "the API key is unknown or revoked")
-    if limit and int(count) > limit:
+        count = _counted(request, key_id, window, counted)
+    if limit and count > limit:
         raise ProblemError(
             "rate-limited",
             f"more than {limit} requests in this minute for this API key",

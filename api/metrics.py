@@ -87,6 +87,11 @@ class ApiMetrics:
             "Redis INFO memory used_memory (Redis runs with noeviction: full means no writes)",
             registry=r,
         )
+        self.rate_limit_unrecorded = Counter(
+            "capstan_rate_limit_unrecorded",
+            "Reads whose rate-limit count Redis refused (full) and this process counted itself",
+            registry=r,
+        )
         self.redis_up = Gauge(
             "capstan_redis_up", "1 if Redis answered this scrape, else 0", registry=r
         )

@@ -19,9 +19,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from schemas.jobs import PROBLEM_BASE
+from services.stores.redis_conn import is_storage_full
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 REDIS_RETRY_AFTER_S = 2
+STORAGE_FULL_RETRY_AFTER_S = 30
+"""A full Redis frees memory only when an operator acts or data expires: retry slowly."""
 
 log = logging.getLogger("capstan.api")
 
@@ -49,6 +52,7 @@ PROBLEM_KINDS: dict[str, tuple[int, str]] = {
     "too-many-jobs": (429, "Too many queued jobs"),
     "internal-error": (500, "Internal server error"),
     "service-unavailable": (503, "Service temporarily unavailable"),
+    "storage-full": (503, "Storage full: writes are refused"),
 }
 
 
@@ -222,6 +226,21 @@ REDIS_OUTAGE_ERRORS: tuple[type[Exception], ...] = (
 )
 
 
+STORAGE_FULL_DETAIL = (
+    "the data store is full (Redis maxmemory reached) and refuses writes; nothing was stored. "
+    "Reads still work; retry the write later"
+)
+
+
+def storage_full_error() -> ProblemError:
+    """The 503 every refused write answers with while Redis is full."""
+    return ProblemError(
+        "storage-full",
+        STORAGE_FULL_DETAIL,
+        headers={"Retry-After": str(STORAGE_FULL_RETRY_AFTER_S)},
+    )
+
+
 def unavailable_response(request: Request | None, detail: str) -> JSONResponse:
     return problem_response(
         "service-unavailable",
@@ -236,7 +255,7 @@ def is_outage(exc: BaseException) -> bool:
     """Redis/broker unreachable, loading its AOF, or out of memory (noeviction)."""
     if isinstance(exc, REDIS_OUTAGE_ERRORS):
         return True
-    if isinstance(exc, redis.ResponseError) and str(exc).startswith("OOM"):
+    if is_storage_full(exc):
         return True
     try:
         from kombu.exceptions import OperationalError
@@ -255,8 +274,18 @@ async def _unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
 async def unhandled_exception_response(
     scope: Mapping[str, Any], exc: BaseException, request_id: str | None
 ) -> JSONResponse:
-    """503 for a Redis/broker outage, else a 500 problem; the stack trace goes to the log only."""
+    """503 for a full Redis (``storage-full``) or a Redis/broker outage, else a 500 problem;
+    the stack trace goes to the log only."""
     path = str(scope.get("path", ""))
+    if is_storage_full(exc):
+        log.warning("redis refused a write: storage full (maxmemory)")
+        return problem_response(
+            "storage-full",
+            STORAGE_FULL_DETAIL,
+            instance=path,
+            headers={"Retry-After": str(STORAGE_FULL_RETRY_AFTER_S)},
+            request_id=request_id,
+        )
     if is_outage(exc):
         log.warning("redis unavailable: %s", type(exc).__name__)
         return problem_response(

@@ -24,6 +24,7 @@ from services.settings import get_settings
 from services.stores import workers as worker_store
 from services.stores.keys import get_keys
 from worker import metrics as worker_metrics
+from worker.broker import TRANSPORT
 
 PLANNING_QUEUE = "planning"
 UNENQUEUED_GRACE_S = 30.0
@@ -46,6 +47,11 @@ def make_celery() -> Celery:
     longest_s = max(s.max_time_limit_s, s.fitting_max_time_s)
     app.conf.update(
         broker_url=s.redis_url or _UNSET_BROKER,
+        # kombu's Redis transport whose bookkeeping writes wait out a full Redis
+        # (worker/broker.py); any other Redis error in the consumer restarts the consumer
+        # instead of ending the worker.
+        broker_transport=TRANSPORT,
+        broker_channel_error_retry=True,
         result_backend=None,
         task_ignore_result=True,
         task_serializer="json",

@@ -18,6 +18,23 @@ class RedisNotConfiguredError(RuntimeError):
     """No REDIS_URL and no embedded server started in this process tree."""
 
 
+STORAGE_FULL_MARK = "OOM command not allowed"
+"""How Redis words its refusal of a write under ``maxmemory`` + ``noeviction``. redis-py raises
+:class:`redis.exceptions.OutOfMemoryError` for a plain command, but a refused write inside a
+Lua script comes back as a generic ``ResponseError`` that quotes the server's reply."""
+
+
+def is_storage_full(exc: BaseException) -> bool:
+    """Redis refused a write because it reached ``maxmemory`` (policy ``noeviction``).
+
+    Reads and deletions still work in that state; only commands that may grow memory are
+    refused, and a Lua script is refused at its first such command, so it has written nothing.
+    """
+    if isinstance(exc, redis.exceptions.OutOfMemoryError):
+        return True
+    return isinstance(exc, redis.exceptions.ResponseError) and STORAGE_FULL_MARK in str(exc)
+
+
 def redis_url(settings: Settings | None = None) -> str:
     url = (settings or get_settings()).redis_url
     if not url:
