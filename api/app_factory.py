@@ -29,6 +29,7 @@ from redis.exceptions import RedisError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.docs_pages import install_offline_docs
+from api.event_hub import EventHub, StreamSlots
 from api.metrics import OPERATIONS_TAG, ApiMetrics, MetricsMiddleware, metrics_router
 from api.problems import (
     PROBLEM_KINDS,
@@ -45,9 +46,18 @@ from api.response_headers import RESPONSE_HEADERS
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
-from services.stores.redis_conn import get_redis, is_storage_full, make_async_redis
+from services.stores.redis_conn import (
+    get_redis,
+    is_storage_full,
+    make_async_redis,
+    make_async_stream_reader,
+)
 
 _logging_configured = False
+
+EVENT_READ_BLOCK_MS = 1000
+"""Longest block of the shared event reader's XREAD: below the client socket timeout, and the
+most a newly followed stream waits before the reader includes it."""
 
 
 def _traceback_without_messages(
@@ -524,6 +534,9 @@ def create_service_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.aredis = make_async_redis(s)
+        app.state.event_hub = EventHub(
+            app.state.aredis, lambda: make_async_stream_reader(s), block_ms=EVENT_READ_BLOCK_MS
+        )
         # Import what requests will need now, then move every object alive at startup out of
         # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of
         # numpy/numba/pydantic and stalls every in-flight request for 100+ ms.
@@ -534,6 +547,7 @@ def create_service_app(
         try:
             yield
         finally:
+            await app.state.event_hub.close()
             await app.state.aredis.aclose()
             app.state.redis.close()
             app.state.redis_bin.close()
@@ -556,7 +570,11 @@ def create_service_app(
     app.state.redis = get_redis(s)
     app.state.redis_bin = get_redis(s, binary=True)
     install_problem_handlers(app)
+    app.state.stream_slots = StreamSlots(s.sse_max_streams_per_key, s.sse_max_streams_per_tenant)
     app.state.metrics = ApiMetrics(queues)
+    app.state.metrics.watch_streams(
+        app.state.stream_slots, lambda: getattr(app.state, "event_hub", None)
+    )
     app.include_router(health_router())
     app.include_router(metrics_router(s))
     from api.routers import admin

@@ -16,8 +16,8 @@ a key with the ``admin`` scope (Prometheus then sends it as ``authorization: cre
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
@@ -48,6 +48,16 @@ OPERATIONS_TAG = {
     "name": "operations",
     "description": "Metrics and worker health, for operators.",
 }
+
+
+class StreamSlotCounts(Protocol):
+    @property
+    def open(self) -> int: ...
+
+
+class StreamReader(Protocol):
+    @property
+    def streams(self) -> int: ...
 
 
 class ApiMetrics:
@@ -92,6 +102,21 @@ class ApiMetrics:
             "Reads whose rate-limit count Redis refused (full) and this process counted itself",
             registry=r,
         )
+        self.sse_streams_open = Gauge(
+            "capstan_sse_streams_open",
+            "Event streams (SSE) open on this API process",
+            registry=r,
+        )
+        self.sse_streams_followed = Gauge(
+            "capstan_sse_streams_followed",
+            "Plan event streams the process's shared reader follows (one XREAD for all)",
+            registry=r,
+        )
+        self.sse_streams_refused = Counter(
+            "capstan_sse_streams_refused",
+            "Event streams refused (429) by the per-key or per-tenant cap",
+            registry=r,
+        )
         self.redis_up = Gauge(
             "capstan_redis_up", "1 if Redis answered this scrape, else 0", registry=r
         )
@@ -100,6 +125,19 @@ class ApiMetrics:
             "Time this scrape spent reading queue depths, workers and memory from Redis",
             registry=r,
         )
+
+    def watch_streams(
+        self, slots: StreamSlotCounts, hub: Callable[[], StreamReader | None]
+    ) -> None:
+        """Open SSE streams and the streams the shared reader follows, read at scrape time.
+        ``hub`` is a getter: the reader exists only while the app runs."""
+        self.sse_streams_open.set_function(lambda: float(slots.open))
+
+        def followed() -> float:
+            reader = hub()
+            return float(reader.streams) if reader is not None else 0.0
+
+        self.sse_streams_followed.set_function(followed)
 
     def observe_request(self, method: str, route: str, status: int, duration_s: float) -> None:
         labels = (method if method in _METHODS else "other", route, str(status))

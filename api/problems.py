@@ -50,6 +50,7 @@ PROBLEM_KINDS: dict[str, tuple[int, str]] = {
     "precondition-required": (428, "Precondition required"),
     "rate-limited": (429, "Too many requests"),
     "too-many-jobs": (429, "Too many queued jobs"),
+    "too-many-streams": (429, "Too many open event streams"),
     "internal-error": (500, "Internal server error"),
     "service-unavailable": (503, "Service temporarily unavailable"),
     "storage-full": (503, "Storage full: writes are refused"),

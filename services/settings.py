@@ -39,6 +39,13 @@ class Settings(BaseSettings):
     )
     redis_socket_timeout_s: float = Field(default=5.0, gt=0)
     redis_max_connections: int = Field(default=2000, ge=10)
+    api_redis_max_connections: int = Field(
+        default=64,
+        ge=4,
+        description="Redis connections of an API process's asyncio pool; a request waits (up "
+        "to redis_socket_timeout_s) for a free one instead of opening more. Event streams hold "
+        "none while idle, so this does not grow with open streams",
+    )
     key_prefix: str = Field(default="capstan", pattern=r"^[A-Za-z0-9_.-]+$")
 
     # --- Local files -----------------------------------------------------------------------
@@ -62,6 +69,14 @@ class Settings(BaseSettings):
     fitting_port: int = Field(default=8001, ge=0, le=65535)
     max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     sse_heartbeat_s: float = Field(default=15.0, gt=0)
+    sse_max_streams_per_key: int = Field(
+        default=100,
+        ge=1,
+        description="open event streams per API key and API process (429 past it)",
+    )
+    sse_max_streams_per_tenant: int = Field(
+        default=500, ge=1, description="open event streams per tenant and API process (429 past it)"
+    )
     status_cache_s: float = Field(
         default=0.0,
         ge=0,

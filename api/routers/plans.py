@@ -6,16 +6,18 @@ polling, solutions, the event stream) use the asyncio Redis client directly.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from starlette.types import Receive, Scope, Send
 
 from api.auth import Principal, audit_write, require
 from api.deps import (
@@ -26,6 +28,7 @@ from api.deps import (
     resolve_parameter_set,
     settings_of,
 )
+from api.event_hub import Entry, EventHub, StreamSlots, entry_order
 from api.idempotency import key_sha256, replayed_id
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from api.response_headers import header_responses
@@ -43,7 +46,7 @@ from services.stores.plans import STATUS_FIELDS, TERMINAL, PlanRecord, record_fr
 
 router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
-_BLOCK_MS = 1000
+_REPLAY_BATCH = 200
 _status_cache: dict[str, tuple[float, bytes]] = {}
 """Redis key of a plan -> (monotonic expiry, serialised PlanOut); see get_plan."""
 log = logging.getLogger("capstan.api.plans")
@@ -566,6 +569,26 @@ class EventStreamResponse(StreamingResponse):
 
     media_type = "text/event-stream"
 
+    def __init__(
+        self,
+        content: AsyncIterator[bytes],
+        status_code: int = 200,
+        headers: dict[str, str] | None = None,
+        *,
+        on_close: Callable[[], None] | None = None,
+    ) -> None:
+        super().__init__(content, status_code=status_code, headers=headers)
+        self._on_close = on_close
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Stream, then run ``on_close`` however the stream ended (done, client gone, error):
+        it gives back the stream's slot under the per-key and per-tenant caps."""
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            if self._on_close is not None:
+                self._on_close()
+
 
 def _event_schema(event: str, data: dict[str, Any], description: str) -> dict[str, Any]:
     return {
@@ -635,41 +658,66 @@ def _sse(entry_id: str, event: str, data: str) -> bytes:
 async def _event_stream(
     request: Request, tenant: str, plan_id: str, last_id: str
 ) -> AsyncIterator[bytes]:
-    """XREAD from ``last_id`` (exclusive) until the final status event.
+    """The plan's events after ``last_id`` (exclusive), up to the final status event.
 
-    Blocks at most ``_BLOCK_MS`` per read (below the client's socket timeout) and sends a
-    comment heartbeat after ``sse_heartbeat_s`` of silence. A Redis outage ends the stream;
-    the client reconnects with Last-Event-ID and loses nothing.
+    Live events come from the process's shared reader (api/event_hub.py); what happened
+    before this connection is replayed with non-blocking XREADs. A comment heartbeat follows
+    ``sse_heartbeat_s`` of silence. A Redis outage ends the stream; the client reconnects with
+    Last-Event-ID and loses nothing.
     """
     r = request.app.state.aredis
     k = keys_of(request)
+    hub: EventHub = request.app.state.event_hub
     stream = k.plan_events(tenant, plan_id)
     heartbeat_s = settings_of(request).sse_heartbeat_s
     yield b"retry: 1000\n\n"
-    cursor = last_id
-    quiet_since = time.monotonic()
+    cursor = entry_order(last_id)
+    cursor_id = last_id
+
+    def fresh(entries: list[Entry]) -> list[Entry]:
+        return [e for e in entries if entry_order(e[0]) > cursor]
+
+    async def replay() -> list[Entry]:
+        resp = await r.xread({stream: cursor_id}, count=_REPLAY_BATCH)
+        return list(resp[0][1]) if resp else []
+
     try:
-        while True:
-            resp = await r.xread({stream: cursor}, count=200, block=_BLOCK_MS)
-            if resp:
-                for entry_id, fields in resp[0][1]:
-                    cursor = entry_id
+        async with hub.subscribe(stream, k.plan(tenant, plan_id)) as sub:
+            pending = await replay()
+            if not pending:
+                status = await r.hget(k.plan(tenant, plan_id), "status")
+                if status is None or status in TERMINAL:
+                    # Resumed past the final event (or the plan is gone): unless the final
+                    # event landed just now, there is nothing more to send.
+                    pending = await replay()
+                    if not pending:
+                        return
+            while True:
+                for entry_id, fields in fresh(pending):
+                    cursor, cursor_id = entry_order(entry_id), entry_id
                     kind = fields.get("type", "message")
                     data = fields.get("data", "{}")
                     yield _sse(entry_id, kind, data)
                     if kind == "status" and json.loads(data).get("final"):
                         return
-                quiet_since = time.monotonic()
-                continue
-            status = await r.hget(k.plan(tenant, plan_id), "status")
-            if status is None or status in TERMINAL:
-                # The final event was delivered before this connection (resumed past it).
-                if not await r.xread({stream: cursor}, count=1):
+                if len(pending) >= _REPLAY_BATCH:
+                    pending = await replay()  # still catching up
+                    continue
+                try:
+                    item = await asyncio.wait_for(sub.queue.get(), heartbeat_s)
+                except TimeoutError:
+                    pending = []
+                    yield b": heartbeat\n\n"
+                    continue
+                if item == "ended":
+                    pending = await replay()
+                    if not pending:
+                        return
+                elif item in ("error", "overflow"):
                     return
-                continue
-            if time.monotonic() - quiet_since >= heartbeat_s:
-                yield b": heartbeat\n\n"
-                quiet_since = time.monotonic()
+                else:
+                    assert isinstance(item, list)
+                    pending = item
     except Exception as exc:
         if not is_outage(exc):
             raise
@@ -683,7 +731,9 @@ async def _event_stream(
     description=(
         "Each event's `id` is its Redis stream entry ID. Reconnect with `Last-Event-ID` (or "
         "`?last_event_id=`) to resume without gaps or duplicates. Comment heartbeats keep idle "
-        "connections open; the stream ends after the final `status` event (`final: true`)."
+        "connections open; the stream ends after the final `status` event (`final: true`). "
+        "Open streams are capped per API key and per tenant on each server (429 "
+        "`too-many-streams` with Retry-After)."
     ),
     response_class=EventStreamResponse,
     responses={
@@ -691,7 +741,7 @@ async def _event_stream(
             "description": "The event stream",
             "content": {"text/event-stream": EVENT_STREAM_CONTENT},
         },
-        **problem_responses(401, 403, 404, 422, 503),
+        **problem_responses(401, 403, 404, 422, 429, 503),
     },
 )
 async def plan_events(
@@ -717,7 +767,14 @@ async def plan_events(
                 }
             ],
         )
+    slots: StreamSlots = request.app.state.stream_slots
+    try:
+        release = slots.acquire(principal.key_id, principal.tenant)
+    except ProblemError:
+        request.app.state.metrics.sse_streams_refused.inc()
+        raise
     return EventStreamResponse(
         _event_stream(request, principal.tenant, plan_id, last),
         headers={"X-Accel-Buffering": "no"},
+        on_close=release,
     )

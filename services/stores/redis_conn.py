@@ -63,17 +63,48 @@ def get_redis(settings: Settings | None = None, *, binary: bool = False) -> redi
     return redis.Redis(connection_pool=pool)
 
 
+POOL_WAIT_S = 20.0
+"""How long a command of the API's asyncio client waits for a pooled connection: a burst of
+requests queues for the pool (each command holds a connection for one round trip) rather than
+failing."""
+
+
 def make_async_redis(settings: Settings | None = None, *, binary: bool = False) -> aredis.Redis:
     """New asyncio client with its own pool; owned (and closed) by the app lifespan.
 
-    Blocking reads (SSE XREAD) must use ``block`` below ``redis_socket_timeout_s``.
+    The pool is a blocking one of ``api_redis_max_connections``: under a burst a command waits
+    for a free connection (at most ``POOL_WAIT_S``, then a ConnectionError, i.e. a 503) instead
+    of opening one more, so the connections an API holds stay bounded however many requests and
+    streams it serves. Blocking reads (the event reader's XREAD) must use
+    ``block`` below ``redis_socket_timeout_s``.
     """
     s = settings or get_settings()
-    return aredis.Redis.from_url(
+    pool = aredis.BlockingConnectionPool.from_url(
         redis_url(s),
         decode_responses=not binary,
         socket_timeout=s.redis_socket_timeout_s,
         socket_connect_timeout=s.redis_socket_timeout_s,
         health_check_interval=30,
-        max_connections=s.redis_max_connections,
+        max_connections=s.api_redis_max_connections,
+        timeout=max(POOL_WAIT_S, s.redis_socket_timeout_s),
+    )
+    return aredis.Redis.from_pool(pool)
+
+
+STREAM_READER_CLIENT_NAME = "capstan-event-reader"
+"""CLIENT LIST name of an API's event reader connection, so an operator can tell it apart."""
+
+
+def make_async_stream_reader(settings: Settings | None = None) -> aredis.Redis:
+    """An asyncio client with one connection of its own, for a reader that blocks in XREAD:
+    kept out of the shared pool, so the block never takes a connection from requests, and
+    closed (connection and all) when the reader stops."""
+    s = settings or get_settings()
+    return aredis.Redis.from_url(
+        redis_url(s),
+        decode_responses=True,
+        socket_timeout=s.redis_socket_timeout_s,
+        socket_connect_timeout=s.redis_socket_timeout_s,
+        single_connection_client=True,
+        client_name=STREAM_READER_CLIENT_NAME,
     )
