@@ -535,7 +535,12 @@ def create_service_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.aredis = make_async_redis(s)
         app.state.event_hub = EventHub(
-            app.state.aredis, lambda: make_async_stream_reader(s), block_ms=EVENT_READ_BLOCK_MS
+            app.state.aredis,
+            lambda: make_async_stream_reader(s),
+            block_ms=EVENT_READ_BLOCK_MS,
+            # Idle pooled connections are closed (and reopened on demand) once no stream is
+            # left: what a burst of streams opened does not stay open after it.
+            on_idle=lambda: app.state.aredis.connection_pool.disconnect(inuse_connections=False),
         )
         # Import what requests will need now, then move every object alive at startup out of
         # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of

@@ -100,7 +100,9 @@ class EventHub:
     """The per-process reader of plan event streams (see the module docstring).
 
     ``client`` (pooled) serves the short commands; ``open_reader`` makes the reader's own
-    single-connection client, opened when reading starts and closed when it stops. A stream
+    single-connection client, opened when reading starts and closed when it stops, after
+    which ``on_idle`` runs (the app closes its pool's idle connections: a burst of streams
+    leaves no connections open behind it). A stream
     followed for the first time must not wait out the XREAD already blocking without it, nor
     the last one to leave keep the connection open for that long: the hub wakes the reader
     with CLIENT UNBLOCK (no write, so it works on a full Redis too).
@@ -113,9 +115,11 @@ class EventHub:
         *,
         block_ms: int,
         batch: int = 200,
+        on_idle: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self._client = client
         self._open_reader = open_reader
+        self._on_idle = on_idle
         self._block_ms = block_ms
         self._batch = batch
         self._subs: dict[str, set[Subscriber]] = {}
@@ -240,6 +244,9 @@ class EventHub:
             if reader is not None:
                 with contextlib.suppress(Exception):
                     await reader.aclose()
+            if self._on_idle is not None and not self._subs:
+                with contextlib.suppress(Exception):
+                    await self._on_idle()
 
     async def _read_once(self, reader: StreamClient) -> None:
         self._read_generation = self._generation

@@ -2,7 +2,8 @@
 the test writes the plans' events itself, as a worker would).
 
 Forty open streams over four plans hold no Redis connection each: the API's connections stay
-within its pool size plus the one shared reader, which closes with the last stream. Every
+within its pool size plus the one shared reader, and when the last stream ends the reader's
+and the pool's idle connections close. Every
 stream of a plan gets that plan's events exactly once, in order: the replay of what was there
 before it connected, then the live ones. The per-tenant cap answers a
 429 problem with Retry-After while another tenant is served.
@@ -179,8 +180,13 @@ def test_many_streams_share_one_reader_and_give_their_connections_back(
 
     try:
         asyncio.run(run())
-        after = _api_redis_ports(api, url)
-        assert len(after) <= len(before) + POOL, (len(before), len(after))
+        # With no stream left the reader's connection is closed, and so are the pool's idle
+        # ones the burst opened: back to what the API held before the streams.
         wait_for(lambda: _reader_connections(client, _api_redis_ports(api, url)) == 0, 30, "reader")
+        wait_for(
+            lambda: len(_api_redis_ports(api, url)) <= len(before),
+            30,
+            f"connections back to {len(before)}",
+        )
     finally:
         client.close()
