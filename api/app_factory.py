@@ -26,10 +26,12 @@ from redis.exceptions import RedisError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.docs_pages import install_offline_docs
+from api.event_hub import EventHub, StreamSlots
 from api.metrics import OPERATIONS_TAG, ApiMetrics, MetricsMiddleware, metrics_router
 from api.problems import (
     PROBLEM_KINDS,
     PROBLEM_MEDIA_TYPE,
+    STORAGE_FULL_RETRY_AFTER_S,
     ProblemError,
     install_problem_handlers,
     is_outage,
@@ -44,7 +46,16 @@ from services.observability.tracing import api_telemetry, configure_tracing
 from services.settings import Settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
-from services.stores.redis_conn import get_redis, make_async_redis
+from services.stores.redis_conn import (
+    get_redis,
+    is_storage_full,
+    make_async_redis,
+    make_async_stream_reader,
+)
+
+EVENT_READ_BLOCK_MS = 1000
+"""Longest block of the shared event reader's XREAD: below the client socket timeout, and the
+most a newly followed stream waits before the reader includes it."""
 
 
 class BodyLimitMiddleware:
@@ -224,7 +235,9 @@ def health_router() -> APIRouter:
     ``/readyz``: this API can serve, i.e. Redis answers and accepts a write. Workers are not
     checked: jobs wait in the queue while none is alive, and an API taken out of rotation for
     that would only turn queued jobs into connection errors. Worker health is
-    ``GET /v1/admin/workers`` and the ``capstan_workers_alive`` metric."""
+    ``GET /v1/admin/workers`` and the ``capstan_workers_alive`` metric. A full Redis
+    (``maxmemory`` reached) answers 503 ``storage-full`` with that reason: reads would still be
+    served, but every write would be refused, so the API should leave rotation."""
     router = APIRouter(tags=[HEALTH_TAG["name"]])
 
     @router.get("/livez", summary="Liveness: the process is up", operation_id="getLiveness")
@@ -255,16 +268,19 @@ def health_router() -> APIRouter:
         except Exception as exc:
             if not (is_outage(exc) or isinstance(exc, RedisError)):
                 raise
-            if checks.get("redis") == "reachable":
+            if is_storage_full(exc):
+                checks["redis"] = "storage full (maxmemory reached, writes refused)"
+            elif checks.get("redis") == "reachable":
                 checks["redis"] = f"refuses writes ({type(exc).__name__})"
             else:
                 checks["redis"] = "unreachable"
         if checks["redis"] == "ok":
             return JSONResponse({"status": "ready", "checks": checks})
+        full = checks["redis"].startswith("storage full")
         return problem_response(
-            "service-unavailable",
+            "storage-full" if full else "service-unavailable",
             f"not ready: redis {checks['redis']}",
-            headers={"Retry-After": "2"},
+            headers={"Retry-After": str(STORAGE_FULL_RETRY_AFTER_S if full else 2)},
             checks=checks,
         )
 
@@ -452,6 +468,14 @@ def create_service_app(
         app.state.aredis = make_async_redis(s)
         # installed after the server's own signal handlers, so it can chain to them
         uninstall_shutdown_notice = app.state.shutdown.install()
+        app.state.event_hub = EventHub(
+            app.state.aredis,
+            lambda: make_async_stream_reader(s),
+            block_ms=EVENT_READ_BLOCK_MS,
+            # Idle pooled connections are closed (and reopened on demand) once no stream is
+            # left: what a burst of streams opened does not stay open after it.
+            on_idle=lambda: app.state.aredis.connection_pool.disconnect(inuse_connections=False),
+        )
         # Import what requests will need now, then move every object alive at startup out of
         # the cyclic GC's reach: otherwise each full collection walks the ~10^6 objects of
         # numpy/numba/pydantic and stalls every in-flight request for 100+ ms.
@@ -463,6 +487,7 @@ def create_service_app(
             yield
         finally:
             uninstall_shutdown_notice()
+            await app.state.event_hub.close()
             await app.state.aredis.aclose()
             app.state.redis.close()
             app.state.redis_bin.close()
@@ -487,7 +512,11 @@ def create_service_app(
     app.state.redis = get_redis(s)
     app.state.redis_bin = get_redis(s, binary=True)
     install_problem_handlers(app)
+    app.state.stream_slots = StreamSlots(s.sse_max_streams_per_key, s.sse_max_streams_per_tenant)
     app.state.metrics = ApiMetrics(queues)
+    app.state.metrics.watch_streams(
+        app.state.stream_slots, lambda: getattr(app.state, "event_hub", None)
+    )
     app.include_router(health_router())
     app.include_router(metrics_router(s))
     from api.routers import admin
