@@ -208,6 +208,10 @@ class PlanningProblem(_Model):
     epsilon: float = Field(default=1e-4, gt=0.0, le=10.0)
     seed: int = Field(default=0, ge=0, le=2**63 - 1)
     options: PlannerOptions = Field(default_factory=PlannerOptions)
+    frame: Literal["LPS", "RAS"] = "LPS"
+    """Patient frame of every point and direction above (docs/formats.md): ``LPS`` (DICOM,
+    the default) or ``RAS`` (NIfTI world, Slicer's display frame). A RAS problem is turned
+    into LPS on submission (x and y negated); the stored problem and all results are LPS."""
 
     @model_validator(mode="after")
     def _consistent(self) -> PlanningProblem:
@@ -335,6 +339,9 @@ class Solution(_Model):
     """Bevel direction at insertion (perpendicular to the insertion direction)."""
     certified: bool = True
     """Always True: a plan failing the independent re-check is never reported."""
+    frame: Literal["LPS"] = "LPS"
+    """Every point and direction of a solution is in LPS millimetres, whatever the frame
+    the problem was posted in."""
 
 
 class Progress(_Model):

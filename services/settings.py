@@ -117,6 +117,17 @@ class Settings(BaseSettings):
     # --- Limits --------------------------------------------------------------------------------
     max_triangles_per_anatomy: int = Field(default=2_000_000, ge=1)
     max_files_per_anatomy: int = Field(default=64, ge=1)
+    max_volume_voxels: int = Field(
+        default=512 * 512 * 512,
+        ge=1,
+        description="largest label volume accepted (voxels); refused at upload from its header",
+    )
+    volume_triangle_budget: int = Field(
+        default=200_000,
+        ge=1000,
+        description="triangles the surfaces extracted from one label volume are decimated to "
+        "(shared in proportion to their size; exceeded only to stay within half a voxel)",
+    )
     max_time_limit_s: float = Field(default=600.0, gt=0, description="cap on a job's time_limit_s")
     max_queued_jobs_per_tenant: int = Field(default=200, ge=1)
     idempotency_ttl_s: int = Field(default=24 * 3600, ge=60)

@@ -15,11 +15,13 @@ import re
 import threading
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import trimesh
+
+from services.anatomy.frames import FRAMES, to_lps
 
 Role = Literal["obstacle", "boundary"]
 ROLES: tuple[Role, ...] = ("obstacle", "boundary")
@@ -73,6 +75,8 @@ class Structure:
     face_labels: npt.NDArray[np.uint16] | None = None
     label_names: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
+    source_frame: str = "LPS"
+    """Frame the file's coordinates were in; ``mesh`` is always LPS (frames.to_lps)."""
     _parts: list[Part] = field(default_factory=list, init=False, repr=False)
     """:func:`structure_parts`, computed once (a label split costs ~0.2 s per 300k
     triangles, and every layer asks for the parts)."""
@@ -170,6 +174,8 @@ class Anatomy:
             digest.update(f"{s.name}\0{s.role}\0{s.content_sha256}\0".encode())
             for value, name in s.label_names:
                 digest.update(f"{value}={name}\0".encode())
+            if s.source_frame != "LPS":  # same bytes, other frame: another geometry
+                digest.update(f"frame={s.source_frame}\0".encode())
             digest.update(b"\n")
         return Anatomy(items, digest.hexdigest())
 
@@ -194,6 +200,36 @@ class Anatomy:
         for s in self.structures:
             out.extend(structure_parts(s))
         return out
+
+
+def describe_structure(s: Structure) -> dict[str, Any]:
+    """The stored, reported summary of a validated structure (JSON-ready)."""
+    return {
+        "name": s.name,
+        "role": s.role,
+        "triangle_count": s.triangle_count,
+        "bounds_mm": [list(s.bounds_mm[0]), list(s.bounds_mm[1])],
+        "watertight": s.watertight,
+        "content_sha256": s.content_sha256,
+        "format": s.source_format,
+        "notes": list(s.notes),
+        "labels": _labels_out(s),
+    }
+
+
+def _labels_out(s: Structure) -> list[dict[str, Any]]:
+    if not s.label_names or s.face_labels is None:
+        return []
+    parts = {p.name: p for p in structure_parts(s)}
+    return [
+        {
+            "label": value,
+            "name": name,
+            "triangle_count": int((s.face_labels == value).sum()),
+            "closed_alone": bool(name in parts and parts[name].enclosure_faces is None),
+        }
+        for value, name in s.label_names
+    ]
 
 
 def structure_parts(s: Structure) -> list[Part]:
@@ -500,8 +536,10 @@ def load_mesh(
     structure: str,
     max_triangles: int,
     label_names: Mapping[int, str] | None = None,
+    frame: str = "LPS",
 ) -> Structure:
-    """Parse and validate one uploaded mesh file (units: mm).
+    """Parse and validate one uploaded mesh file (units: mm) given in ``frame``; the
+    returned mesh is in LPS (services.anatomy.frames).
 
     Format comes from the extension and must match the content.  Rejects: empty, garbage
     or truncated files, NaN/inf coordinates, no faces, out-of-range indices, degenerate
@@ -518,6 +556,8 @@ def load_mesh(
         raise _fail("structure name must be 1-200 characters", field="structure")
     if max_triangles <= 0:
         raise _fail("max_triangles must be positive", field="max_triangles")
+    if frame not in FRAMES:
+        raise _fail(f"frame must be one of {', '.join(FRAMES)}", field="frame")
     ext = "." + filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
     if ext not in FORMATS:
         raise _fail("file name must end in .stl, .obj or .ply", field="filename")
@@ -575,6 +615,7 @@ def load_mesh(
     if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
         raise _fail("the file does not describe a triangle mesh")
     _require_finite(verts, _KIND_NAMES[kind])
+    verts = to_lps(verts, frame)
     if faces.min() < 0 or faces.max() >= len(verts):
         raise _fail("a face refers to a vertex that does not exist; re-export the mesh")
     _check_degenerate(verts, faces)
@@ -627,6 +668,7 @@ def load_mesh(
         face_labels=face_labels,
         label_names=names,
         notes=tuple(notes),
+        source_frame=frame,
     )
 
 

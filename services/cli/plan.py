@@ -141,6 +141,7 @@ def load_scene(
                             if ref.label_names is None
                             else {int(k): v for k, v in ref.label_names.items()}
                         ),
+                        frame=scene.frame,
                     )
                 )
             except MeshValidationError as exc:
@@ -149,8 +150,10 @@ def load_scene(
             anatomy = Anatomy.from_structures(structures)
         except MeshValidationError as exc:
             raise InputError(f"meshes: {exc.message}") from None
+    from services.anatomy.frames import problem_to_lps
+
     problem = PlanningProblem.model_validate(scene.model_dump(exclude={"meshes"}))
-    return problem, anatomy, notes
+    return problem_to_lps(problem, scene.frame), anatomy, notes
 
 
 def _write_atomic(path: Path, payload: str) -> None:

@@ -118,7 +118,16 @@ def _sphere_clearances(spheres: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def prepare(problem: PlanningProblem, obstacles: ObstacleModel | None = None) -> PreparedProblem:
-    """Validate semantics and build the planner's arrays (meshes: see services.planning.meshes)."""
+    """Validate semantics and build the planner's arrays (meshes: see services.planning.meshes).
+
+    The planner works in LPS only; a problem in another frame must have been converted at
+    the edge (services.anatomy.frames.problem_to_lps), never silently planned as LPS.
+    """
+    if problem.frame != "LPS":
+        raise InvalidProblemError(
+            f"the problem is in {problem.frame}; convert it to LPS first "
+            "(services.anatomy.frames.problem_to_lps)"
+        )
     needle = problem.needle
     ins = problem.insertion
     if (
