@@ -123,10 +123,10 @@ def test_no_patient_data_in_any_log(
         assert ana["status"] == "ready", ana
         assert MARKER in ana["name"] and MARKER in json.dumps(ana["structures"])  # stored
         # refused uploads whose header, name and structure carry the marker
-        for fname, data in [
-            (f"{MARKER}.stl", f"solid {MARKER}\n facet normal 0 0 1\n".encode()),
-            (f"{MARKER}.ply", f"ply\ncomment {MARKER}\nformat ascii 1.0\n".encode()),
-            (f"{MARKER}.txt", b"whatever"),
+        for fname, data, status in [
+            (f"{MARKER}.stl", f"solid {MARKER}\n facet normal 0 0 1\n".encode(), 422),
+            (f"{MARKER}.ply", f"ply\ncomment {MARKER}\nformat ascii 1.0\n".encode(), 422),
+            (f"{MARKER}.txt", b"whatever", 415),
         ]:
             r = c.post(
                 "/v1/anatomies",
@@ -134,7 +134,7 @@ def test_no_patient_data_in_any_log(
                 data={"roles": ["obstacle"], "structures": [MARKER]},
                 headers=auth,
             )
-            assert r.status_code == 422, r.text
+            assert r.status_code == status, r.text
         # a plan against the anatomy, with named spheres and an idempotency key
         scene = sphere_scene("length", time_limit_s=1.0, anatomy_id=anatomy_id)
         scene["spheres"][0]["name"] = f"nodule of {MARKER}"

@@ -121,7 +121,6 @@ BAD_UPLOADS = [
     ("garbage.stl", b"\x00\x01garbage" * 10, "obstacle", "files[0]"),
     ("empty.stl", b"", "obstacle", "files[0]"),
     ("truncated.stl", sphere((0, 0, 0), 1.0)[:300], "obstacle", "files[0]"),
-    ("mesh.txt", sphere((0, 0, 0), 1.0), "obstacle", "files[0]"),
 ]
 
 

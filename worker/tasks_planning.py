@@ -21,7 +21,7 @@ from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.settings import get_settings
-from services.stores.anatomies import AnatomyStore
+from services.stores.anatomies import VOLUME_ROLE, AnatomyStore, MeshUpload, file_format
 from services.stores.keys import get_keys
 from services.stores.leases import LeaseKeeper
 from services.stores.plans import PlanStore
@@ -50,6 +50,7 @@ def _parsed_anatomy(tenant: str, anatomy_id: str, content_hash: str) -> Any:
             structure=u.structure,
             max_triangles=s.max_triangles_per_anatomy,
             label_names=u.label_names,
+            frame=u.frame,
         )
         for u in store.mesh_uploads(tenant, anatomy_id)
     ]
@@ -156,15 +157,20 @@ def _prepare(
     from services.anatomy.ingest import MeshValidationError
     from services.anatomy.prepared import prepare_anatomy as prepare
     from services.anatomy.prepared import to_bytes
+    from services.anatomy.volumes import VolumeError
 
     fields = prepared_store()
     try:
+        surfaced = _surfaces_from_volume(store, tenant, anatomy_id, attempt)
+        if surfaced is None:
+            return "skipped"
+        content_hash = surfaced or content_hash
         anatomy = _parsed_anatomy(tenant, anatomy_id, content_hash)
         params = preparation_parameters()
         prepared = prepare(anatomy, params)
         data = to_bytes(prepared)
         fields.put(tenant, anatomy_id, params.key(anatomy.content_hash), data)
-    except MeshValidationError as exc:
+    except (MeshValidationError, VolumeError) as exc:
         metrics.failed("anatomy_preparation", "mesh_invalid")
         store.finish_preparation(tenant, anatomy_id, attempt, "failed", error=exc.message)
         return "failed"
@@ -187,6 +193,46 @@ def _prepare(
         fields.delete(tenant, anatomy_id)  # deleted while it was being prepared
         return "skipped"
     return "ready" if done == "ok" else done
+
+
+def _surfaces_from_volume(
+    store: AnatomyStore, tenant: str, anatomy_id: str, attempt: str
+) -> str | None:
+    """For an anatomy uploaded as a label volume whose surfaces are not stored yet: extract
+    them (services.anatomy.volumes) and store them beside the volume, fenced by ``attempt``.
+    The new content hash; "" when there is nothing to extract; None when this attempt may
+    no longer write (superseded, deleted)."""
+    from services.anatomy.ingest import Anatomy
+    from services.anatomy.volumes import describe_extracted, structures_from_volume, table_from_json
+
+    rec = store.get(tenant, anatomy_id)
+    if rec is None:
+        return None
+    if not any(f["role"] == VOLUME_ROLE for f in rec.files) or rec.structures:
+        return ""
+    volume = store.volume_upload(tenant, anatomy_id)
+    assert volume is not None and volume.volume is not None
+    s = get_settings()
+    extracted, notes = structures_from_volume(
+        volume.data,
+        file_format(volume.filename),
+        table_from_json(volume.volume["label_table"]),
+        strict=bool(volume.volume["strict"]),
+        triangle_budget=s.volume_triangle_budget,
+        max_triangles=s.max_triangles_per_anatomy,
+    )
+    anatomy = Anatomy.from_structures(e.structure for e in extracted)
+    uploads = [
+        MeshUpload(e.stl, "surface.stl", e.structure.role, e.structure.name) for e in extracted
+    ]
+    meta = [describe_extracted(e) for e in extracted]
+    done = store.attach_surfaces(
+        tenant, anatomy_id, attempt, uploads, meta, anatomy.content_hash, list(notes)
+    )
+    if done != "ok":
+        log.info("surfaces of anatomy %s not stored: %s", anatomy_id, done)
+        return None
+    return anatomy.content_hash
 
 
 @dataclass

@@ -1,10 +1,12 @@
-"""``/v1/anatomies``: upload meshes (validated on the request, grid built by a worker), read,
-list, delete (refused while an active plan uses the anatomy)."""
+"""``/v1/anatomies``: upload meshes (validated on the request, grid built by a worker) or a
+label volume (header and table checked on the request, surfaces extracted by the worker),
+read, list, delete (refused while an active plan uses the anatomy)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, Response, UploadFile
@@ -16,7 +18,13 @@ from api.idempotency import key_sha256, replayed_id
 from api.problems import ProblemError, problem_responses
 from api.response_headers import header_responses
 from schemas.planning import MeshRef
-from services.stores.anatomies import AnatomyInUseError, AnatomyRecord, MeshUpload
+from services.stores.anatomies import (
+    VOLUME_ROLE,
+    AnatomyInUseError,
+    AnatomyRecord,
+    MeshUpload,
+    file_format,
+)
 from services.stores.pagination import InvalidCursorError
 
 router = APIRouter(prefix="/v1/anatomies", tags=["anatomies"])
@@ -45,6 +53,27 @@ class StructureOut(BaseModel):
     notes: list[str] = Field(default_factory=list)
     labels: list[LabelOut] = Field(default_factory=list)
     """The file's named labels (empty when it was uploaded without ``label_names``)."""
+    source_labels: list[int] = Field(default_factory=list)
+    """For a surface extracted from a label volume: the voxel labels it encloses."""
+    surface_deviation_mm: float | None = None
+    """For a surface extracted from a label volume: the largest distance between it and the
+    raw marching-cubes surface of its voxels (at most half the smallest voxel spacing)."""
+
+
+class VolumeSourceOut(BaseModel):
+    """The label volume an anatomy was made from."""
+
+    format: str
+    shape: list[int]
+    spacing_mm: list[float]
+    source_frame: str
+    """World frame the file states (NIfTI: RAS); its surfaces are stored in LPS."""
+    affine_lps: list[list[float]]
+    """Voxel index (i, j, k, 1) -> LPS mm."""
+    segments: list[dict[str, Any]] = Field(default_factory=list)
+    label_table: dict[str, dict[str, str]]
+    """The table used (``default_table`` True: the TotalSegmentator lung default)."""
+    default_table: bool
 
 
 class AnatomyOut(BaseModel):
@@ -60,6 +89,13 @@ class AnatomyOut(BaseModel):
     error: str | None = None
     active_plans: list[str] = Field(default_factory=list)
     grid: dict[str, Any] | None = None
+    frame: Literal["LPS"] = "LPS"
+    """Every coordinate of the stored anatomy is LPS millimetres (docs/formats.md)."""
+    source: VolumeSourceOut | None = None
+    """Set when the anatomy was uploaded as a label volume."""
+    surface_deviation_mm: float | None = None
+    """Largest ``surface_deviation_mm`` of its structures (label volumes only)."""
+    notes: list[str] = Field(default_factory=list)
     links: dict[str, str]
 
 
@@ -70,6 +106,15 @@ class AnatomyPage(BaseModel):
 
 def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
     structures = [StructureOut(**s) for s in rec.structures]
+    volume = next((f for f in rec.files if f["role"] == VOLUME_ROLE), None)
+    source = None
+    if volume is not None:
+        source = VolumeSourceOut(
+            **volume["source"],
+            label_table=volume["label_table"],
+            default_table=not volume["strict"],
+        )
+    deviations = [s.surface_deviation_mm for s in structures if s.surface_deviation_mm is not None]
     return AnatomyOut(
         id=rec.id,
         name=rec.name,
@@ -82,6 +127,9 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
         error=rec.error,
         active_plans=rec.active_plans,
         grid=rec.grid,
+        source=source,
+        surface_deviation_mm=max(deviations) if deviations else None,
+        notes=rec.notes,
         links={"self": f"/v1/anatomies/{rec.id}"},
     )
 
@@ -101,7 +149,7 @@ def _mesh_problem(index: int, field: str, message: str) -> ProblemError:
 
 def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[str, Any]], str]:
     """Parse + validate every file (CPU: runs in the thread pool); raises ProblemError."""
-    from services.anatomy.ingest import Anatomy, MeshValidationError, load_mesh
+    from services.anatomy.ingest import Anatomy, MeshValidationError, describe_structure, load_mesh
 
     structures = []
     budget = max_triangles
@@ -114,6 +162,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
                 structure=u.structure,
                 max_triangles=max(1, budget),
                 label_names=u.label_names,
+                frame=u.frame,
             )
         except MeshValidationError as exc:
             if exc.field == "max_triangles" or "triangles, more than" in exc.message:
@@ -136,38 +185,81 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
         anatomy = Anatomy.from_structures(structures)
     except MeshValidationError as exc:
         raise _mesh_problem(0, exc.field, exc.message) from None
-    meta = [
-        {
-            "name": s.name,
-            "role": s.role,
-            "triangle_count": s.triangle_count,
-            "bounds_mm": [list(s.bounds_mm[0]), list(s.bounds_mm[1])],
-            "watertight": s.watertight,
-            "content_sha256": s.content_sha256,
-            "format": s.source_format,
-            "notes": list(s.notes),
-            "labels": _labels_out(s),
-        }
-        for s in structures
-    ]
-    return meta, anatomy.content_hash
+    return [describe_structure(s) for s in structures], anatomy.content_hash
 
 
-def _labels_out(s: Any) -> list[dict[str, Any]]:
-    if not s.label_names or s.face_labels is None:
-        return []
-    from services.anatomy.ingest import structure_parts
+MESH_TYPES = (".stl", ".obj", ".ply")
+VOLUME_TYPES = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
+ACCEPTED_TYPES = MESH_TYPES + VOLUME_TYPES
 
-    parts = {p.name: p for p in structure_parts(s)}
-    return [
-        {
-            "label": value,
-            "name": name,
-            "triangle_count": int((s.face_labels == value).sum()),
-            "closed_alone": bool(name in parts and parts[name].enclosure_faces is None),
-        }
-        for value, name in s.label_names
-    ]
+
+def _check_types(files: list[UploadFile]) -> list[str | None]:
+    """Per file its label-volume format (None for a mesh); 415 naming the accepted types
+    for any other file name, before anything is read."""
+    from services.anatomy.volumes import volume_format
+
+    kinds: list[str | None] = []
+    for i, f in enumerate(files):
+        name = (f.filename or "").lower()
+        fmt = volume_format(name)
+        if fmt is None and not name.endswith(MESH_TYPES):
+            msg = (
+                f"unsupported file type; accepted: {', '.join(ACCEPTED_TYPES)} (meshes in mm, or "
+                "one label volume with a label_table)"
+            )
+            raise ProblemError(
+                "unsupported-media-type",
+                f"body.files[{i}]: {msg}",
+                accepted=list(ACCEPTED_TYPES),
+                errors=[{"field": f"body.files[{i}]", "message": msg, "code": "media_type"}],
+            )
+        kinds.append(fmt)
+    return kinds
+
+
+def _volume_problem(exc: Any) -> ProblemError:
+    loc = "body.label_table" if exc.field == "label_table" else "body.files[0]"
+    kind = "validation-error" if exc.field == "label_table" else "invalid-mesh"
+    return ProblemError(
+        kind,
+        f"{loc}: {exc.message}",
+        errors=[{"field": loc, "message": exc.message, "code": "volume"}],
+    )
+
+
+def _check_volume(
+    data: bytes, fmt: str, table_text: str | None, frame: str | None, max_voxels: int
+) -> tuple[dict[str, Any], str]:
+    """Header and table checks of a label-volume upload (cheap: no voxels are read); the
+    stored volume entry and the upload's content hash. Raises ProblemError."""
+    from services.anatomy.volumes import VolumeError, parse_label_table, read_header, table_json
+
+    try:
+        header = read_header(data, fmt)
+        table, strict = parse_label_table(table_text, header)
+    except VolumeError as exc:
+        raise _volume_problem(exc) from None
+    if header.voxel_count > max_voxels:
+        raise ProblemError(
+            "limit-exceeded",
+            f"body.files[0]: the volume has {header.voxel_count} voxels, more than "
+            f"{max_voxels} (CAPSTAN_MAX_VOLUME_VOXELS); crop or resample it",
+        )
+    if frame is not None and frame != header.source_frame:
+        msg = (
+            f"the file's header puts it in {header.source_frame}, not {frame}; a label volume's "
+            "frame comes from its header (leave frame out)"
+        )
+        raise ProblemError(
+            "validation-error",
+            f"body.frame: {msg}",
+            errors=[{"field": "body.frame", "message": msg, "code": "frame"}],
+        )
+    entry = {"label_table": table_json(table), "strict": strict, "source": header.summary()}
+    digest = hashlib.sha256(b"capstan-volume-v1\n")
+    digest.update(hashlib.sha256(data).hexdigest().encode())
+    digest.update(json.dumps(entry, sort_keys=True).encode())
+    return entry, digest.hexdigest()
 
 
 MAX_LABEL_NAMES_CHARS = 65_536
@@ -219,16 +311,21 @@ def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, 
 def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
     """What an Idempotency-Key is bound to: every file's bytes, format, role, structure and
     labels, and the name (the client's file name only through its extension)."""
-    parts = [
+    parts: list[dict[str, Any]] = [
         {
             "sha256": hashlib.sha256(u.data).hexdigest(),
-            "format": u.filename.rsplit(".", 1)[-1].lower(),
+            "format": file_format(u.filename),
             "role": u.role,
             "structure": u.structure,
             "labels": sorted((u.label_names or {}).items()),
         }
         for u in uploads
     ]
+    for part, u in zip(parts, uploads, strict=True):
+        if u.frame != "LPS":
+            part["frame"] = u.frame
+        if u.volume:
+            part["volume"] = u.volume
     text = json.dumps({"files": parts, "name": name}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -252,8 +349,8 @@ async def _replay(
     operation_id="createAnatomy",
     status_code=201,
     response_model=AnatomyOut,
-    summary="Upload an anatomy (one or more STL/OBJ/PLY files, each with a role and a name; "
-    "honours Idempotency-Key)",
+    summary="Upload an anatomy (STL/OBJ/PLY files, each with a role and a name, or one "
+    "NIfTI/NRRD label volume with a label table; honours Idempotency-Key)",
     openapi_extra={
         "requestBody": {
             "content": {
@@ -267,28 +364,45 @@ async def _replay(
                                 "structures": ["liver", "portal-vein"],
                                 "name": "case 12",
                             },
-                        }
+                        },
+                        "label-volume": {
+                            "summary": "A TotalSegmentator label volume (contents elided)",
+                            "value": {
+                                "files": ["<bytes of segmentation.nii.gz>"],
+                                "label_table": '{"10": {"structure": "lungs", "role": '
+                                '"boundary"}, "16": {"structure": "trachea", "role": '
+                                '"obstacle"}}',
+                                "name": "case 13",
+                            },
+                        },
                     }
                 }
             }
         }
     },
     responses={
-        **problem_responses(401, 403, 404, 413, 422, 503),
+        **problem_responses(401, 403, 404, 413, 415, 422, 503),
         **header_responses(201, "Location"),
     },
 )
 async def create_anatomy(
     request: Request,
     response: Response,
-    files: Annotated[list[UploadFile], File(description="Mesh files (.stl, .obj, .ply), in mm")],
+    files: Annotated[
+        list[UploadFile],
+        File(
+            description="Mesh files (.stl, .obj, .ply, in mm), or one label volume (.nii, "
+            ".nii.gz, .nrrd, .seg.nrrd); anything else is 415"
+        ),
+    ],
     roles: Annotated[
-        list[Literal["obstacle", "boundary"]],
-        Form(description="One per file, in the same order: obstacle or boundary"),
-    ],
+        list[Literal["obstacle", "boundary"]] | None,
+        Form(description="Meshes: one per file, in the same order: obstacle or boundary"),
+    ] = None,
     structures: Annotated[
-        list[str], Form(description="One structure name per file, in the same order (unique)")
-    ],
+        list[str] | None,
+        Form(description="Meshes: one structure name per file, in the same order (unique)"),
+    ] = None,
     name: Annotated[str, Form(max_length=200, description="Optional label")] = "",
     label_names: Annotated[
         list[str] | None,
@@ -296,6 +410,22 @@ async def create_anatomy(
             description="Optional, one per file: a JSON object naming the binary STL "
             'attribute words, e.g. {"1": "vessels", "2": "airways"} ("" for a file without '
             "labels); each label becomes a structure of its own"
+        ),
+    ] = None,
+    label_table: Annotated[
+        str | None,
+        Form(
+            max_length=65_536,
+            description="Label volumes: JSON object from voxel label (or .seg.nrrd segment "
+            'name) to {"structure": NAME, "role": "boundary"|"obstacle"}; labels sharing a '
+            "structure are merged. Default: the TotalSegmentator lung table (docs/formats.md)",
+        ),
+    ] = None,
+    frame: Annotated[
+        Literal["LPS", "RAS"] | None,
+        Form(
+            description="Meshes: the patient frame of their coordinates (default LPS; RAS is "
+            "converted to LPS on upload). A label volume's frame comes from its header"
         ),
     ] = None,
     idempotency_key: Annotated[
@@ -310,6 +440,13 @@ async def create_anatomy(
     principal: Principal = Depends(require("anatomies:write")),
 ) -> AnatomyOut:
     s = settings_of(request)
+    kinds = _check_types(files)
+    if any(kinds):
+        return await _create_from_volume(
+            request, response, files, kinds, roles, structures, label_names, label_table,
+            frame, name, idempotency_key, principal,
+        )  # fmt: skip
+    roles, structures = roles or [], structures or []
     if not (len(files) == len(roles) == len(structures)):
         raise ProblemError(
             "validation-error",
@@ -323,6 +460,8 @@ async def create_anatomy(
                 }
             ],
         )
+    if label_table is not None:
+        raise _field_problem("body.label_table", "applies to a label volume, not to meshes")
     if len(files) > s.max_files_per_anatomy:
         raise ProblemError(
             "limit-exceeded",
@@ -332,14 +471,96 @@ async def create_anatomy(
     uploads = []
     for f, role, structure, labels in zip(files, roles, structures, names, strict=True):
         data = await f.read()
-        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip(), labels))
-    tenant = principal.tenant
-    store = anatomy_store(request)
+        uploads.append(
+            MeshUpload(
+                data, f.filename or "", role, structure.strip(), labels, frame=frame or "LPS"
+            )
+        )
     body_sha = await in_thread(_upload_sha256, uploads, name)
+    store = anatomy_store(request)
     idem_sha = key_sha256(idempotency_key)
+    tenant = principal.tenant
     if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
         return await _replay(request, response, tenant, existing, body_sha)  # nothing parsed
     meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
+    return await _store_and_enqueue(
+        request, response, principal, uploads, meta, content_hash, name, body_sha, idem_sha
+    )
+
+
+def _field_problem(loc: str, message: str) -> ProblemError:
+    return ProblemError(
+        "validation-error",
+        f"{loc}: {message}",
+        errors=[{"field": loc, "message": message, "code": "not_applicable"}],
+    )
+
+
+async def _create_from_volume(
+    request: Request,
+    response: Response,
+    files: list[UploadFile],
+    kinds: list[str | None],
+    roles: Sequence[str] | None,
+    structures: Sequence[str] | None,
+    label_names: Sequence[str] | None,
+    label_table: str | None,
+    frame: str | None,
+    name: str,
+    idempotency_key: str | None,
+    principal: Principal,
+) -> AnatomyOut:
+    """A label-volume upload: only the header and the table are checked here; the worker
+    preparing the anatomy reads the voxels and extracts the surfaces."""
+    s = settings_of(request)
+    if len(files) != 1:
+        raise ProblemError(
+            "validation-error",
+            f"a label volume is uploaded alone (got {len(files)} files); its structures come "
+            "from its label_table",
+            errors=[{"field": "body.files", "message": "send one volume", "code": "count"}],
+        )
+    for loc, given in (
+        ("body.roles", roles),
+        ("body.structures", structures),
+        ("body.label_names", label_names),
+    ):
+        if given:
+            raise _field_problem(
+                loc, "a label volume takes its structures and roles from label_table"
+            )
+    fmt = kinds[0]
+    assert fmt is not None
+    data = await files[0].read()
+    entry, content_hash = await in_thread(
+        _check_volume, data, fmt, label_table, frame, s.max_volume_voxels
+    )
+    uploads = [MeshUpload(data, f"volume.{fmt}", VOLUME_ROLE, "", None, volume=entry)]
+    body_sha = await in_thread(_upload_sha256, uploads, name)
+    store = anatomy_store(request)
+    idem_sha = key_sha256(idempotency_key)
+    tenant = principal.tenant
+    if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
+        return await _replay(request, response, tenant, existing, body_sha)
+    return await _store_and_enqueue(
+        request, response, principal, uploads, [], content_hash, name, body_sha, idem_sha
+    )
+
+
+async def _store_and_enqueue(
+    request: Request,
+    response: Response,
+    principal: Principal,
+    uploads: list[MeshUpload],
+    meta: list[dict[str, Any]],
+    content_hash: str,
+    name: str,
+    body_sha: str,
+    idem_sha: str | None,
+) -> AnatomyOut:
+    s = settings_of(request)
+    tenant = principal.tenant
+    store = anatomy_store(request)
     created = await in_thread(
         store.create,
         tenant,

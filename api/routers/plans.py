@@ -128,6 +128,9 @@ class PlanOut(BaseModel):
     """Deliveries that started running (more than 1 after a worker stopped or handed back)."""
     worker_losses: int
     """Deliveries whose worker died mid-job (the job fails after CAPSTAN_MAX_JOB_ATTEMPTS)."""
+    frame: Literal["LPS"] = "LPS"
+    """The frame of the stored problem and of every solution (a RAS problem is converted on
+    submission)."""
     links: dict[str, str]
 
 
@@ -226,6 +229,7 @@ def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> Containmen
                 structure=u.structure,
                 max_triangles=max_triangles,
                 label_names=u.label_names,
+                frame=u.frame,
             )
             for u in store.mesh_uploads(tenant, anatomy_id)
         )
@@ -321,6 +325,9 @@ async def submit_plan(
         raise ProblemError(
             "validation-error", f"{errs[0]['field']}: {errs[0]['message']}", errors=errs
         ) from None
+    from services.anatomy.frames import problem_to_lps
+
+    problem = problem_to_lps(problem, problem.frame)  # stored, pre-checked and planned in LPS
     anatomy = None
     if body.anatomy_id is not None:
         anatomy = await in_thread(_anatomy_index, request, tenant, body.anatomy_id)

@@ -286,13 +286,14 @@ def _display_stl(
     meta = next((s for s in rec.structures if s["name"] == structure), None)
     if meta is None:
         return None
-    key = (f"{meta['content_sha256']}:{meta['role']}", max_triangles)
-    hit = _cache.get(key)
-    if hit is not None:
-        return hit
     index = next((i for i, f in enumerate(rec.files) if f["structure"] == structure), None)
     if index is None:
         return None
+    frame = rec.files[index].get("frame", "LPS")
+    key = (f"{meta['content_sha256']}:{meta['role']}:{frame}", max_triangles)
+    hit = _cache.get(key)
+    if hit is not None:
+        return hit
     # Only this structure's bytes (an anatomy can hold many large meshes).
     data = request.app.state.redis_bin.get(keys_of(request).anatomy_mesh(tenant, anatomy_id, index))
     if data is None:
@@ -306,6 +307,7 @@ def _display_stl(
         max_triangles=max(
             settings_of(request).max_triangles_per_anatomy, int(meta["triangle_count"])
         ),
+        frame=frame,
     )
     dm = simplify_for_display(s.mesh.vertices, s.mesh.faces, max_triangles)
     headers = {

@@ -39,6 +39,25 @@ class MeshUpload:
     structure: str
     label_names: Mapping[int, str] | None = None
     """Names of the file's binary STL attribute words (labels), when the upload gave them."""
+    frame: str = "LPS"
+    """Patient frame of the file's coordinates (services.anatomy.frames)."""
+    volume: Mapping[str, Any] | None = None
+    """For a label volume (role ``volume``): its label table (``label_table``), whether the
+    table was explicit (``strict``) and its header summary (``source``). A volume is turned
+    into surfaces by the preparation, which stores them beside it (attach_surfaces)."""
+
+
+VOLUME_ROLE = "volume"
+_DOUBLE_SUFFIXES = ("seg.nrrd", "nii.gz")
+
+
+def file_format(filename: str) -> str:
+    """The stored format of an upload: its name's ending (two parts for .nii.gz, .seg.nrrd)."""
+    name = filename.lower()
+    for suffix in _DOUBLE_SUFFIXES:
+        if name.endswith("." + suffix):
+            return suffix
+    return name.rsplit(".", 1)[-1]
 
 
 @dataclass(frozen=True)
@@ -57,6 +76,8 @@ class AnatomyRecord:
     error: str | None = None
     grid: dict[str, Any] | None = None
     active_plans: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """Anatomy-wide facts recorded by its preparation (e.g. labels of a volume not used)."""
 
 
 _DELETE_LUA = """
@@ -118,6 +139,36 @@ return 'ok'
 """
 
 
+# KEYS: anatomy, then one mesh key per surface. ARGV: attempt, files JSON, structures JSON,
+# content hash, file count, now, notes JSON, then the surfaces' bytes.
+_ATTACH_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return 'missing' end
+if redis.call('HGET', KEYS[1], 'attempts') ~= ARGV[1] then return 'fenced' end
+if st ~= 'processing' then return 'terminal' end
+for i = 2, #KEYS do redis.call('SET', KEYS[i], ARGV[6 + i]) end
+redis.call('HSET', KEYS[1], 'files', ARGV[2], 'structures', ARGV[3], 'content_hash', ARGV[4],
+           'file_count', ARGV[5], 'updated_at', ARGV[6], 'notes', ARGV[7])
+return 'ok'
+"""
+
+
+def _file_entry(u: MeshUpload) -> dict[str, Any]:
+    """What is kept of an upload beside its bytes (never the client's file name)."""
+    entry: dict[str, Any] = {
+        "role": u.role,
+        "structure": u.structure,
+        "format": file_format(u.filename),
+    }
+    if u.label_names:
+        entry["label_names"] = {str(k): v for k, v in sorted(u.label_names.items())}
+    if u.frame != "LPS":
+        entry["frame"] = u.frame
+    if u.volume:
+        entry.update(u.volume)
+    return entry
+
+
 @dataclass(frozen=True)
 class CreateResult:
     record: AnatomyRecord | None
@@ -143,6 +194,7 @@ class AnatomyStore:
         self._start = self.r.register_script(_START_LUA)
         self._renew = self.r.register_script(_RENEW_LUA)
         self._finish = self.r.register_script(_FINISH_LUA)
+        self._attach = self.rb.register_script(_ATTACH_LUA)
 
     def create(
         self,
@@ -161,17 +213,7 @@ class AnatomyStore:
         stores nothing and answers what it is bound to."""
         anatomy_id = new_id("anatomy")
         now = time.time()
-        files: list[dict[str, Any]] = [
-            {
-                "role": u.role,
-                "structure": u.structure,
-                "format": u.filename.rsplit(".", 1)[-1].lower(),
-            }
-            for u in uploads
-        ]
-        for f, u in zip(files, uploads, strict=True):
-            if u.label_names:
-                f["label_names"] = {str(k): v for k, v in sorted(u.label_names.items())}
+        files = [_file_entry(u) for u in uploads]
         key = self.k.anatomy(tenant, anatomy_id)
         idem = (
             self.k.anatomy_idempotency(tenant, idempotency_key_sha256)
@@ -249,6 +291,15 @@ class AnatomyStore:
         return [rec for i in ids if (rec := self.get(tenant, i)) is not None], nxt
 
     def mesh_uploads(self, tenant: str, anatomy_id: str) -> list[MeshUpload]:
+        """The anatomy's surface files (uploaded meshes, or those extracted from its label
+        volume; the volume itself is left out: see :meth:`volume_upload`)."""
+        return [u for u in self._uploads(tenant, anatomy_id) if u.role != VOLUME_ROLE]
+
+    def volume_upload(self, tenant: str, anatomy_id: str) -> MeshUpload | None:
+        """The uploaded label volume, if the anatomy came from one."""
+        return next((u for u in self._uploads(tenant, anatomy_id) if u.role == VOLUME_ROLE), None)
+
+    def _uploads(self, tenant: str, anatomy_id: str) -> list[MeshUpload]:
         rec = self.get(tenant, anatomy_id)
         if rec is None:
             raise KeyError(anatomy_id)
@@ -261,8 +312,56 @@ class AnatomyStore:
             if blob is None:
                 raise KeyError(f"mesh bytes of {anatomy_id} missing")
             names = {int(k): str(v) for k, v in (f.get("label_names") or {}).items()} or None
-            out.append(MeshUpload(blob, f"mesh.{f['format']}", f["role"], f["structure"], names))
+            volume: dict[str, Any] | None = {
+                k: f[k] for k in ("label_table", "strict", "source") if k in f
+            } or None
+            out.append(
+                MeshUpload(
+                    blob,
+                    f"mesh.{f['format']}",
+                    f["role"],
+                    f["structure"],
+                    names,
+                    frame=f.get("frame", "LPS"),
+                    volume=volume,
+                )
+            )
         return out
+
+    def attach_surfaces(
+        self,
+        tenant: str,
+        anatomy_id: str,
+        attempt: str,
+        uploads: list[MeshUpload],
+        structures: list[dict[str, Any]],
+        content_hash: str,
+        notes: list[str],
+    ) -> str:
+        """Store the surfaces extracted from the anatomy's label volume after it (mesh files
+        1..n), with their metadata and the new content hash, in one script fenced by the
+        preparation's attempt: 'ok' | 'missing' | 'fenced' | 'terminal'. A redelivered
+        preparation finds them and does not extract again."""
+        rec = self.get(tenant, anatomy_id)
+        if rec is None:
+            return "missing"
+        volume = [f for f in rec.files if f["role"] == VOLUME_ROLE]
+        files = volume + [_file_entry(u) for u in uploads]
+        keys = [self.k.anatomy(tenant, anatomy_id)] + [
+            self.k.anatomy_mesh(tenant, anatomy_id, len(volume) + i) for i in range(len(uploads))
+        ]
+        args: list[str | bytes] = [
+            attempt,
+            json.dumps(files),
+            json.dumps(structures),
+            content_hash,
+            str(len(files)),
+            repr(time.time()),
+            json.dumps(notes),
+            *[u.data for u in uploads],
+        ]
+        res = self._attach(keys=keys, args=args)
+        return res.decode() if isinstance(res, bytes) else str(res)
 
     def set_status(
         self,
@@ -392,6 +491,7 @@ def _record(h: dict[str, str], jobs: list[str]) -> AnatomyRecord:
         error=h.get("error") or None,
         grid=json.loads(h["grid"]) if h.get("grid") else None,
         active_plans=jobs,
+        notes=json.loads(h.get("notes", "[]")),
     )
 
 

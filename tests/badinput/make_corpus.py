@@ -280,7 +280,7 @@ def corpus() -> list[dict[str, Any]]:
             full,
             "a.txt",
             "obstacle",
-            expect(422, "invalid-mesh", "body.files[0]", ".stl, .obj or .ply"),
+            expect(415, "unsupported-media-type", "body.files[0]", "accepted: .stl, .obj, .ply"),
         ),
         (
             "open_boundary.stl",
