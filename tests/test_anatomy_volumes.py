@@ -331,3 +331,25 @@ def test_a_mesh_uploaded_in_ras_is_stored_in_lps_and_hashed_apart() -> None:
     assert ras.mesh.volume > 0  # a proper rotation keeps the outward orientation
     a, b = Anatomy.from_structures([ras]), Anatomy.from_structures([lps])
     assert a.content_hash != b.content_hash
+
+
+def test_the_bundled_phantom_volume_lines_up_with_its_meshes() -> None:
+    from pathlib import Path
+
+    lung = Path(__file__).resolve().parents[1] / "examples" / "lung"
+    data = (lung / "labels.nii.gz").read_bytes()
+    assert len(data) < 2 * 2**20
+    header = read_header(data, "nii.gz")
+    labels = read_labels(data, header)
+    assert set(np.unique(labels).tolist()) == {0, 10, 12, 16, 53, 201, 202, 203}
+    table, strict = parse_label_table((lung / "label_table.json").read_text(), header)
+    assert strict and set(table) == {10, 12, 16, 53, 201, 202, 203}
+    # the left lung's voxel centres lie within the left pleura mesh's box and span it to
+    # within two voxels (a rounded apex may end between two voxel centres)
+    ijk = np.argwhere(labels == 10)
+    lps = ijk @ header.affine_lps[:3, :3].T + header.affine_lps[:3, 3]
+    mesh = trimesh.load(lung / "meshes" / "pleura_left.stl")
+    voxel = max(header.spacing_mm)
+    assert (lps.min(axis=0) >= mesh.bounds[0]).all() and (lps.max(axis=0) <= mesh.bounds[1]).all()
+    assert lps.min(axis=0) == pytest.approx(mesh.bounds[0], abs=2 * voxel)
+    assert lps.max(axis=0) == pytest.approx(mesh.bounds[1], abs=2 * voxel)
