@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import gzip
 import io
+import json
+from pathlib import Path
 
 import nibabel as nib
 import nrrd
@@ -334,8 +336,6 @@ def test_a_mesh_uploaded_in_ras_is_stored_in_lps_and_hashed_apart() -> None:
 
 
 def test_the_bundled_phantom_volume_lines_up_with_its_meshes() -> None:
-    from pathlib import Path
-
     lung = Path(__file__).resolve().parents[1] / "examples" / "lung"
     data = (lung / "labels.nii.gz").read_bytes()
     assert len(data) < 2 * 2**20
@@ -353,3 +353,21 @@ def test_the_bundled_phantom_volume_lines_up_with_its_meshes() -> None:
     assert (lps.min(axis=0) >= mesh.bounds[0]).all() and (lps.max(axis=0) <= mesh.bounds[1]).all()
     assert lps.min(axis=0) == pytest.approx(mesh.bounds[0], abs=2 * voxel)
     assert lps.max(axis=0) == pytest.approx(mesh.bounds[1], abs=2 * voxel)
+
+
+def test_capstan_plan_applies_the_scene_frame_to_its_problem_and_meshes(tmp_path: Path) -> None:
+    from services.cli.plan import load_scene
+
+    box = trimesh.creation.box(extents=(40.0, 40.0, 60.0))
+    box.apply_translation([-30.0, 10.0, 0.0])  # RAS: x -50..-10, y -10..30, z -30..30
+    (tmp_path / "lung.stl").write_bytes(box.export(file_type="stl"))
+    lps = _problem("LPS", 1.0).model_dump(mode="json", exclude={"spheres", "frame"})
+    ras = _problem("RAS", -1.0).model_dump(mode="json", exclude={"spheres"})
+    ras["meshes"] = [{"path": "lung.stl", "role": "boundary", "structure": "lung"}]
+    (tmp_path / "scene.json").write_text(json.dumps(ras))
+    problem, anatomy, _ = load_scene(
+        tmp_path / "scene.json", time_limit_s=None, objective=None, parameter_set=None, seed=None
+    )
+    assert problem == PlanningProblem.model_validate(lps)
+    bounds = np.asarray(anatomy.structure("lung").bounds_mm)
+    assert bounds == pytest.approx(np.array([[10.0, -30.0, -30.0], [50.0, 10.0, 30.0]]))

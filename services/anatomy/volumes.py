@@ -51,9 +51,10 @@ VOLUME_FORMATS: dict[str, str] = {
 MAX_TABLE_ENTRIES = 256
 MAX_TABLE_CHARS = 65_536
 
-SMOOTHING_ITERATIONS = 10
-"""Taubin passes: enough to take the voxel staircase off a surface, few enough that the
-surface stays well within half a voxel of the raw one."""
+SMOOTHING_ITERATIONS = 4
+"""Taubin passes: enough to take the voxel staircase off a surface, few enough to leave
+room under the half-voxel tolerance for decimation (on the bundled phantom's lungs, 10
+passes alone moved the surface 0.75 of the 1 mm allowed and blocked most decimation)."""
 
 MIN_TRIANGLES_PER_STRUCTURE = 200
 
