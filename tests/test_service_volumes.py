@@ -219,3 +219,21 @@ def test_a_volume_with_meshes_or_a_table_with_meshes_is_refused(
     )
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "body.label_table"
     assert _anatomy_ids(client, auth) == []
+
+
+def test_a_mesh_uploaded_with_frame_ras_is_stored_in_lps(
+    client: TestClient, auth: dict[str, str]
+) -> None:
+    import trimesh
+
+    box = trimesh.creation.box(extents=(4.0, 6.0, 8.0))
+    box.apply_translation([10.0, 20.0, 30.0])
+    files = [("files", ("lung.stl", box.export(file_type="stl"), "application/octet-stream"))]
+    form = {"roles": ["boundary"], "structures": ["lung"], "frame": "RAS"}
+    r = client.post("/v1/anatomies", files=files, data=form, headers=auth)
+    assert r.status_code == 201, r.text
+    ana = r.json()
+    assert ana["frame"] == "LPS" and ana["source"] is None
+    assert np.allclose(ana["structures"][0]["bounds_mm"], [[-12, -23, 26], [-8, -17, 34]])
+    r = client.post("/v1/anatomies", files=files, data={**form, "frame": "XYZ"}, headers=auth)
+    assert r.status_code == 422 and r.json()["errors"][0]["field"].startswith("body.frame")
