@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from schemas.markups import MarkupsDocument, PlanMarkups, SlicerMarkup
-from services.anatomy.frames import to_lps
+from services.anatomy.frames import from_lps, to_lps
 
 __all__ = ["MarkupPoints", "MarkupsError", "apply_markups", "read_markups"]
 
@@ -152,9 +152,12 @@ def apply_markups(
 
     With ``override=False`` a value given both in ``fields`` and by the markups is refused
     (the request would be ambiguous); with ``override=True`` the markups win (the CLI's
-    options override the scene file).
+    options override the scene file). The markups' LPS points are written in the frame
+    ``fields`` states (its ``frame``, LPS by default), so that the problem's one conversion
+    to LPS, later, treats them like every other point of it.
     """
     out = dict(fields)
+    frame = str(out.get("frame") or "LPS")
     target = dict(out.get("target") or {})
     insertion = dict(out.get("insertion") or {})
     fills: list[tuple[dict[str, Any], str, str, Any]] = [
@@ -170,7 +173,8 @@ def apply_markups(
             raise MarkupsError(
                 f"{prefix}{name}.{key}", "given both here and by the markups; give it once"
             )
-        part[key] = [list(v) for v in value] if key == "candidates_mm" else list(value)
+        in_frame = from_lps(value, frame).tolist()
+        part[key] = in_frame
     if target:
         out["target"] = target
     if insertion:
