@@ -1,4 +1,4 @@
-"""``/v1/datasets``: upload (JSON or CSV), list and read fitting datasets (immutable)."""
+"""``/v1/datasets``: upload (JSON or CSV), list, read and delete fitting datasets (immutable)."""
 
 from __future__ import annotations
 
@@ -231,3 +231,24 @@ def get_dataset_content(
         media_type="application/json",
         headers={"ETag": f'"{meta.content_sha256}"'},
     )
+
+
+@router.delete(
+    "/{dataset_id}",
+    operation_id="deleteDataset",
+    status_code=204,
+    summary="Delete a dataset (parameter sets fitted from it are kept)",
+    description=(
+        "Parameter sets fitted from the dataset keep their lineage (its ID and content "
+        "sha256); a fit still queued on it fails with `dataset-not-found`. Deleting again "
+        "answers 404."
+    ),
+    responses=problem_responses(401, 403, 404),
+)
+def delete_dataset(
+    dataset_id: str, request: Request, principal: Principal = Depends(require(WRITE))
+) -> Response:
+    if not datasets(request).delete(principal.tenant, dataset_id):
+        raise ProblemError("not-found", f"dataset {dataset_id!r} not found")
+    record_write(request, principal, "dataset.delete", dataset_id)
+    return Response(status_code=204)

@@ -1,4 +1,5 @@
-"""``/v1/fits``: start a fit (Celery task on queue ``fitting``), follow it, cancel it."""
+"""``/v1/fits``: start a fit (Celery task on queue ``fitting``), follow it, cancel it, delete
+it once finished."""
 
 from __future__ import annotations
 
@@ -160,3 +161,33 @@ def cancel_fit(
         raise ProblemError("not-found", str(exc)) from None
     record_write(request, principal, "fit.cancel", fit_id)
     return job
+
+
+@router.delete(
+    "/{fit_id}",
+    operation_id="deleteFit",
+    status_code=204,
+    summary="Delete a finished fit (409 while queued or running; its parameter set is kept)",
+    description=(
+        "Removes the fit's record (request, progress, result). The parameter set it published "
+        "stays: versions are immutable and referenced by ID, and its lineage still names the "
+        "dataset and the fit. A queued or running fit is refused with 409: cancel it first. "
+        "Deleting again answers 404."
+    ),
+    responses=problem_responses(401, 403, 404, 409),
+)
+def delete_fit(
+    fit_id: str, request: Request, principal: Principal = Depends(require(WRITE))
+) -> Response:
+    outcome, status = fit_jobs(request).delete(principal.tenant, fit_id)
+    if outcome == "MISSING":
+        raise ProblemError("not-found", f"fit {fit_id!r} not found")
+    if outcome == "ACTIVE":
+        raise ProblemError(
+            "conflict",
+            f"fit {fit_id} is {status}; cancel it (POST /v1/fits/{fit_id}/cancel) and delete it "
+            "once it has finished",
+            fit_status=status,
+        )
+    record_write(request, principal, "fit.delete", fit_id)
+    return Response(status_code=204)

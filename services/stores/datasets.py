@@ -58,10 +58,33 @@ def _page(
 # ------------------------------------------------------------------------------ datasets
 
 
+# KEYS: 1 dataset hash, 2 index. ARGV: 1 index member -> 1 deleted | 0 unknown
+_DELETE_DATASET_LUA = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('DEL', KEYS[1])
+redis.call('ZREM', KEYS[2], ARGV[1])
+return 1
+"""
+
+
 class DatasetStore:
     def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
         self.r = client
         self.k = keys or get_keys()
+        self._delete = client.register_script(_DELETE_DATASET_LUA)
+
+    def delete(self, tenant: str, dataset_id: str) -> bool:
+        """Remove the dataset and its listing entry (False: unknown to this tenant).
+
+        Parameter sets fitted from it keep their lineage (dataset ID and content sha256): a
+        version is immutable. A fit still queued on it fails with ``dataset-not-found``."""
+        try:
+            meta = self.get(tenant, dataset_id)
+        except StoreNotFoundError:
+            return False
+        member = index_member(meta.created_at, dataset_id)
+        keys = [self.k.dataset(tenant, dataset_id), self.k.dataset_index(tenant)]
+        return bool(self._delete(keys=keys, args=[member]))
 
     def create(
         self,
@@ -212,10 +235,27 @@ return 1
 """
 
 
+# KEYS: 1 job hash, 2 index, 3 cancel flag, 4 lease, 5 reap claim, 6 running set
+# ARGV: 1 running-set member, then index members to remove
+# -> {'MISSING', ''} | {'ACTIVE', status} | {'DELETED', status}
+# Only a finished fit is deleted (a queued or running one is cancelled first). The parameter
+# set it published is not touched: versions are immutable and referenced by ID.
+_DELETE_FIT_LUA = """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'MISSING', ''} end
+if st ~= 'succeeded' and st ~= 'failed' and st ~= 'cancelled' then return {'ACTIVE', st} end
+redis.call('DEL', KEYS[1], KEYS[3], KEYS[4], KEYS[5])
+redis.call('SREM', KEYS[6], ARGV[1])
+for i = 2, #ARGV do redis.call('ZREM', KEYS[2], ARGV[i]) end
+return {'DELETED', st}
+"""
+
+
 class FitJobStore:
     def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
         self.r = client
         self.k = keys or get_keys()
+        self._delete = client.register_script(_DELETE_FIT_LUA)
         self._start = client.register_script(_START_LUA)
         self._finish = client.register_script(_FINISH_LUA)
         self._progress = client.register_script(_PROGRESS_LUA)
@@ -239,6 +279,7 @@ class FitJobStore:
                     "created_at": f"{now:.6f}",
                     "created_by": created_by,
                     "attempts": 0,
+                    "index_member": index_member(now, job_id),
                 },
             )
             pipe.zadd(self.k.fit_index(tenant), {index_member(now, job_id): 0})
@@ -286,6 +327,30 @@ class FitJobStore:
             except StoreNotFoundError:
                 continue
         return out, nxt
+
+    def delete(self, tenant: str, job_id: str) -> tuple[str, str]:
+        """-> (outcome, status): MISSING | ACTIVE (queued or running: not deleted) | DELETED."""
+        if not is_valid_id(job_id, "fit"):
+            return "MISSING", ""
+        k = self.k
+        key = k.fit_job(tenant, job_id)
+        member, created = self.r.hmget(key, ["index_member", "created_at"])
+        members = [str(member)] if member else []
+        if not members and created:  # listed before the member was recorded in the job
+            micros = int(float(str(created)) * 1e6)
+            members = [f"{m:016d}:{job_id}" for m in (micros - 1, micros, micros + 1)]
+        res = self._delete(
+            keys=[
+                key,
+                k.fit_index(tenant),
+                k.fit_cancel(tenant, job_id),
+                k.fit_lease(tenant, job_id),
+                k.fit_reap_claim(tenant, job_id),
+                k.running_fits(),
+            ],
+            args=[f"{tenant} {job_id}", *members],
+        )
+        return str(res[0]), str(res[1])
 
     def start_attempt(
         self, tenant: str, job_id: str, max_attempts: int, lease_s: float = 10.0
