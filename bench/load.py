@@ -161,7 +161,9 @@ async def client_main(cfg: dict[str, Any], out: Path) -> None:
 
     async def streamer(i: int) -> None:
         plan_id = plans[i % len(plans)]
-        got: dict[str, Any] = {"plan": plan_id, "ids": [], "solutions": [], "final": None}
+        got: dict[str, Any] = {
+            "plan": plan_id, "ids": [], "kept_ids": [], "solutions": [], "final": None
+        }  # fmt: skip
         streams.append(got)
         t_start = time.monotonic()
         while got["final"] is None and time.monotonic() - t_start < cfg["stream_deadline_s"]:
@@ -191,6 +193,8 @@ async def client_main(cfg: dict[str, Any], out: Path) -> None:
                             continue
                         counts["events"] += 1
                         got["ids"].append(ev["id"])
+                        if ev.get("event") != "progress":  # a finished job drops those
+                            got["kept_ids"].append(ev["id"])
                         data = json.loads(ev["data"])
                         if ev.get("event") == "solution":
                             got["solutions"].append(data)
@@ -302,7 +306,9 @@ def _verify(
     rc.close()
     for s in res["streams"]:
         pid = s["plan"]
-        if s["ids"] != stored_events[pid]:
+        if s["ids"] != sorted(set(s["ids"]), key=lambda e: tuple(map(int, e.split("-")))):
+            problems.append(f"stream of {pid}: events repeated or out of order")
+        if s["kept_ids"] != stored_events[pid]:
             problems.append(f"stream of {pid}: events differ from the stored stream")
         if s["solutions"] != stored_solutions[pid]:
             problems.append(f"stream of {pid}: solutions differ from the stored ones")

@@ -121,6 +121,25 @@ class Settings(BaseSettings):
     max_queued_jobs_per_tenant: int = Field(default=200, ge=1)
     idempotency_ttl_s: int = Field(default=24 * 3600, ge=60)
 
+    # --- Retention -----------------------------------------------------------------------------
+    plan_retention_s: int = Field(
+        default=30 * 24 * 3600,
+        ge=0,
+        description="a finished plan (its status, solutions and events) is deleted this long "
+        "after its final transition, by a Redis TTL set in that transition; 0 = kept until "
+        "DELETE /v1/plans/{id}. Applies to plans submitted while it is set",
+    )
+    plan_retention_mode: Literal["full", "final"] = Field(
+        default="full",
+        description="what a finished plan keeps until it expires: `full` = every improved "
+        "solution; `final` = only the best solution and the status events",
+    )
+    plan_keep_progress_events: bool = Field(
+        default=False,
+        description="keep a finished plan's progress events in its event stream (by default "
+        "they are dropped at the final transition: the status keeps the last progress)",
+    )
+
     # --- Workers -----------------------------------------------------------------------------
     # Backstops behind the planner's own deadline: soft = time_limit + margin, hard = soft + grace.
     task_soft_margin_s: float = Field(default=60.0, gt=0)

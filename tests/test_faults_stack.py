@@ -173,7 +173,11 @@ def test_kill_9_while_a_client_follows_sse_each_event_once(stack: Stack) -> None
     assert follower.done.wait(30), "the SSE client never got the final event"
     assert done["status"] == "succeeded" and done["attempts"] == 2, done
     ids = [e["id"] for e in follower.events]
-    assert ids == _stored_events(stack, plan_id)  # no gap, no duplicate, same order
+    assert len(ids) == len(set(ids)) and ids == sorted(ids, key=_stream_key)
+    # no gap, same order: a finished job keeps every event but its progress ones
+    assert [e["id"] for e in follower.events if e["event"] != "progress"] == _stored_events(
+        stack, plan_id
+    )
     streamed = [json.loads(e["data"]) for e in follower.events if e["event"] == "solution"]
     stored = plan_solutions(httpx.Client(base_url=stack.planning), plan_id, stack.auth)
     assert streamed == stored
@@ -338,7 +342,8 @@ def test_redis_crash_mid_job_loses_nothing_committed_and_answers_503(stack: Stac
     assert follower.done.wait(30), (follower.refused, len(follower.events))
     seen = [e["id"] for e in follower.events]
     assert len(seen) == len(set(seen)) and seen == sorted(seen, key=_stream_key)
-    assert set(seen[-5:]) <= set(_stored_events(stack, running_id))
+    kept = [e["id"] for e in follower.events if e["event"] != "progress"]
+    assert set(kept[-5:]) <= set(_stored_events(stack, running_id))
     assert follower.connections >= 2  # it really had to reconnect
     # the fit accepted before the crash runs after it
     with httpx.Client(base_url=stack.fitting) as c:

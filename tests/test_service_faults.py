@@ -244,10 +244,11 @@ def test_api_restart_while_following_sse_resumes_without_gap_or_duplicate(
                 break
         api2 = start_api("api.planning_app:create_app", env=fenv)
         rest = list(sse(c, api2.url + url, {**fauth, "Last-Event-ID": seen[-1]["id"]}))
-        ids = [e["id"] for e in seen + rest]
+        ids = [e["id"] for e in seen + rest if e["event"] != "progress"]
         client = redis.Redis.from_url(fault_redis.url, decode_responses=True)
         stored = [eid for eid, _ in client.xrange(get_keys().plan_events(TENANT, plan["id"]))]  # type: ignore[union-attr]
         client.close()
+        # every kept event once, in order (a finished job drops only its progress events)
         assert ids == stored and json.loads(rest[-1]["data"])["final"] is True
     api2.stop()
     worker.stop()

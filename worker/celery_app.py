@@ -226,6 +226,8 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
                 _reap(client, keys, s.worker_heartbeat_ttl_s, queues)
                 if beats % SWEEP_EVERY_BEATS == 0:
                     _sweep_prepared(client)
+                    if PLANNING_QUEUE in queues:
+                        _sweep_expired_plans(client, keys)
             except Exception as exc:  # Redis restarting: keep trying, readiness follows
                 log.warning("heartbeat failed: %s", type(exc).__name__)
             beats += 1
@@ -241,7 +243,16 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
 
 SWEEP_EVERY_BEATS = 5
-"""Every this many heartbeats, this machine's copies of deleted anatomies are removed."""
+"""Every this many heartbeats, this machine's copies of deleted anatomies are removed, and
+the tenants' plan listings lose the entries of plans that retention expired."""
+
+
+def _sweep_expired_plans(client: Any, keys: Any) -> None:
+    from services.stores.plans import sweep_expired_plans
+
+    removed = sweep_expired_plans(client, keys)
+    if removed:
+        log.info("removed %d expired plan(s) from the tenants' listings", removed)
 
 
 def _sweep_prepared(client: Any) -> None:

@@ -1,4 +1,4 @@
-"""``/v1/plans``: submit (idempotent), status, solutions, SSE events, cancel.
+"""``/v1/plans``: submit (idempotent), status, solutions, SSE events, cancel, delete.
 
 Writes go through the Lua scripts of :mod:`services.stores.plans`; the hot reads (status
 polling, solutions, the event stream) use the asyncio Redis client directly.
@@ -32,14 +32,23 @@ from api.response_headers import header_responses
 from schemas.jobs import JobError, job_error, rfc3339
 from schemas.planning import PlanningProblem, Progress, Solution
 from services.anatomy.containment import ContainmentCache, ContainmentIndex
-from services.stores.keys import is_valid_id, new_id
+from services.stores.keys import RedisKeys, is_valid_id, new_id
 from services.stores.pagination import (
     InvalidCursorError,
     is_stream_entry_id,
-    page_ids,
+    member_id,
+    page_members,
     parse_index_cursor,
 )
-from services.stores.plans import STATUS_FIELDS, TERMINAL, PlanRecord, record_from_fields
+from services.stores.plans import (
+    STATUS_FIELDS,
+    TERMINAL,
+    PlanRecord,
+    Retention,
+    prune_listing,
+    record_from_fields,
+    resolve_solutions,
+)
 
 router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
@@ -340,6 +349,7 @@ async def submit_plan(
         max_active=s.max_queued_jobs_per_tenant,
         idempotency_key_sha256=idem_sha,
         idempotency_ttl_s=s.idempotency_ttl_s,
+        retention=Retention.from_settings(s),
     )
     if result.outcome == "idem":
         assert result.plan_id and result.idem_body_sha256
@@ -413,8 +423,8 @@ async def list_plans(
     s = settings_of(request)
     n = min(limit or s.page_limit_default, s.page_limit_max)
     try:
-        ids, nxt = await in_thread(
-            page_ids,
+        members, nxt = await in_thread(
+            page_members,
             request.app.state.redis,
             keys_of(request).plan_index(principal.tenant),
             after=after,
@@ -423,12 +433,19 @@ async def list_plans(
     except InvalidCursorError as exc:
         raise ProblemError("validation-error", f"query.after: {exc}") from None
     out = []
-    for pid in ids:
+    gone = []
+    for member in members:
         values = await request.app.state.aredis.hmget(
-            keys_of(request).plan(principal.tenant, pid), STATUS_FIELDS
+            keys_of(request).plan(principal.tenant, member_id(member)), STATUS_FIELDS
         )
         if (rec := record_from_fields(values)) is not None:
             out.append(plan_out(rec))
+        else:
+            gone.append(member)
+    if gone:  # expired by retention: drop them from the listing too
+        await in_thread(
+            prune_listing, request.app.state.redis, keys_of(request), principal.tenant, gone
+        )
     return PlanPage(items=out, next_cursor=nxt)
 
 
@@ -548,6 +565,36 @@ async def cancel_plan(
     return plan_out(await _load(request, principal.tenant, plan_id))
 
 
+@router.delete(
+    "/{plan_id}",
+    operation_id="deletePlan",
+    status_code=204,
+    summary="Delete a finished plan and everything stored for it (409 while queued or running)",
+    description=(
+        "Removes the plan's status, solutions and events and its Idempotency-Key. A queued or "
+        "running plan is refused with 409: cancel it first (`POST /v1/plans/{id}/cancel`), "
+        "then delete it once its status is final. Deleting again answers 404."
+    ),
+    responses=problem_responses(401, 403, 404, 409, 503),
+)
+async def delete_plan(
+    request: Request, plan_id: str, principal: Principal = Depends(require("plans:write"))
+) -> Response:
+    outcome, status = await in_thread(plan_store(request).delete, principal.tenant, plan_id)
+    if outcome == "missing":
+        raise _not_found(plan_id)
+    if outcome == "active":
+        raise ProblemError(
+            "conflict",
+            f"plan {plan_id} is {status}; cancel it (POST /v1/plans/{plan_id}/cancel) and "
+            "delete it once it has finished",
+            plan_status=status,
+        )
+    _status_cache.pop(keys_of(request).plan(principal.tenant, plan_id), None)
+    await audit_write(request, principal, "plan.delete", plan_id)
+    return Response(status_code=204)
+
+
 # ------------------------------------------------------------------------------------ SSE
 
 
@@ -632,6 +679,18 @@ def _sse(entry_id: str, event: str, data: str) -> bytes:
     return f"id: {entry_id}\nevent: {event}\ndata: {data}\n\n".encode()
 
 
+async def _solution_bodies(
+    r: Any, k: RedisKeys, tenant: str, plan_id: str, entries: list[tuple[str, dict[str, str]]]
+) -> dict[str, str]:
+    """Entry ID -> solution JSON for the ``solution`` events of one read: they carry only the
+    solution's sequence number (the body is stored once, in the solutions list)."""
+    refs = [(eid, f["seq"]) for eid, f in entries if f.get("type") == "solution" and "seq" in f]
+    if not refs:
+        return {}
+    found = await resolve_solutions(r, k, tenant, plan_id, [seq for _, seq in refs])
+    return {eid: body for (eid, _), body in zip(refs, found, strict=True) if body is not None}
+
+
 async def _event_stream(
     request: Request, tenant: str, plan_id: str, last_id: str
 ) -> AsyncIterator[bytes]:
@@ -652,10 +711,14 @@ async def _event_stream(
         while True:
             resp = await r.xread({stream: cursor}, count=200, block=_BLOCK_MS)
             if resp:
-                for entry_id, fields in resp[0][1]:
+                entries = resp[0][1]
+                bodies = await _solution_bodies(r, k, tenant, plan_id, entries)
+                for entry_id, fields in entries:
                     cursor = entry_id
                     kind = fields.get("type", "message")
-                    data = fields.get("data", "{}")
+                    data = fields.get("data") or bodies.get(entry_id)
+                    if data is None:  # a superseded solution of a compacted plan
+                        continue
                     yield _sse(entry_id, kind, data)
                     if kind == "status" and json.loads(data).get("final"):
                         return

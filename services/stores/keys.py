@@ -91,7 +91,8 @@ class RedisKeys:
 
     # --- planning jobs ------------------------------------------------------------------------
     def plan(self, tenant: str, plan_id: str) -> str:
-        """Hash: job state, problem, parameter-set record, progress, attempt fencing token."""
+        """Hash: job state, problem, parameter-set record, progress, attempt fencing token.
+        With its events and solutions it gets a TTL at the final transition (retention)."""
         return f"{self._t(tenant)}:plan:{_rid(plan_id)}"
 
     def plan_events(self, tenant: str, plan_id: str) -> str:
@@ -99,7 +100,10 @@ class RedisKeys:
         return f"{self.plan(tenant, plan_id)}:events"
 
     def plan_solutions(self, tenant: str, plan_id: str) -> str:
-        """List: improved solutions in order (index = sequence number)."""
+        """List: improved solutions in order (index = sequence number minus the hash's
+        ``solutions_base``, which is non-zero once a finished plan is compacted to its best
+        solution). The only copy of a solution's body: ``solution`` events carry its sequence
+        number. Also built as ``<plan key> .. ':solutions'`` inside the Lua scripts."""
         return f"{self.plan(tenant, plan_id)}:solutions"
 
     def plan_cancel(self, tenant: str, plan_id: str) -> str:
@@ -115,6 +119,11 @@ class RedisKeys:
     def plan_index(self, tenant: str) -> str:
         """Sorted set of the tenant's plan IDs by creation time (listing)."""
         return f"{self._t(tenant)}:plans"
+
+    def plan_tenants(self) -> str:
+        """Set of tenants that have submitted plans (the expired-plan sweep walks their
+        indexes)."""
+        return f"{self.p}:plans:tenants"
 
     def active_plans(self, tenant: str) -> str:
         """Set of the tenant's queued/running plan IDs (queued-jobs cap)."""

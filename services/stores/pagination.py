@@ -83,6 +83,16 @@ def page_ids(
     client: redis.Redis, index_key: str, *, after: str | None, limit: int, newest_first: bool = True
 ) -> tuple[list[str], str | None]:
     """IDs of one page and the cursor of the next page (None on the last page)."""
+    members, nxt = page_members(
+        client, index_key, after=after, limit=limit, newest_first=newest_first
+    )
+    return [member_id(m) for m in members], nxt
+
+
+def page_members(
+    client: redis.Redis, index_key: str, *, after: str | None, limit: int, newest_first: bool = True
+) -> tuple[list[str], str | None]:
+    """Index members of one page (``member_id`` gives the ID) and the next page's cursor."""
     if newest_first:
         hi = f"({decode_cursor(after)}" if after else "+"
         members: list[str] = client.zrevrangebylex(index_key, hi, "-", start=0, num=limit + 1)  # type: ignore[assignment]
@@ -92,4 +102,4 @@ def page_ids(
     more = len(members) > limit
     members = members[:limit]
     nxt = encode_cursor(members[-1]) if more and members else None
-    return [member_id(m) for m in members], nxt
+    return members, nxt

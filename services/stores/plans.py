@@ -19,13 +19,15 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import redis
+import redis.asyncio as aredis
 
-from services.stores.keys import RedisKeys, get_keys, is_valid_id
+from services.settings import Settings
+from services.stores.keys import RedisKeys, get_keys, is_valid_id, is_valid_tenant
 from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed, reap_unsent
-from services.stores.pagination import index_member
+from services.stores.pagination import index_member, member_id
 
 TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
 STATUSES = ("queued", "running", *TERMINAL)
@@ -35,6 +37,61 @@ local TERMINAL = {succeeded=true, no_solution=true, failed=true, cancelled=true}
 local function status_event(stream, status, message, final)
   local data = cjson.encode({status=status, message=message, final=final})
   return redis.call('XADD', stream, '*', 'type', 'status', 'data', data)
+end
+local function ends_with(text, suffix)
+  return string.sub(text, -string.len(suffix)) == suffix
+end
+-- What a finished job keeps (fields recorded at submission): the stream is rebuilt without
+-- its progress events (unless trim_progress is '0') and, in mode 'final', without every
+-- solution but the best, whose list is cut to that one. Rebuilt rather than XDELed: a stream
+-- frees a node's memory only once every entry in it is gone. Entry IDs are kept, so a
+-- Last-Event-ID from before still resumes in order.
+local function compact(job, events)
+  local final_only = redis.call('HGET', job, 'retain_mode') == 'final'
+  local trim = redis.call('HGET', job, 'trim_progress') == '1'
+  local solutions = job .. ':solutions'
+  if trim or final_only then
+    local entries = redis.call('XRANGE', events, '-', '+')
+    local best = 0
+    if final_only then
+      for i, e in ipairs(entries) do
+        if e[2][2] == 'solution' then best = i end
+      end
+    end
+    local tmp = events .. ':compact'
+    redis.call('DEL', tmp)
+    for i, e in ipairs(entries) do
+      local kind = e[2][2]
+      local keep = not (trim and kind == 'progress')
+      if final_only and kind == 'solution' and i ~= best then keep = false end
+      if keep then redis.call('XADD', tmp, e[1], unpack(e[2])) end
+    end
+    redis.call('RENAME', tmp, events)
+  end
+  if final_only then
+    local n = redis.call('LLEN', solutions)
+    if n > 1 then
+      redis.call('LTRIM', solutions, -1, -1)
+      redis.call('HSET', job, 'solutions_base', n - 1)
+    end
+  end
+end
+-- Retention: the job, its events and solutions expire retain_s after the final transition
+-- (nothing to sweep), and so does its Idempotency-Key if it would outlive them.
+local function expire(job, events, plan_id)
+  local retain = tonumber(redis.call('HGET', job, 'retain_s') or '0') or 0
+  if retain <= 0 then return end
+  redis.call('EXPIRE', job, retain)
+  redis.call('EXPIRE', events, retain)
+  redis.call('EXPIRE', job .. ':solutions', retain)
+  local idem = redis.call('HGET', job, 'idempotency_key')
+  if idem and idem ~= '' then
+    local bound = redis.call('GET', idem)
+    local ttl = redis.call('TTL', idem)
+    if bound and ends_with(bound, ' ' .. plan_id) and (ttl == -1 or ttl > retain) then
+      redis.call('EXPIRE', idem, retain)
+    end
+  end
 end
 -- KEYS: job, events, active, anatomy_jobs(or ''), cancel, running (global set of
 -- "tenant plan_id" being run, for the orphan reaper)
@@ -46,11 +103,13 @@ local function finish(job, events, active, anatomy_jobs, cancel, plan_id, status
   if anatomy_jobs ~= '' then redis.call('SREM', anatomy_jobs, plan_id) end
   redis.call('DEL', cancel, job .. ':lease')
   redis.call('SREM', KEYS[6], redis.call('HGET', job, 'tenant') .. ' ' .. plan_id)
+  compact(job, events)
+  expire(job, events, plan_id)
   return xid
 end
 """
 
-# KEYS: job, events, index, active, idem, anatomy, anatomy_jobs, unenqueued
+# KEYS: job, events, index, active, idem, anatomy, anatomy_jobs, unenqueued, plan tenants
 # ARGV: plan_id, member, max_active, has_idem, idem_value, idem_ttl, has_anatomy, now, n_fields,
 #       field, value, ...
 _SUBMIT = (
@@ -74,9 +133,13 @@ local xid = status_event(KEYS[2], 'queued', 'accepted', false)
 redis.call('ZADD', KEYS[3], 0, ARGV[2])
 redis.call('SADD', KEYS[4], ARGV[1])
 if ARGV[7] == '1' then redis.call('SADD', KEYS[7], ARGV[1]) end
-if ARGV[4] == '1' then redis.call('SET', KEYS[5], ARGV[5], 'EX', tonumber(ARGV[6])) end
+if ARGV[4] == '1' then
+  redis.call('SET', KEYS[5], ARGV[5], 'EX', tonumber(ARGV[6]))
+  redis.call('HSET', KEYS[1], 'idempotency_key', KEYS[5])
+end
 local tenant = redis.call('HGET', KEYS[1], 'tenant')
 redis.call('ZADD', KEYS[8], tonumber(ARGV[8]), tenant .. ' ' .. ARGV[1])
+redis.call('SADD', KEYS[9], tenant)
 return {'ok', xid}
 """
 )
@@ -130,6 +193,8 @@ return {'run', tostring(attempt), redis.call('HGET', KEYS[1], 'solution_count') 
 # KEYS: job, solutions, events
 # ARGV: attempt, seq, cost, solution_json, force, length, now, found_at (unix s, when the
 #       planner reported it: kept in the stream entry for latency measurements)
+# The body goes into the list only; the stream entry carries its sequence number, which the
+# SSE endpoint resolves (resolve_solutions), so a solution is stored once.
 _ADD_SOLUTION = """
 if redis.call('HGET', KEYS[1], 'attempt') ~= ARGV[1] then return {-1, ''} end
 if redis.call('HGET', KEYS[1], 'status') ~= 'running' then return {-2, ''} end
@@ -137,7 +202,7 @@ if redis.call('LLEN', KEYS[2]) ~= tonumber(ARGV[2]) then return {-3, ''} end
 local best = redis.call('HGET', KEYS[1], 'best_cost')
 if best and tonumber(ARGV[3]) >= tonumber(best) then return {-4, ''} end
 redis.call('RPUSH', KEYS[2], ARGV[4])
-local xid = redis.call('XADD', KEYS[3], '*', 'type', 'solution', 'data', ARGV[4],
+local xid = redis.call('XADD', KEYS[3], '*', 'type', 'solution', 'seq', ARGV[2],
                       'found_at', ARGV[8])
 redis.call('HSET', KEYS[1], 'solution_count', tonumber(ARGV[2]) + 1, 'best_cost', ARGV[3],
            'best_force', ARGV[5], 'best_length', ARGV[6], 'updated_at', ARGV[7])
@@ -201,6 +266,46 @@ end
 return {'requested', st}
 """
 )
+
+# KEYS: job, events, solutions, index, active, running, unenqueued, cancel
+# ARGV: plan_id -> {'missing', ''} | {'active', status} | {'deleted', status}
+# Only a finished job is deleted: a queued or running one is cancelled first, so no worker is
+# left writing into keys that no longer exist.
+_DELETE = (
+    _LUA_COMMON
+    + """
+local st = redis.call('HGET', KEYS[1], 'status')
+if not st then return {'missing', ''} end
+if not TERMINAL[st] then return {'active', st} end
+local member = redis.call('HGET', KEYS[1], 'index_member')
+local idem = redis.call('HGET', KEYS[1], 'idempotency_key')
+local ref = redis.call('HGET', KEYS[1], 'tenant') .. ' ' .. ARGV[1]
+redis.call('DEL', KEYS[1], KEYS[2], KEYS[3], KEYS[8], KEYS[1] .. ':lease',
+           KEYS[1] .. ':reaped', KEYS[2] .. ':compact')
+if member then redis.call('ZREM', KEYS[4], member) end
+redis.call('SREM', KEYS[5], ARGV[1])
+redis.call('SREM', KEYS[6], ref)
+redis.call('ZREM', KEYS[7], ref)
+if idem and idem ~= '' then
+  local bound = redis.call('GET', idem)
+  if bound and ends_with(bound, ' ' .. ARGV[1]) then redis.call('DEL', idem) end
+end
+return {'deleted', st}
+"""
+)
+
+# KEYS: job, solutions   ARGV: sequence numbers -> their bodies (false where compacted away)
+RESOLVE_SOLUTIONS = """
+local base = tonumber(redis.call('HGET', KEYS[1], 'solutions_base') or '0') or 0
+local out = {}
+for i = 1, #ARGV do
+  local at = tonumber(ARGV[i]) - base
+  out[i] = false
+  if at >= 0 then out[i] = redis.call('LINDEX', KEYS[2], at) or false end
+end
+return out
+"""
+"""Shared with the API's asyncio client, which streams the events."""
 
 
 @dataclass(frozen=True)
@@ -303,6 +408,21 @@ def record_from_fields(values: list[str | None]) -> PlanRecord | None:
 
 
 @dataclass(frozen=True)
+class Retention:
+    """What a job keeps once it is finished, recorded in it at submission."""
+
+    retain_s: int
+    """Seconds from the final transition until the job expires; 0 = until deleted."""
+    mode: Literal["full", "final"]
+    """``final``: only the best solution (and the status events) are kept."""
+    keep_progress_events: bool
+
+    @staticmethod
+    def from_settings(s: Settings) -> Retention:
+        return Retention(s.plan_retention_s, s.plan_retention_mode, s.plan_keep_progress_events)
+
+
+@dataclass(frozen=True)
 class SubmitResult:
     outcome: str
     """ok | idem | no_anatomy | anatomy_status | too_many"""
@@ -334,6 +454,7 @@ class PlanStore:
         self._finish = client.register_script(_FINISH)
         self._hand_back = client.register_script(_HAND_BACK)
         self._cancel = client.register_script(_CANCEL)
+        self._delete = client.register_script(_DELETE)
 
     def _lifecycle_keys(self, tenant: str, plan_id: str, anatomy_id: str | None) -> list[str]:
         k = self.k
@@ -361,8 +482,12 @@ class PlanStore:
         max_active: int,
         idempotency_key_sha256: str | None,
         idempotency_ttl_s: int,
+        retention: Retention | None = None,
     ) -> SubmitResult:
+        """Create the job (see ``_SUBMIT``). ``retention`` is recorded in the job and applied
+        by its final transition; None keeps the finished job and all its events."""
         now = time.time()
+        kept = retention or Retention(retain_s=0, mode="full", keep_progress_events=True)
         k = self.k
         fields = {
             "id": plan_id,
@@ -381,6 +506,9 @@ class PlanStore:
             "solution_count": "0",
             "body_sha256": body_sha256,
             "index_member": index_member(now, plan_id),
+            "retain_s": str(kept.retain_s),
+            "retain_mode": kept.mode,
+            "trim_progress": "0" if kept.keep_progress_events else "1",
         }
         flat: list[str] = []
         for name, value in fields.items():
@@ -396,6 +524,7 @@ class PlanStore:
                 k.anatomy(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
                 k.anatomy_jobs(tenant, anatomy_id) if anatomy_id else k.plan(tenant, plan_id),
                 k.unenqueued_plans(),
+                k.plan_tenants(),
             ],
             args=[
                 plan_id,
@@ -435,6 +564,29 @@ class PlanStore:
         res = self._cancel(
             keys=self._lifecycle_keys(tenant, plan.id, plan.anatomy_id),
             args=[plan.id, repr(time.time())],
+        )
+        return str(res[0]), str(res[1])
+
+    def delete(self, tenant: str, plan_id: str) -> tuple[str, str]:
+        """-> (outcome, status): missing | active (queued or running: not deleted) | deleted.
+
+        Removes the job, its events, solutions, flags, its entries in the tenant's listing,
+        the active/running/unsent sets and its Idempotency-Key, in one script."""
+        if not is_valid_id(plan_id, "plan"):
+            return "missing", ""
+        k = self.k
+        res = self._delete(
+            keys=[
+                k.plan(tenant, plan_id),
+                k.plan_events(tenant, plan_id),
+                k.plan_solutions(tenant, plan_id),
+                k.plan_index(tenant),
+                k.active_plans(tenant),
+                k.running_jobs(),
+                k.unenqueued_plans(),
+                k.plan_cancel(tenant, plan_id),
+            ],
+            args=[plan_id],
         )
         return str(res[0]), str(res[1])
 
@@ -605,3 +757,49 @@ def reap_unenqueued(
     """Queued jobs whose message never reached the broker (the API died between storing the
     job and sending it): (tenant, plan_id) to enqueue."""
     return reap_unsent(client, keys.unenqueued_plans(), keys.plan, "queued", older_than_s)
+
+
+async def resolve_solutions(
+    client: aredis.Redis, keys: RedisKeys, tenant: str, plan_id: str, seqs: list[str]
+) -> list[str | None]:
+    """The bodies of the solutions that ``solution`` events refer to by sequence number, in
+    one atomic read (None for one a compacted plan no longer keeps: a newer, better one
+    follows it in the stream)."""
+    script = client.register_script(RESOLVE_SOLUTIONS)
+    res = await script(
+        keys=[keys.plan(tenant, plan_id), keys.plan_solutions(tenant, plan_id)], args=seqs
+    )
+    return [None if body is None else str(body) for body in res]
+
+
+def prune_listing(
+    client: redis.Redis, keys: RedisKeys, tenant: str, members: list[str]
+) -> list[str]:
+    """Drop from the tenant's plan listing the members whose job no longer exists (expired by
+    retention); returns them. Safe without a script: plan IDs are never reused, so a job
+    that is gone never comes back."""
+    if not members:
+        return []
+    pipe = client.pipeline(transaction=False)
+    for m in members:
+        pipe.exists(keys.plan(tenant, member_id(m)))
+    gone = [m for m, alive in zip(members, pipe.execute(), strict=True) if not alive]
+    if gone:
+        client.zrem(keys.plan_index(tenant), *gone)
+    return gone
+
+
+def sweep_expired_plans(client: redis.Redis, keys: RedisKeys, per_tenant: int = 500) -> int:
+    """Listing entries of expired plans removed, looking at each tenant's ``per_tenant``
+    oldest entries (retention expires the oldest first; a listing request prunes the pages
+    it reads as well)."""
+    removed = 0
+    tenants: set[str] = client.smembers(keys.plan_tenants())  # type: ignore[assignment]
+    for tenant in sorted(tenants):
+        if not is_valid_tenant(tenant):
+            continue
+        members: list[str] = client.zrangebylex(
+            keys.plan_index(tenant), "-", "+", start=0, num=per_tenant
+        )  # type: ignore[assignment]
+        removed += len(prune_listing(client, keys, tenant, members))
+    return removed
