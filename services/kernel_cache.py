@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -45,3 +47,27 @@ def configure_kernel_cache() -> Path:
     if config is not None:  # numba already imported: its config read the variable already
         config.CACHE_DIR = str(target)  # type: ignore[attr-defined]
     return target
+
+
+_DIGEST_RE = re.compile(r"^[0-9a-f]{16}$")
+
+
+def prune_kernel_caches(keep_versions: int) -> list[Path]:
+    """Remove the cache directories of older source versions beside the configured one,
+    keeping it and the ``keep_versions - 1`` most recently written others; returns the
+    removed ones.
+
+    Each upgrade (any source change) adds a directory, so without this the cache grows
+    forever. Removing one is safe even under a process of that version still running: numba
+    finds no cached kernel and compiles it again. Only directories named like a digest are
+    touched."""
+    current = Path(os.environ.get(_ENV) or configure_kernel_cache())
+    base = current.parent
+    if not base.is_dir():
+        return []
+    others = [p for p in base.iterdir() if p.is_dir() and _DIGEST_RE.match(p.name) and p != current]
+    others.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+    removed = others[max(keep_versions - 1, 0) :]
+    for path in removed:
+        shutil.rmtree(path, ignore_errors=True)
+    return removed

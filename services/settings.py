@@ -49,6 +49,12 @@ class Settings(BaseSettings):
         ge=0,
         description="local disk copies of prepared anatomies, least recently used evicted past it",
     )
+    kernel_cache_versions: int = Field(
+        default=3,
+        ge=1,
+        description="compiled-kernel cache directories kept, one per source version (the "
+        "running one and the most recent others); a worker removes older ones at start",
+    )
     anatomy_grid_nodes: int = Field(
         default=8_000_000,
         ge=100_000,

@@ -55,3 +55,27 @@ def test_digest_changes_with_any_source_byte(tmp_path: Path, monkeypatch: object
     first = kc.sources_digest()
     (pkg / "planning" / "a.py").write_text("X = 2\n")
     assert kc.sources_digest() != first
+
+
+def test_pruning_keeps_the_current_and_the_newest_other_versions(
+    tmp_path: Path, monkeypatch: object
+) -> None:
+    import services.kernel_cache as kc
+
+    base = tmp_path / "numba"
+    current = base / ("c" * 16)
+    names = ["0" * 16, "1" * 16, "2" * 16, "3" * 16]
+    for i, name in enumerate(names):
+        (base / name).mkdir(parents=True)
+        os.utime(base / name, (1_000_000 + i, 1_000_000 + i))  # "3..." is the newest
+    current.mkdir()
+    os.utime(current, (1, 1))  # the oldest, but in use
+    (base / "not-a-version").mkdir()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(current))  # type: ignore[attr-defined]
+    removed = kc.prune_kernel_caches(keep_versions=3)
+    assert sorted(p.name for p in removed) == names[:2]
+    assert sorted(p.name for p in base.iterdir()) == sorted(
+        [current.name, names[2], names[3], "not-a-version"]
+    )
+    assert kc.prune_kernel_caches(keep_versions=1) == [base / names[3], base / names[2]]
+    assert sorted(p.name for p in base.iterdir()) == sorted([current.name, "not-a-version"])

@@ -180,7 +180,20 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
     # anatomy kernels, which start a thread pool; the children warm those themselves) and
     # the metrics' multiprocess directory.
     worker_metrics.setup(get_settings())
+    _prune_kernel_caches()
     warmup_numerics(meshes=False)
+
+
+def _prune_kernel_caches() -> None:
+    from services.kernel_cache import prune_kernel_caches
+
+    try:
+        removed = prune_kernel_caches(get_settings().kernel_cache_versions)
+    except OSError as exc:  # a shared volume another machine prunes at the same time
+        log.warning("kernel cache pruning failed: %s", exc)
+        return
+    if removed:
+        log.info("removed %d kernel cache(s) of older versions", len(removed))
 
 
 @signals.worker_process_init.connect
