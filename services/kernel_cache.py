@@ -7,6 +7,7 @@ import os
 import re
 import shutil
 import sys
+import time
 from pathlib import Path
 
 _PACKAGE = Path(__file__).resolve().parent
@@ -52,22 +53,31 @@ def configure_kernel_cache() -> Path:
 _DIGEST_RE = re.compile(r"^[0-9a-f]{16}$")
 
 
-def prune_kernel_caches(keep_versions: int) -> list[Path]:
-    """Remove the cache directories of older source versions beside the configured one,
-    keeping it and the ``keep_versions - 1`` most recently written others; returns the
-    removed ones.
+def prune_kernel_caches(max_age_s: float, now: float | None = None) -> list[Path]:
+    """Mark the configured cache directory as used (its mtime) and remove the directories of
+    other source versions not used for ``max_age_s``; returns the removed ones.
 
     Each upgrade (any source change) adds a directory, so without this the cache grows
-    forever. Removing one is safe even under a process of that version still running: numba
+    forever. By age rather than by count: several deployments (or a rolling upgrade) may
+    share one cache volume, and each live version marks its directory whenever a worker
+    starts. Removing one is safe even under a process of that version still running: numba
     finds no cached kernel and compiles it again. Only directories named like a digest are
     touched."""
     current = Path(os.environ.get(_ENV) or configure_kernel_cache())
     base = current.parent
     if not base.is_dir():
         return []
-    others = [p for p in base.iterdir() if p.is_dir() and _DIGEST_RE.match(p.name) and p != current]
-    others.sort(key=lambda p: p.stat().st_mtime, reverse=True)
-    removed = others[max(keep_versions - 1, 0) :]
+    now = time.time() if now is None else now
+    if current.is_dir():
+        os.utime(current, (now, now))
+    removed = [
+        p
+        for p in sorted(base.iterdir())
+        if p.is_dir()
+        and _DIGEST_RE.match(p.name)
+        and p != current
+        and now - p.stat().st_mtime > max_age_s
+    ]
     for path in removed:
         shutil.rmtree(path, ignore_errors=True)
     return removed

@@ -49,11 +49,11 @@ class Settings(BaseSettings):
         ge=0,
         description="local disk copies of prepared anatomies, least recently used evicted past it",
     )
-    kernel_cache_versions: int = Field(
-        default=3,
-        ge=1,
-        description="compiled-kernel cache directories kept, one per source version (the "
-        "running one and the most recent others); a worker removes older ones at start",
+    kernel_cache_max_age_days: float = Field(
+        default=30.0,
+        gt=0,
+        description="a compiled-kernel cache directory (one per source version) that no "
+        "worker has started with for this long is removed by the next worker that starts",
     )
     anatomy_grid_nodes: int = Field(
         default=8_000_000,

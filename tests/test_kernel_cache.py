@@ -57,25 +57,23 @@ def test_digest_changes_with_any_source_byte(tmp_path: Path, monkeypatch: object
     assert kc.sources_digest() != first
 
 
-def test_pruning_keeps_the_current_and_the_newest_other_versions(
+def test_pruning_removes_versions_unused_for_the_max_age_and_marks_the_current(
     tmp_path: Path, monkeypatch: object
 ) -> None:
     import services.kernel_cache as kc
 
+    now = 2_000_000_000.0
+    day_s = 24 * 3600.0
     base = tmp_path / "numba"
     current = base / ("c" * 16)
-    names = ["0" * 16, "1" * 16, "2" * 16, "3" * 16]
-    for i, name in enumerate(names):
+    ages_days = {"0" * 16: 40, "1" * 16: 31, "2" * 16: 29, "3" * 16: 1}
+    for name, age in {**ages_days, current.name: 90, "not-a-version": 90}.items():
         (base / name).mkdir(parents=True)
-        os.utime(base / name, (1_000_000 + i, 1_000_000 + i))  # "3..." is the newest
-    current.mkdir()
-    os.utime(current, (1, 1))  # the oldest, but in use
-    (base / "not-a-version").mkdir()
+        os.utime(base / name, (now - age * day_s, now - age * day_s))
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(current))  # type: ignore[attr-defined]
-    removed = kc.prune_kernel_caches(keep_versions=3)
-    assert sorted(p.name for p in removed) == names[:2]
-    assert sorted(p.name for p in base.iterdir()) == sorted(
-        [current.name, names[2], names[3], "not-a-version"]
-    )
-    assert kc.prune_kernel_caches(keep_versions=1) == [base / names[3], base / names[2]]
-    assert sorted(p.name for p in base.iterdir()) == sorted([current.name, "not-a-version"])
+    removed = kc.prune_kernel_caches(30 * day_s, now=now)
+    assert removed == [base / ("0" * 16), base / ("1" * 16)]
+    left = sorted(p.name for p in base.iterdir())
+    assert left == sorted([current.name, "2" * 16, "3" * 16, "not-a-version"])
+    assert current.stat().st_mtime == now  # in use: a later pruning keeps it
+    assert kc.prune_kernel_caches(2 * day_s, now=now + day_s) == [base / ("2" * 16)]

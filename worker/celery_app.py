@@ -188,12 +188,12 @@ def _prune_kernel_caches() -> None:
     from services.kernel_cache import prune_kernel_caches
 
     try:
-        removed = prune_kernel_caches(get_settings().kernel_cache_versions)
+        removed = prune_kernel_caches(get_settings().kernel_cache_max_age_days * 24 * 3600)
     except OSError as exc:  # a shared volume another machine prunes at the same time
         log.warning("kernel cache pruning failed: %s", exc)
         return
     if removed:
-        log.info("removed %d kernel cache(s) of older versions", len(removed))
+        log.info("removed %d kernel cache(s) of versions unused for long", len(removed))
 
 
 @signals.worker_process_init.connect
