@@ -94,11 +94,13 @@ def test_plan_sse_to_final(svc: Any, auth: dict[str, str], objective: str) -> No
         assert got == sols
 
         # resume from the middle with Last-Event-ID: exactly the tail, no gap, no duplicate
+        # (the job has finished, so its progress events are no longer kept)
         mid = len(events) // 2
         tail = list(
             sse(c, f"/v1/plans/{plan['id']}/events", {**auth, "Last-Event-ID": events[mid]["id"]})
         )
-        assert [e["id"] for e in tail] == [e["id"] for e in events[mid + 1 :]]
+        kept = [e for e in events[mid + 1 :] if e["event"] != "progress"]
+        assert tail == kept
         # resuming after the final event ends at once
         assert (
             list(
