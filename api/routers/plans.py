@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from redis.asyncio import Redis as AsyncRedis
 
 from api.auth import Principal, audit_write, require
 from api.deps import (
@@ -680,7 +681,11 @@ def _sse(entry_id: str, event: str, data: str) -> bytes:
 
 
 async def _solution_bodies(
-    r: Any, k: RedisKeys, tenant: str, plan_id: str, entries: list[tuple[str, dict[str, str]]]
+    r: AsyncRedis,
+    k: RedisKeys,
+    tenant: str,
+    plan_id: str,
+    entries: list[tuple[str, dict[str, str]]],
 ) -> dict[str, str]:
     """Entry ID -> solution JSON for the ``solution`` events of one read: they carry only the
     solution's sequence number (the body is stored once, in the solutions list)."""
