@@ -59,6 +59,7 @@ EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("GET", "/v1/plans/{plan_id}/solutions"): "plans:read",
     ("GET", "/v1/plans/{plan_id}/solutions/best"): "plans:read",
     ("POST", "/v1/plans/{plan_id}/cancel"): "plans:write",
+    ("DELETE", "/v1/plans/{plan_id}"): "plans:write",
     ("GET", "/v1/plans/{plan_id}/events"): "plans:read",
     ("GET", "/v1/plans/{plan_id}/scene"): "plans:read",
     ("POST", "/v1/force-profiles"): "models:read",
@@ -69,10 +70,12 @@ EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("GET", "/v1/datasets"): "models:read",
     ("GET", "/v1/datasets/{dataset_id}"): "models:read",
     ("GET", "/v1/datasets/{dataset_id}/content"): "models:read",
+    ("DELETE", "/v1/datasets/{dataset_id}"): "models:write",
     ("POST", "/v1/fits"): "models:write",
     ("GET", "/v1/fits"): "models:read",
     ("GET", "/v1/fits/{fit_id}"): "models:read",
     ("POST", "/v1/fits/{fit_id}/cancel"): "models:write",
+    ("DELETE", "/v1/fits/{fit_id}"): "models:write",
     ("GET", "/v1/parameter-sets"): "models:read",
     ("POST", "/v1/parameter-sets"): "models:write",
     ("GET", "/v1/parameter-sets/resolve"): "models:read",
@@ -323,6 +326,7 @@ def test_another_tenants_resources_are_not_found(stack: Stack) -> None:
             ("GET", "/v1/plans/{plan_id}/events"),
             ("GET", "/v1/plans/{plan_id}/scene"),
             ("POST", "/v1/plans/{plan_id}/cancel"),
+            ("DELETE", "/v1/plans/{plan_id}"),
         ],
         "anatomy_id": [
             ("GET", "/v1/anatomies/{anatomy_id}"),
@@ -332,8 +336,13 @@ def test_another_tenants_resources_are_not_found(stack: Stack) -> None:
         "dataset_id": [
             ("GET", "/v1/datasets/{dataset_id}"),
             ("GET", "/v1/datasets/{dataset_id}/content"),
+            ("DELETE", "/v1/datasets/{dataset_id}"),
         ],
-        "fit_id": [("GET", "/v1/fits/{fit_id}"), ("POST", "/v1/fits/{fit_id}/cancel")],
+        "fit_id": [
+            ("GET", "/v1/fits/{fit_id}"),
+            ("POST", "/v1/fits/{fit_id}/cancel"),
+            ("DELETE", "/v1/fits/{fit_id}"),
+        ],
         "pset_id": [
             ("GET", "/v1/parameter-sets/{pset_id}"),
             ("POST", "/v1/parameter-sets/{pset_id}/deprecate"),
