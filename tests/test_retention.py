@@ -309,7 +309,7 @@ def test_an_expired_plan_leaves_the_listing(
     api_key: Callable[..., str],
 ) -> None:
     k = get_keys()
-    short = [Job(redis_client, tenant, Retention(1, "full", False)) for _ in range(2)]
+    short = [Job(redis_client, tenant, Retention(1, "full", False)) for _ in range(3)]
     for job in short:
         job.run(n_solutions=1, n_progress_each=1)
         job.finish()
@@ -318,14 +318,15 @@ def test_an_expired_plan_leaves_the_listing(
     while any(redis_client.exists(key) for job in short for key in job.redis_keys()):
         assert time.monotonic() < deadline, "the TTL of 1 s never expired the plans"
         time.sleep(0.2)
-    assert redis_client.zcard(k.plan_index(tenant)) == 3  # the listing still names them
-    # the listing drops what it finds expired...
+    assert redis_client.zcard(k.plan_index(tenant)) == 4  # the listing still names them
+    # the listing drops what it finds expired on the page it reads...
     c = make_app()
     page = c.get("/v1/plans?limit=2", headers=_auth(api_key, tenant, "plans:read")).json()
     assert [p["id"] for p in page["items"]] == [kept.id]
-    assert redis_client.zcard(k.plan_index(tenant)) == 2
-    # ...and the worker's sweep the rest (oldest first)
-    assert sweep_expired_plans(redis_client, k) >= 1
+    assert redis_client.zcard(k.plan_index(tenant)) == 3
+    # ...and the worker's sweep the rest, oldest first, chunk after chunk up to a live plan
+    swept = sweep_expired_plans(redis_client, k, chunk=1)
+    assert swept >= 2  # other tests' tenants may have expired plans too
     listed = redis_client.zrange(k.plan_index(tenant), 0, -1)
     assert [m.split(":", 1)[1] for m in listed] == [kept.id]
 

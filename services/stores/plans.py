@@ -789,17 +789,29 @@ def prune_listing(
     return gone
 
 
-def sweep_expired_plans(client: redis.Redis, keys: RedisKeys, per_tenant: int = 500) -> int:
-    """Listing entries of expired plans removed, looking at each tenant's ``per_tenant``
-    oldest entries (retention expires the oldest first; a listing request prunes the pages
-    it reads as well)."""
+def sweep_expired_plans(
+    client: redis.Redis, keys: RedisKeys, per_tenant: int = 500, chunk: int = 50
+) -> int:
+    """Listing entries of expired plans removed, walking each tenant's listing from its
+    oldest entry in chunks of ``chunk``, at most ``per_tenant`` entries, and stopping after
+    the first chunk that holds a live plan: retention expires the oldest plans first, so a
+    sweep that finds nothing costs one chunk per tenant. What it misses (a plan kept longer
+    among expired ones) a listing request prunes from the pages it reads."""
     removed = 0
     tenants: set[str] = client.smembers(keys.plan_tenants())  # type: ignore[assignment]
     for tenant in sorted(tenants):
         if not is_valid_tenant(tenant):
             continue
-        members: list[str] = client.zrangebylex(
-            keys.plan_index(tenant), "-", "+", start=0, num=per_tenant
-        )  # type: ignore[assignment]
-        removed += len(prune_listing(client, keys, tenant, members))
+        index = keys.plan_index(tenant)
+        examined = 0
+        while examined < per_tenant:
+            # oldest entries first; the ones removed before no longer take places
+            members: list[str] = client.zrangebylex(
+                index, "-", "+", start=0, num=min(chunk, per_tenant - examined)
+            )  # type: ignore[assignment]
+            gone = prune_listing(client, keys, tenant, members)
+            removed += len(gone)
+            examined += len(members)
+            if not members or len(gone) < len(members):
+                break
     return removed
