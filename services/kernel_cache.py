@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import sys
+import time
 from pathlib import Path
 
 _PACKAGE = Path(__file__).resolve().parent
@@ -45,3 +48,36 @@ def configure_kernel_cache() -> Path:
     if config is not None:  # numba already imported: its config read the variable already
         config.CACHE_DIR = str(target)  # type: ignore[attr-defined]
     return target
+
+
+_DIGEST_RE = re.compile(r"^[0-9a-f]{16}$")
+
+
+def prune_kernel_caches(max_age_s: float, now: float | None = None) -> list[Path]:
+    """Mark the configured cache directory as used (its mtime) and remove the directories of
+    other source versions not used for ``max_age_s``; returns the removed ones.
+
+    Each upgrade (any source change) adds a directory, so without this the cache grows
+    forever. By age rather than by count: several deployments (or a rolling upgrade) may
+    share one cache volume, and each live version marks its directory whenever a worker
+    starts. Removing one is safe even under a process of that version still running: numba
+    finds no cached kernel and compiles it again. Only directories named like a digest are
+    touched."""
+    current = Path(os.environ.get(_ENV) or configure_kernel_cache())
+    base = current.parent
+    if not base.is_dir():
+        return []
+    now = time.time() if now is None else now
+    if current.is_dir():
+        os.utime(current, (now, now))
+    removed = [
+        p
+        for p in sorted(base.iterdir())
+        if p.is_dir()
+        and _DIGEST_RE.match(p.name)
+        and p != current
+        and now - p.stat().st_mtime > max_age_s
+    ]
+    for path in removed:
+        shutil.rmtree(path, ignore_errors=True)
+    return removed

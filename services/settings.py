@@ -56,6 +56,12 @@ class Settings(BaseSettings):
         ge=0,
         description="local disk copies of prepared anatomies, least recently used evicted past it",
     )
+    kernel_cache_max_age_days: float = Field(
+        default=30.0,
+        gt=0,
+        description="a compiled-kernel cache directory (one per source version) that no "
+        "worker has started with for this long is removed by the next worker that starts",
+    )
     anatomy_grid_nodes: int = Field(
         default=8_000_000,
         ge=100_000,
@@ -161,6 +167,25 @@ class Settings(BaseSettings):
     max_time_limit_s: float = Field(default=600.0, gt=0, description="cap on a job's time_limit_s")
     max_queued_jobs_per_tenant: int = Field(default=200, ge=1)
     idempotency_ttl_s: int = Field(default=24 * 3600, ge=60)
+
+    # --- Retention -----------------------------------------------------------------------------
+    plan_retention_s: int = Field(
+        default=30 * 24 * 3600,
+        ge=0,
+        description="a finished plan (its status, solutions and events) is deleted this long "
+        "after its final transition, by a Redis TTL set in that transition; 0 = kept until "
+        "DELETE /v1/plans/{id}. Applies to plans submitted while it is set",
+    )
+    plan_retention_mode: Literal["full", "final"] = Field(
+        default="full",
+        description="what a finished plan keeps until it expires: `full` = every improved "
+        "solution; `final` = only the best solution and the status events",
+    )
+    plan_keep_progress_events: bool = Field(
+        default=False,
+        description="keep a finished plan's progress events in its event stream (by default "
+        "they are dropped at the final transition: the status keeps the last progress)",
+    )
 
     # --- Workers -----------------------------------------------------------------------------
     # Backstops behind the planner's own deadline: soft = time_limit + margin, hard = soft + grace.

@@ -55,3 +55,25 @@ def test_digest_changes_with_any_source_byte(tmp_path: Path, monkeypatch: object
     first = kc.sources_digest()
     (pkg / "planning" / "a.py").write_text("X = 2\n")
     assert kc.sources_digest() != first
+
+
+def test_pruning_removes_versions_unused_for_the_max_age_and_marks_the_current(
+    tmp_path: Path, monkeypatch: object
+) -> None:
+    import services.kernel_cache as kc
+
+    now = 2_000_000_000.0
+    day_s = 24 * 3600.0
+    base = tmp_path / "numba"
+    current = base / ("c" * 16)
+    ages_days = {"0" * 16: 40, "1" * 16: 31, "2" * 16: 29, "3" * 16: 1}
+    for name, age in {**ages_days, current.name: 90, "not-a-version": 90}.items():
+        (base / name).mkdir(parents=True)
+        os.utime(base / name, (now - age * day_s, now - age * day_s))
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(current))  # type: ignore[attr-defined]
+    removed = kc.prune_kernel_caches(30 * day_s, now=now)
+    assert removed == [base / ("0" * 16), base / ("1" * 16)]
+    left = sorted(p.name for p in base.iterdir())
+    assert left == sorted([current.name, "2" * 16, "3" * 16, "not-a-version"])
+    assert current.stat().st_mtime == now  # in use: a later pruning keeps it
+    assert kc.prune_kernel_caches(2 * day_s, now=now + day_s) == [base / ("2" * 16)]

@@ -271,7 +271,20 @@ def _on_worker_init(sender: Any = None, **_: Any) -> None:
     # the metrics' multiprocess directory.
     worker_metrics.setup(get_settings())
     tracing.configure_tracing(get_settings(), "capstan-worker")
+    _prune_kernel_caches()
     warmup_numerics(meshes=False)
+
+
+def _prune_kernel_caches() -> None:
+    from services.kernel_cache import prune_kernel_caches
+
+    try:
+        removed = prune_kernel_caches(get_settings().kernel_cache_max_age_days * 24 * 3600)
+    except OSError as exc:  # a shared volume another machine prunes at the same time
+        log.warning("kernel cache pruning failed: %s", exc)
+        return
+    if removed:
+        log.info("removed %d kernel cache(s) of versions unused for long", len(removed))
 
 
 @signals.worker_process_init.connect
@@ -317,6 +330,8 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
                 _reap(client, keys, s.worker_heartbeat_ttl_s, queues)
                 if beats % SWEEP_EVERY_BEATS == 0:
                     _sweep_prepared(client)
+                    if PLANNING_QUEUE in queues:
+                        _sweep_expired_plans(client, keys)
             except Exception as exc:  # Redis restarting: keep trying, readiness follows
                 log.warning("heartbeat failed: %s", type(exc).__name__)
             beats += 1
@@ -332,7 +347,16 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
 
 SWEEP_EVERY_BEATS = 5
-"""Every this many heartbeats, this machine's copies of deleted anatomies are removed."""
+"""Every this many heartbeats, this machine's copies of deleted anatomies are removed, and
+the tenants' plan listings lose the entries of plans that retention expired."""
+
+
+def _sweep_expired_plans(client: Any, keys: Any) -> None:
+    from services.stores.plans import sweep_expired_plans
+
+    removed = sweep_expired_plans(client, keys)
+    if removed:
+        log.info("removed %d expired plan(s) from the tenants' listings", removed)
 
 
 def _sweep_prepared(client: Any) -> None:
