@@ -237,7 +237,12 @@ def test_sse_replay_of_a_finished_plan_resolves_solutions_and_ends(
     full = _sse(c, url, auth)
     assert [e["event"] for e in full] == ["status"] * 2 + ["solution"] * 3 + ["status"]
     assert [e["data"] for e in full if e["event"] == "solution"] == job.bodies
-    assert json.loads(full[-1]["data"]) == {"status": "succeeded", "message": "done", "final": True}
+    assert json.loads(full[-1]["data"]) == {
+        "status": "succeeded",
+        "message": "done",
+        "final": True,
+        "cancel_requested": False,
+    }
     assert c.get(f"/v1/plans/{job.id}/solutions", headers=auth).json()["items"] == [
         json.loads(b) for b in job.bodies
     ]

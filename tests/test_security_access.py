@@ -68,6 +68,7 @@ EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("GET", "/v1/plans/{plan_id}"): "plans:read",
     ("GET", "/v1/plans/{plan_id}/solutions"): "plans:read",
     ("GET", "/v1/plans/{plan_id}/solutions/best"): "plans:read",
+    ("GET", "/v1/plans/{plan_id}/solutions/{index}"): "plans:read",
     ("POST", "/v1/plans/{plan_id}/cancel"): "plans:write",
     ("DELETE", "/v1/plans/{plan_id}"): "plans:write",
     ("GET", "/v1/plans/{plan_id}/events"): "plans:read",
@@ -88,6 +89,7 @@ EXPECTED_SCOPE: dict[tuple[str, str], str] = {
     ("DELETE", "/v1/fits/{fit_id}"): "models:write",
     ("GET", "/v1/parameter-sets"): "models:read",
     ("POST", "/v1/parameter-sets"): "models:write",
+    ("POST", "/v1/parameter-sets/tissue-tables"): "models:write",
     ("GET", "/v1/parameter-sets/resolve"): "models:read",
     ("GET", "/v1/parameter-sets/by-name/{name}/versions"): "models:read",
     ("GET", "/v1/parameter-sets/by-name/{name}/versions/{version}"): "models:read",
@@ -110,6 +112,7 @@ UNKNOWN = {
     "structure": "nothing",
     "name": "nothing",
     "version": "1",
+    "index": "0",
     "alias": "nothing",
 }
 
@@ -221,6 +224,7 @@ def stack(
         st.a_ids["pset_id"] = r.json()["id"]
         st.a_ids["name"] = "liver-a"
         st.a_ids["version"] = "1"
+        st.a_ids["index"] = "0"
         r = f.put(
             "/v1/aliases/ward-a",
             json={"target": st.a_ids["pset_id"]},
