@@ -20,7 +20,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, FiniteFloat, model_validator
 
-from schemas.forcemodel import FrictionParameters
+from schemas.forcemodel import FrictionParameters, NamedTissues, tissue_table
 
 __all__ = [
     "MAX_COORDINATE_MM",
@@ -38,9 +38,11 @@ __all__ = [
     "SegmentCommands",
     "SegmentOut",
     "Solution",
+    "SolutionTissues",
     "SphereObstacle",
     "StructureClearance",
     "Target",
+    "TissueIntervalOut",
     "UnitVec3",
     "Vec3",
     "Workspace",
@@ -204,6 +206,10 @@ class PlanningProblem(_Model):
     friction: FrictionParameters | None = None
     """Force-model parameters; required for ``objective="force"``; with ``length`` they are
     used only to report each plan's force."""
+    tissues: NamedTissues | None = None
+    """Named tissues over ``friction`` (its default tissue): a tissue table. With an anatomy
+    that has tissue regions, every solution is also evaluated along its tissues
+    (``Solution.tissues``); the search itself optimises the default tissue's force."""
     time_limit_s: float = Field(default=10.0, gt=0.0, le=86_400.0)
     epsilon: float = Field(default=1e-4, gt=0.0, le=10.0)
     seed: int = Field(default=0, ge=0, le=2**63 - 1)
@@ -213,6 +219,10 @@ class PlanningProblem(_Model):
     def _consistent(self) -> PlanningProblem:
         if self.objective == "force" and self.friction is None:
             raise ValueError("objective 'force' needs friction parameters")
+        if self.tissues:
+            if self.friction is None:
+                raise ValueError("tissues need friction parameters (the default tissue)")
+            tissue_table(self.friction.to_model(), self.tissues)
         if self.objective != "force" and self.options.max_detour is not None:
             raise ValueError("options.max_detour applies to the force objective only")
         lo, hi = self.workspace.min_mm, self.workspace.max_mm
@@ -240,8 +250,10 @@ class MeshRef(_Model):
 
     path: str = Field(min_length=1, max_length=4096)
     """Relative paths are resolved against the scene file's directory."""
-    role: Literal["obstacle", "boundary"] = "obstacle"
+    role: Literal["obstacle", "boundary", "tissue"] = "obstacle"
     structure: str = Field(min_length=1, max_length=200)
+    tissue: str | None = Field(default=None, min_length=1, max_length=64)
+    """For ``role: tissue``: the tissue inside the closed surface (default: ``structure``)."""
     label_names: dict[LabelWord, Annotated[str, Field(min_length=1, max_length=200)]] | None = (
         Field(default=None, max_length=64)
     )
@@ -313,6 +325,31 @@ class StructureClearance(_Model):
     """Over the path beyond the entry exemption length (equals the above when not exempt)."""
 
 
+class TissueIntervalOut(_Model):
+    """The tissue on [s_start_mm, s_end_mm] of the path's arc length (base s = 0)."""
+
+    s_start_mm: float
+    s_end_mm: float
+    tissue: str
+
+
+class SolutionTissues(_Model):
+    """A certified solution evaluated along the tissues it runs through (the anatomy's
+    tissue regions, the plan's tissue table). The planner's search optimised the default
+    tissue's force (``Cost``); these figures re-evaluate the same path tissue by tissue."""
+
+    intervals: list[TissueIntervalOut]
+    """Contiguous, base -> tip, from s = 0 to the path's length; ``default`` outside every
+    region."""
+    max_normal_force_mN_per_mm: float
+    """Peak modelled normal force with each tissue's parameters where the path is in it."""
+    force_margin: float | None
+    """Peak over s of f_perp(s) / f_shear(tissue at s); above 1 the model predicts the shaft
+    shears through tissue. None if a tissue on the path has no ``shear_force_mN_per_mm``."""
+    tip_tissue: str
+    """The tissue at the tip, whose pierce force F_p applies."""
+
+
 class Solution(_Model):
     index: int = Field(ge=0)
     """0, 1, 2, ... in the order found; each strictly improves on the previous one."""
@@ -335,6 +372,9 @@ class Solution(_Model):
     """Bevel direction at insertion (perpendicular to the insertion direction)."""
     certified: bool = True
     """Always True: a plan failing the independent re-check is never reported."""
+    tissues: SolutionTissues | None = None
+    """Tissue-aware evaluation; None unless the plan has a tissue table and its anatomy has
+    tissue regions."""
 
 
 class Progress(_Model):

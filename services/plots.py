@@ -52,7 +52,12 @@ CMAP = "inferno"
 CMAP_MAX = 0.95
 """Top of the colour map used (its last 5% is almost white, invisible on paper)."""
 PROJECTIONS = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
-ROLE_COLOURS = {"obstacle": "#c8553d", "boundary": "#5b8cc9", "sphere": "#c8553d"}
+ROLE_COLOURS = {
+    "obstacle": "#c8553d",
+    "boundary": "#5b8cc9",
+    "sphere": "#c8553d",
+    "tissue": "#8a6fb3",
+}
 OUTLINE_TRIANGLES = 6000
 SLAB_MARGIN_MM = 10.0
 """Anatomy drawn in a projection: within this distance of the paths across the projection."""

@@ -50,6 +50,7 @@ def _parsed_anatomy(tenant: str, anatomy_id: str, content_hash: str) -> Any:
             structure=u.structure,
             max_triangles=s.max_triangles_per_anatomy,
             label_names=u.label_names,
+            tissue=u.tissue,
         )
         for u in store.mesh_uploads(tenant, anatomy_id)
     ]

@@ -36,7 +36,9 @@ class LabelOut(BaseModel):
 
 class StructureOut(BaseModel):
     name: str
-    role: Literal["obstacle", "boundary"]
+    role: Literal["obstacle", "boundary", "tissue"]
+    """``tissue``: a closed surface that only says which tissue is inside it; the planner
+    neither avoids it nor keeps inside it."""
     triangle_count: int
     bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
     watertight: bool
@@ -45,6 +47,15 @@ class StructureOut(BaseModel):
     notes: list[str] = Field(default_factory=list)
     labels: list[LabelOut] = Field(default_factory=list)
     """The file's named labels (empty when it was uploaded without ``label_names``)."""
+    tissue: str | None = None
+    """The tissue inside a ``tissue`` structure; None for obstacles and boundaries."""
+
+
+class TissueRegionOut(BaseModel):
+    """Where a tissue of the plan's tissue table applies: inside these structures."""
+
+    tissue: str
+    structures: list[str]
 
 
 class AnatomyOut(BaseModel):
@@ -56,6 +67,9 @@ class AnatomyOut(BaseModel):
     updated_at: float
     content_hash: str
     structures: list[StructureOut]
+    tissue_regions: list[TissueRegionOut] = Field(default_factory=list)
+    """The anatomy's tissue regions; everywhere else (the boundary's interior) is the
+    ``default`` tissue. Planned with a tissue table, each solution reports its tissues."""
     triangle_count: int
     error: str | None = None
     active_plans: list[str] = Field(default_factory=list)
@@ -70,6 +84,10 @@ class AnatomyPage(BaseModel):
 
 def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
     structures = [StructureOut(**s) for s in rec.structures]
+    regions: dict[str, list[str]] = {}
+    for st in structures:
+        if st.role == "tissue" and st.tissue is not None:
+            regions.setdefault(st.tissue, []).append(st.name)
     return AnatomyOut(
         id=rec.id,
         name=rec.name,
@@ -78,6 +96,7 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
         updated_at=rec.updated_at,
         content_hash=rec.content_hash,
         structures=structures,
+        tissue_regions=[TissueRegionOut(tissue=t, structures=n) for t, n in regions.items()],
         triangle_count=sum(s.triangle_count for s in structures),
         error=rec.error,
         active_plans=rec.active_plans,
@@ -87,10 +106,14 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
 
 
 def _mesh_problem(index: int, field: str, message: str) -> ProblemError:
-    part = {"file": "files", "filename": "files", "role": "roles", "structure": "structures"}.get(
-        field, field
-    )
-    indexed = ("files", "roles", "structures", "label_names")
+    part = {
+        "file": "files",
+        "filename": "files",
+        "role": "roles",
+        "structure": "structures",
+        "tissue": "tissues",
+    }.get(field, field)
+    indexed = ("files", "roles", "structures", "label_names", "tissues")
     loc = f"body.{part}[{index}]" if part in indexed else f"body.{part}"
     return ProblemError(
         "invalid-mesh",
@@ -114,6 +137,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
                 structure=u.structure,
                 max_triangles=max(1, budget),
                 label_names=u.label_names,
+                tissue=u.tissue,
             )
         except MeshValidationError as exc:
             if exc.field == "max_triangles" or "triangles, more than" in exc.message:
@@ -147,6 +171,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
             "format": s.source_format,
             "notes": list(s.notes),
             "labels": _labels_out(s),
+            **({"tissue": s.tissue} if s.tissue is not None else {}),
         }
         for s in structures
     ]
@@ -216,6 +241,26 @@ def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, 
     return out
 
 
+def _parse_tissues(texts: list[str] | None, n_files: int) -> list[str | None]:
+    """One entry per file ('' for none); the names themselves are checked at ingest."""
+    if not texts:
+        return [None] * n_files
+    if len(texts) != n_files:
+        raise ProblemError(
+            "validation-error",
+            f"send one tissues entry per file ('' for a file that is not a tissue region; got "
+            f"{len(texts)} for {n_files} files)",
+            errors=[
+                {
+                    "field": "body.tissues",
+                    "message": "count must equal the number of files",
+                    "code": "count",
+                }
+            ],
+        )
+    return [t.strip() or None for t in texts]
+
+
 def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
     """What an Idempotency-Key is bound to: every file's bytes, format, role, structure and
     labels, and the name (the client's file name only through its extension)."""
@@ -226,6 +271,7 @@ def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
             "role": u.role,
             "structure": u.structure,
             "labels": sorted((u.label_names or {}).items()),
+            **({"tissue": u.tissue} if u.tissue else {}),
         }
         for u in uploads
     ]
@@ -283,8 +329,11 @@ async def create_anatomy(
     response: Response,
     files: Annotated[list[UploadFile], File(description="Mesh files (.stl, .obj, .ply), in mm")],
     roles: Annotated[
-        list[Literal["obstacle", "boundary"]],
-        Form(description="One per file, in the same order: obstacle or boundary"),
+        list[Literal["obstacle", "boundary", "tissue"]],
+        Form(
+            description="One per file, in the same order: obstacle, boundary or tissue (a "
+            "closed surface naming the tissue inside it; not an obstacle)"
+        ),
     ],
     structures: Annotated[
         list[str], Form(description="One structure name per file, in the same order (unique)")
@@ -296,6 +345,14 @@ async def create_anatomy(
             description="Optional, one per file: a JSON object naming the binary STL "
             'attribute words, e.g. {"1": "vessels", "2": "airways"} ("" for a file without '
             "labels); each label becomes a structure of its own"
+        ),
+    ] = None,
+    tissues: Annotated[
+        list[str] | None,
+        Form(
+            description="Optional, one per file: the tissue inside a tissue structure (a "
+            'tissue-table name, e.g. tumour; "" for other files or to use the structure '
+            "name)"
         ),
     ] = None,
     idempotency_key: Annotated[
@@ -329,10 +386,13 @@ async def create_anatomy(
             f"at most {s.max_files_per_anatomy} files per anatomy (CAPSTAN_MAX_FILES_PER_ANATOMY)",
         )
     names = _parse_label_names(label_names, len(files))
+    tissue_names = _parse_tissues(tissues, len(files))
     uploads = []
-    for f, role, structure, labels in zip(files, roles, structures, names, strict=True):
+    for f, role, structure, labels, tissue in zip(
+        files, roles, structures, names, tissue_names, strict=True
+    ):
         data = await f.read()
-        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip(), labels))
+        uploads.append(MeshUpload(data, f.filename or "", role, structure.strip(), labels, tissue))
     tenant = principal.tenant
     store = anatomy_store(request)
     body_sha = await in_thread(_upload_sha256, uploads, name)

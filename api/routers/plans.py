@@ -83,6 +83,11 @@ class PlanRequest(PlanningProblem):
     def _consistent(self) -> PlanRequest:  # replaces PlanningProblem's (friction comes later)
         if self.parameter_set is not None and self.friction is not None:
             raise ValueError("give either parameter_set or friction, not both")
+        if self.tissues and self.friction is None:
+            raise ValueError(
+                "inline tissues go with inline friction (the default tissue); a parameter "
+                "set brings its own tissue table"
+            )
         if self.objective == "force" and self.parameter_set is None and self.friction is None:
             raise ValueError(
                 'objective \'force\' needs parameter_set (e.g. "default" or "shear-double/1")'
@@ -202,7 +207,9 @@ async def _load(request: Request, tenant: str, plan_id: str) -> PlanRecord:
 
 
 def _canonical_sha256(body: PlanRequest) -> str:
-    text = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    # a request without tissues hashes as it did before the field existed
+    dumped = body.model_dump(mode="json", exclude={"tissues"} if body.tissues is None else None)
+    text = json.dumps(dumped, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -226,6 +233,7 @@ def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> Containmen
                 structure=u.structure,
                 max_triangles=max_triangles,
                 label_names=u.label_names,
+                tissue=u.tissue,
             )
             for u in store.mesh_uploads(tenant, anatomy_id)
         )
@@ -313,9 +321,14 @@ async def submit_plan(
             resolve_parameter_set, request, body.parameter_set, tenant, "body.parameter_set"
         )
         friction, param_record = resolved.parameters, resolved.record
-    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction"})
+        tissues = resolved.tissues or None
+    else:
+        tissues = body.tissues
+    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction", "tissues"})
     try:
-        problem = PlanningProblem.model_validate({**fields, "friction": friction})
+        problem = PlanningProblem.model_validate(
+            {**fields, "friction": friction, "tissues": tissues}
+        )
     except ValidationError as exc:
         errs = field_errors(exc.errors(), prefix=("body",))
         raise ProblemError(

@@ -155,7 +155,7 @@ async def viewer_asset(name: str) -> FileResponse:
 
 class StructureLink(BaseModel):
     name: str
-    role: Literal["obstacle", "boundary"]
+    role: Literal["obstacle", "boundary", "tissue"]
     triangle_count: int
     bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
     mesh: str

@@ -15,14 +15,20 @@ import re
 import threading
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import numpy.typing as npt
 import trimesh
 
-Role = Literal["obstacle", "boundary"]
-ROLES: tuple[Role, ...] = ("obstacle", "boundary")
+Role = Literal["obstacle", "boundary", "tissue"]
+ROLES: tuple[Role, ...] = ("obstacle", "boundary", "tissue")
+GEOMETRY_ROLES: tuple[Role, ...] = ("obstacle", "boundary")
+"""Roles the needle must keep clear of or inside; a ``tissue`` structure is neither: it
+only says which tissue parameters apply where the needle runs through it."""
+
+if TYPE_CHECKING:
+    from services.anatomy.tissue_regions import TissueRegion
 FORMATS = {".stl": "stl", ".obj": "obj", ".ply": "ply"}
 
 # Distinct non-zero attribute words above this are treated as colour data, not labels.
@@ -73,6 +79,8 @@ class Structure:
     face_labels: npt.NDArray[np.uint16] | None = None
     label_names: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
+    tissue: str | None = None
+    """For ``role="tissue"``: the tissue-table entry that applies inside the surface."""
     _parts: list[Part] = field(default_factory=list, init=False, repr=False)
     """:func:`structure_parts`, computed once (a label split costs ~0.2 s per 300k
     triangles, and every layer asks for the parts)."""
@@ -168,15 +176,22 @@ class Anatomy:
         digest = hashlib.sha256(b"capstan-anatomy-v1\n")
         for s in items:
             digest.update(f"{s.name}\0{s.role}\0{s.content_sha256}\0".encode())
+            if s.tissue is not None:
+                digest.update(f"tissue={s.tissue}\0".encode())
             for value, name in s.label_names:
                 digest.update(f"{value}={name}\0".encode())
             digest.update(b"\n")
         return Anatomy(items, digest.hexdigest())
 
+    def geometry_structures(self) -> list[Structure]:
+        """The obstacles and boundaries: everything the planner's geometry is built from."""
+        return [s for s in self.structures if s.role in GEOMETRY_ROLES]
+
     def part_names(self) -> list[str]:
-        """Names an ``entry_structure`` may take: every structure and every label part."""
+        """Names an ``entry_structure`` may take: every obstacle or boundary structure and
+        every label part (a tissue region is not something the needle starts from)."""
         names: list[str] = []
-        for s in self.structures:
+        for s in self.geometry_structures():
             names.append(s.name)
             names.extend(p.name for p in structure_parts(s) if p.name != s.name)
         return names
@@ -189,11 +204,27 @@ class Anatomy:
         raise KeyError(name)
 
     def parts(self) -> list[Part]:
-        """Split structures into reportable parts (per label when every label is closed)."""
+        """Split obstacles and boundaries into reportable parts (per label when every label
+        is closed). Tissue regions are left out: they are not geometry to avoid, and every
+        obstacle and boundary path (distance grids, certification, containment) starts here,
+        so an anatomy plans the same with or without them."""
         out: list[Part] = []
-        for s in self.structures:
+        for s in self.geometry_structures():
             out.extend(structure_parts(s))
         return out
+
+    def tissue_regions(self) -> list[TissueRegion]:
+        """One closed surface per tissue name, in upload order; structures that name the
+        same tissue (two nodules) form one region, the union of their disjoint surfaces."""
+        from services.anatomy.tissue_regions import TissueRegion
+
+        grouped: dict[str, list[FloatArray]] = {}
+        for s in self.structures:
+            if s.role == "tissue" and s.tissue is not None:
+                verts = np.asarray(s.mesh.vertices, dtype=np.float64)
+                faces = np.asarray(s.mesh.faces, dtype=np.int64)
+                grouped.setdefault(s.tissue, []).append(verts[faces])
+        return [TissueRegion(name, np.concatenate(tris)) for name, tris in grouped.items()]
 
 
 def structure_parts(s: Structure) -> list[Part]:
@@ -500,6 +531,7 @@ def load_mesh(
     structure: str,
     max_triangles: int,
     label_names: Mapping[int, str] | None = None,
+    tissue: str | None = None,
 ) -> Structure:
     """Parse and validate one uploaded mesh file (units: mm).
 
@@ -511,9 +543,13 @@ def load_mesh(
     ``label_names`` names the binary STL attribute words (see :func:`structure_parts`);
     every reader of a stored anatomy passes the names stored with its upload (the content
     hash covers them, so a reader that dropped them would fail with a hash mismatch).
+
+    ``tissue`` names the tissue inside a ``role="tissue"`` surface (default: the structure
+    name); such a surface must be closed and carry no labels, and no other role takes one.
     """
     if role not in ROLES:
         raise _fail(f"role must be one of {', '.join(ROLES)}", field="role")
+    tissue = _tissue_name(role, structure, tissue)
     if not structure or not structure.strip() or len(structure) > 200:
         raise _fail("structure name must be 1-200 characters", field="structure")
     if max_triangles <= 0:
@@ -605,10 +641,24 @@ def load_mesh(
             "triangles) so its inside is defined; close the holes (e.g. 'fill holes') and "
             "upload again"
         )
+    if role == "tissue" and not watertight:
+        raise _fail(
+            "a tissue region must be a closed surface (watertight: every edge shared by "
+            "exactly two triangles) so that its inside, where the tissue applies, is defined; "
+            "close the holes and upload again"
+        )
     if not watertight:
         notes.append("open surface: no inside is defined; only its distance is used")
 
+    if role == "tissue" and label_names:
+        raise _fail(
+            "a tissue region is one closed surface of one tissue: upload it without "
+            "label_names (one file per tissue region)",
+            field="label_names",
+        )
     face_labels, names = _labels(attrs, label_names, structure, notes)
+    if role == "tissue":
+        face_labels, names = None, ()
     if label_names and face_labels is not None:
         _check_label_pieces(mesh, face_labels, dict(names), role, watertight)
     bounds = np.asarray(mesh.bounds, dtype=np.float64)
@@ -627,7 +677,31 @@ def load_mesh(
         face_labels=face_labels,
         label_names=names,
         notes=tuple(notes),
+        tissue=tissue,
     )
+
+
+def _tissue_name(role: str, structure: str, tissue: str | None) -> str | None:
+    """The tissue of a ``tissue`` structure, checked against the tissue-table name rules."""
+    from services.forcemodel.tissues import DEFAULT_TISSUE, is_valid_tissue_name
+
+    if role != "tissue":
+        if tissue:
+            raise _fail(
+                f"only a structure with role 'tissue' takes a tissue name (this one is {role})",
+                field="tissue",
+            )
+        return None
+    name = tissue or structure
+    if not is_valid_tissue_name(name) or name == DEFAULT_TISSUE:
+        given = "the tissue name" if tissue else "without a tissue name, the structure name"
+        raise _fail(
+            f"{given} {name!r} is not a tissue name: 1-64 characters of lowercase letters, "
+            "digits, '.', '_' or '-', starting with a letter or digit, and not "
+            f"'{DEFAULT_TISSUE}' (the tissue outside every region)",
+            field="tissue",
+        )
+    return name
 
 
 def _check_degenerate(verts: FloatArray, faces: IntArray) -> None:

@@ -39,7 +39,13 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit, prange
 
-from services.anatomy.ingest import Anatomy, Part, Structure, enclosing_surfaces, structure_parts
+from services.anatomy.ingest import (
+    GEOMETRY_ROLES,
+    Anatomy,
+    Part,
+    Structure,
+    enclosing_surfaces,
+)
 from services.anatomy.kernels import arc_point, point_triangle_dist2
 
 log = logging.getLogger(__name__)
@@ -743,10 +749,7 @@ def _as_parts(anatomy_or_structures: Anatomy | Sequence[Structure]) -> tuple[str
     if isinstance(anatomy_or_structures, Anatomy):
         return anatomy_or_structures.content_hash, anatomy_or_structures.parts()
     anatomy = Anatomy.from_structures(anatomy_or_structures)
-    parts: list[Part] = []
-    for s in anatomy.structures:
-        parts.extend(structure_parts(s))
-    return anatomy.content_hash, parts
+    return anatomy.content_hash, anatomy.parts()
 
 
 def _stack(parts: Sequence[Part]) -> FloatArray:
@@ -766,12 +769,13 @@ def _stack_insides(parts: Sequence[Part]) -> FloatArray:
 def default_bounds(
     anatomy_or_structures: Anatomy | Sequence[Structure], padding_mm: float = DEFAULT_PADDING_MM
 ) -> Bounds:
-    """Union of structure bounds, padded."""
-    structures = (
+    """Union of the obstacle and boundary bounds, padded (tissue regions add no geometry)."""
+    given = (
         anatomy_or_structures.structures
         if isinstance(anatomy_or_structures, Anatomy)
         else anatomy_or_structures
     )
+    structures = [s for s in given if s.role in GEOMETRY_ROLES] or list(given)
     lo = np.min([s.bounds_mm[0] for s in structures], axis=0) - padding_mm
     hi = np.max([s.bounds_mm[1] for s in structures], axis=0) + padding_mm
     return (

@@ -141,6 +141,7 @@ def load_scene(
                             if ref.label_names is None
                             else {int(k): v for k, v in ref.label_names.items()}
                         ),
+                        tissue=ref.tissue,
                     )
                 )
             except MeshValidationError as exc:

@@ -33,6 +33,7 @@ from services.planning.meshes import MeshFields
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
+from services.planning.tissues import PlanTissues, plan_tissues
 from services.planning.verify import certify_plan
 
 if TYPE_CHECKING:
@@ -107,19 +108,37 @@ def run_anytime(
     """
     t_prep = time.monotonic()
     mesh_fields: MeshFields | None = None
-    if anatomy is not None and len(anatomy.structures) > 0:
+    if anatomy is not None and anatomy.geometry_structures():
         mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared, certifier=certifier)
     prep = prepare(problem, mesh_fields)
+    regions = anatomy.tissue_regions() if anatomy is not None else []
+    tissues = plan_tissues(problem, prep.friction, regions)
     t0 = time.monotonic()
     if mesh_fields is not None:
         # the anatomy's preparation (stored at upload, or built once here): not search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
+    if tissues is not None:
+        prep.notes.append(
+            "each solution is also evaluated along the anatomy's tissue regions "
+            "(solution.tissues); the search optimised the default tissue's force"
+        )
+    elif problem.tissues:
+        prep.notes.append("tissue table not used: the anatomy has no tissue regions")
     if problem.objective == "force" and problem.options.max_detour is not None:
         outcome = _run_detour_capped(
-            prep, mesh_fields, t0, on_solution, on_progress, should_cancel, initial_cost_bound
+            prep,
+            mesh_fields,
+            t0,
+            on_solution,
+            on_progress,
+            should_cancel,
+            initial_cost_bound,
+            tissues,
         )
     else:
-        runner = _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound)
+        runner = _Runner(
+            prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound, tissues=tissues
+        )
         outcome = runner.run()
     return _explained(outcome, prep, mesh_fields)
 
@@ -132,6 +151,7 @@ def _run_detour_capped(
     on_progress: Callable[[Progress], None] | None,
     should_cancel: Callable[[], bool] | None,
     initial_cost_bound: float,
+    tissues: PlanTissues | None = None,
 ) -> PlanOutcome:
     """Force objective under a detour cap: plans at most (1 + max_detour) x the shortest plan
     that a length search (the reference) has found.
@@ -172,6 +192,7 @@ def _run_detour_capped(
         should_cancel,
         math.inf,
         time_limit_s=problem.time_limit_s,
+        tissues=tissues,
     )
     ref.start()
     ref_used_s = 0.0
@@ -227,6 +248,7 @@ def _run_detour_capped(
         forward_progress if on_progress is not None else None,
         should_cancel,
         initial_cost_bound,
+        tissues=tissues,
     )
 
     def take_reference(n_seen: int, final: bool) -> int:
@@ -303,8 +325,11 @@ class _Runner:
         should_cancel: Callable[[], bool] | None,
         initial_cost_bound: float,
         time_limit_s: float | None = None,
+        tissues: PlanTissues | None = None,
     ) -> None:
         self.prep = prep
+        self.tissues = tissues
+        """Evaluated on each certified plan for its report; the search never sees it."""
         self.problem = prep.problem
         self.t0 = t0
         self.time_limit_s = prep.problem.time_limit_s if time_limit_s is None else time_limit_s
@@ -412,6 +437,7 @@ class _Runner:
         )
         assert value is not None
         sol = build_solution(
+            tissues=None if self.tissues is None else self.tissues.report(found.segments),
             index=len(self.solutions),
             found_at_s=self.elapsed(),
             iteration=self.alg.iterations,

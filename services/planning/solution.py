@@ -12,6 +12,7 @@ from schemas.planning import (
     SegmentCommands,
     SegmentOut,
     Solution,
+    SolutionTissues,
     StructureClearance,
 )
 from services.planning.geometry import Segment, bevel_commands
@@ -37,6 +38,7 @@ def build_solution(
     segments: list[Segment],
     cert: Certificate,
     kappa_max_per_mm: float,
+    tissues: SolutionTissues | None = None,
 ) -> Solution:
     ref, changes = bevel_commands(segments)
     segs_out: list[SegmentOut] = []
@@ -104,4 +106,5 @@ def build_solution(
         insertion_direction=_vec(segments[0].tangent),
         insertion_angle_deg=cert.insertion_angle_deg,
         reference_bevel_direction=_vec(ref),
+        tissues=tissues,
     )

@@ -39,6 +39,8 @@ class MeshUpload:
     structure: str
     label_names: Mapping[int, str] | None = None
     """Names of the file's binary STL attribute words (labels), when the upload gave them."""
+    tissue: str | None = None
+    """The tissue named by a ``tissue`` structure's upload (None: its structure name)."""
 
 
 @dataclass(frozen=True)
@@ -172,6 +174,8 @@ class AnatomyStore:
         for f, u in zip(files, uploads, strict=True):
             if u.label_names:
                 f["label_names"] = {str(k): v for k, v in sorted(u.label_names.items())}
+            if u.tissue:
+                f["tissue"] = u.tissue
         key = self.k.anatomy(tenant, anatomy_id)
         idem = (
             self.k.anatomy_idempotency(tenant, idempotency_key_sha256)
@@ -261,7 +265,11 @@ class AnatomyStore:
             if blob is None:
                 raise KeyError(f"mesh bytes of {anatomy_id} missing")
             names = {int(k): str(v) for k, v in (f.get("label_names") or {}).items()} or None
-            out.append(MeshUpload(blob, f"mesh.{f['format']}", f["role"], f["structure"], names))
+            out.append(
+                MeshUpload(
+                    blob, f"mesh.{f['format']}", f["role"], f["structure"], names, f.get("tissue")
+                )
+            )
         return out
 
     def set_status(
