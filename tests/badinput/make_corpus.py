@@ -289,6 +289,13 @@ def corpus() -> list[dict[str, Any]]:
             "boundary",
             expect(422, "invalid-mesh", "body.files[0]", "close the holes"),
         ),
+        (
+            "open_tissue.stl",
+            binary_stl(tris[:3]),
+            "a.stl",
+            "tissue",
+            expect(422, "invalid-mesh", "body.files[0]", "tissue region must be a closed surface"),
+        ),
     ]
     out = []
     for fname, data, upload_as, role, exp in entries:
