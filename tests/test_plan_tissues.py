@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,8 @@ from schemas.planning import InsertionSite, PlanningProblem, Solution, Target, W
 from services.anatomy.ingest import Anatomy, MeshValidationError, Structure, load_mesh
 from services.anatomy.prepared import PreparationParameters, PreparedAnatomy, prepare_anatomy
 from services.anatomy.tissue_regions import PathArc, TissueRegion, tissue_intervals
+from services.cli.evaluate import InputError
+from services.cli.plan import load_scene
 from services.forcemodel.path import SegmentPath
 from services.forcemodel.presets import get_preset
 from services.forcemodel.tissues import TissueTable, evaluate_tissues
@@ -274,3 +278,26 @@ def test_a_tumour_with_the_default_parameters_reports_the_certified_force(
             sol.cost.max_normal_force_mN_per_mm, rel=1e-12
         )
     assert plan_tissues(same, DEFAULT, []) is None
+
+
+def test_a_cli_scene_declares_tissue_regions_and_an_inline_table(tmp_path: Path) -> None:
+    pleura, _, _ = _structures()
+    (tmp_path / "nodule.stl").write_bytes(_stl(_tumour_mesh()))
+    (tmp_path / "pleura.stl").write_bytes(_stl(pleura.mesh))
+    scene = _problem(FrictionParameters.from_model(STIFF)).model_dump(mode="json")
+    scene["meshes"] = [
+        {"path": "pleura.stl", "role": "boundary", "structure": "pleura"},
+        {"path": "nodule.stl", "role": "tissue", "structure": "nodule", "tissue": "tumour"},
+    ]
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(scene))
+    problem, anatomy, _ = load_scene(
+        path, time_limit_s=None, objective=None, parameter_set=None, seed=None
+    )
+    assert problem.tissues is not None and set(problem.tissues) == {"tumour"}
+    assert [r.tissue for r in anatomy.tissue_regions()] == ["tumour"]
+    assert [p.name for p in anatomy.parts()] == ["pleura"]
+    scene["meshes"][1]["tissue"] = "Tumour"
+    path.write_text(json.dumps(scene))
+    with pytest.raises(InputError, match=r"meshes\.1 \(nodule\.stl\): the tissue name 'Tumour'"):
+        load_scene(path, time_limit_s=None, objective=None, parameter_set=None, seed=None)
