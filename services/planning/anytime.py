@@ -425,7 +425,11 @@ class _Runner:
         cert = certify_plan(
             self.prep, found.segments, claimed_cost=found.cost, cost_bound=self.best_cost
         )
-        # the search stops early enough that a last plan can still be certified in time
+        tissues = None
+        if cert.ok and self.tissues is not None:
+            tissues = self.tissues.report(found.segments)
+        # the search stops early enough that a last plan can still be certified (and
+        # evaluated along its tissues) in time
         self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_cert))
         if not cert.ok:
             self.rejected += 1
@@ -437,7 +441,7 @@ class _Runner:
         )
         assert value is not None
         sol = build_solution(
-            tissues=None if self.tissues is None else self.tissues.report(found.segments),
+            tissues=tissues,
             index=len(self.solutions),
             found_at_s=self.elapsed(),
             iteration=self.alg.iterations,
