@@ -1,12 +1,13 @@
 """What the tissue report adds to a plan: the search with and without a tissue table.
 
 Plans one scene (a pleura boundary, a vessel across the straight line, a tumour region of
-``--subdivisions`` icosphere levels around the target) twice on the same anatomy and seed,
-once with a tissue table and once without, and prints the solutions found, the iterations
-searched, and the median time of one solution's tissue report (crossings with the
-region, classification, tissue-aware evaluation) timed again on every reported path. Run:
+``--subdivisions`` icosphere levels around the target) on the same anatomy and seed, with
+and without a tissue table (alternating, ``--rounds`` times each), and prints the solutions
+found, the iterations searched, and the median time of one solution's tissue report
+(crossings with the region, classification, tissue-aware evaluation) timed again on every
+reported path. Run:
 
-    .venv/bin/python bench/plan_tissues.py [--time-limit 2 --subdivisions 4 --seed 3]
+    .venv/bin/python bench/plan_tissues.py [--time-limit 2 --subdivisions 4 --seed 3 --rounds 2]
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=2.0)
     ap.add_argument("--subdivisions", type=int, default=4)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
     print("command:", shlex.join([sys.executable, *sys.argv]))
 
@@ -85,9 +87,12 @@ def main() -> None:
         update={"tissues": {"tumour": FrictionParameters.from_model(stiff)}}
     )
     print(f"tumour region: {len(tumour.faces)} triangles")
-    for label, problem in (("without table", base), ("with table", with_table)):
-        out = run_anytime(problem, anatomy, prepared=prepared)
-        print(f"{label:>14}: {len(out.solutions)} solutions, {out.progress.iterations} iterations")
+    for _ in range(args.rounds):  # alternating, so that machine load hits both alike
+        for label, problem in (("without table", base), ("with table", with_table)):
+            out = run_anytime(problem, anatomy, prepared=prepared)
+            print(
+                f"{label:>14}: {len(out.solutions)} solutions, {out.progress.iterations} iterations"
+            )
     tissues = plan_tissues(with_table, default.with_kappa_max(base.needle.kappa_max_per_mm),
                            anatomy.tissue_regions())  # fmt: skip
     assert tissues is not None

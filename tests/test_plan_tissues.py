@@ -144,6 +144,9 @@ def test_a_tissue_structure_must_be_closed_and_properly_named() -> None:
         load_mesh(
             ball, "t.stl", role="obstacle", structure="n", tissue="tumour", max_triangles=1000
         )
+    with pytest.raises(MeshValidationError, match="is not a tissue name") as exc:
+        load_mesh(ball, "t.stl", role="tissue", structure="n", tissue="x" * 5000, max_triangles=9)
+    assert len(exc.value.message) < 400  # a long name is not echoed whole
     s = load_mesh(ball, "t.stl", role="tissue", structure="nodule", max_triangles=1000)
     assert s.tissue == "nodule"  # the structure name, when it is a tissue name
 

@@ -695,8 +695,9 @@ def _tissue_name(role: str, structure: str, tissue: str | None) -> str | None:
     name = tissue or structure
     if not is_valid_tissue_name(name) or name == DEFAULT_TISSUE:
         given = "the tissue name" if tissue else "without a tissue name, the structure name"
+        shown = repr(name) if len(name) <= 64 else repr(name[:64]) + "..."
         raise _fail(
-            f"{given} {name!r} is not a tissue name: 1-64 characters of lowercase letters, "
+            f"{given} {shown} is not a tissue name: 1-64 characters of lowercase letters, "
             "digits, '.', '_' or '-', starting with a letter or digit, and not "
             f"'{DEFAULT_TISSUE}' (the tissue outside every region)",
             field="tissue",
