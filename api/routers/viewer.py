@@ -155,7 +155,7 @@ async def viewer_asset(name: str) -> FileResponse:
 
 class StructureLink(BaseModel):
     name: str
-    role: Literal["obstacle", "boundary", "tissue"]
+    role: Literal["obstacle", "boundary"]
     triangle_count: int
     bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
     mesh: str
@@ -224,6 +224,8 @@ async def plan_scene(
                         mesh=_mesh_link(arec.id, s["name"]),
                     )
                     for s in arec.structures
+                    # the viewer draws obstacles and boundaries; tissue regions stay out
+                    if s["role"] in ("obstacle", "boundary")
                 ],
             )
     friction = problem.friction
