@@ -262,8 +262,8 @@ def _parse_tissues(texts: list[str] | None, n_files: int) -> list[str | None]:
 
 
 def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
-    """What an Idempotency-Key is bound to: every file's bytes, format, role, structure and
-    labels, and the name (the client's file name only through its extension)."""
+    """What an Idempotency-Key is bound to: every file's bytes, format, role, structure,
+    labels and tissue, and the name (the client's file name only through its extension)."""
     parts = [
         {
             "sha256": hashlib.sha256(u.data).hexdigest(),
