@@ -56,6 +56,7 @@ def _parsed_anatomy(tenant: str, anatomy_id: str, content_hash: str) -> Any:
             max_triangles=s.max_triangles_per_anatomy,
             label_names=u.label_names,
             frame=u.frame,
+            tissue=u.tissue,
         )
         for u in store.mesh_uploads(tenant, anatomy_id)
     ]

@@ -44,7 +44,9 @@ class LabelOut(BaseModel):
 
 class StructureOut(BaseModel):
     name: str
-    role: Literal["obstacle", "boundary"]
+    role: Literal["obstacle", "boundary", "tissue"]
+    """``tissue``: a closed surface that only says which tissue is inside it; the planner
+    neither avoids it nor keeps inside it."""
     triangle_count: int
     bounds_mm: tuple[tuple[float, float, float], tuple[float, float, float]]
     watertight: bool
@@ -58,6 +60,15 @@ class StructureOut(BaseModel):
     surface_deviation_mm: float | None = None
     """For a surface extracted from a label volume: the largest distance between it and the
     raw marching-cubes surface of its voxels (at most half the smallest voxel spacing)."""
+    tissue: str | None = None
+    """The tissue inside a ``tissue`` structure; None for obstacles and boundaries."""
+
+
+class TissueRegionOut(BaseModel):
+    """Where a tissue of the plan's tissue table applies: inside these structures."""
+
+    tissue: str
+    structures: list[str]
 
 
 class VolumeSourceOut(BaseModel):
@@ -85,6 +96,9 @@ class AnatomyOut(BaseModel):
     updated_at: float
     content_hash: str
     structures: list[StructureOut]
+    tissue_regions: list[TissueRegionOut] = Field(default_factory=list)
+    """The anatomy's tissue regions; everywhere else (the boundary's interior) is the
+    ``default`` tissue. Planned with a tissue table, each solution reports its tissues."""
     triangle_count: int
     error: str | None = None
     active_plans: list[str] = Field(default_factory=list)
@@ -115,6 +129,10 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
             default_table=not volume["strict"],
         )
     deviations = [s.surface_deviation_mm for s in structures if s.surface_deviation_mm is not None]
+    regions: dict[str, list[str]] = {}
+    for st in structures:
+        if st.role == "tissue" and st.tissue is not None:
+            regions.setdefault(st.tissue, []).append(st.name)
     return AnatomyOut(
         id=rec.id,
         name=rec.name,
@@ -123,6 +141,7 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
         updated_at=rec.updated_at,
         content_hash=rec.content_hash,
         structures=structures,
+        tissue_regions=[TissueRegionOut(tissue=t, structures=n) for t, n in regions.items()],
         triangle_count=sum(s.triangle_count for s in structures),
         error=rec.error,
         active_plans=rec.active_plans,
@@ -135,10 +154,14 @@ def anatomy_out(rec: AnatomyRecord) -> AnatomyOut:
 
 
 def _mesh_problem(index: int, field: str, message: str) -> ProblemError:
-    part = {"file": "files", "filename": "files", "role": "roles", "structure": "structures"}.get(
-        field, field
-    )
-    indexed = ("files", "roles", "structures", "label_names")
+    part = {
+        "file": "files",
+        "filename": "files",
+        "role": "roles",
+        "structure": "structures",
+        "tissue": "tissues",
+    }.get(field, field)
+    indexed = ("files", "roles", "structures", "label_names", "tissues")
     loc = f"body.{part}[{index}]" if part in indexed else f"body.{part}"
     return ProblemError(
         "invalid-mesh",
@@ -163,6 +186,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
                 max_triangles=max(1, budget),
                 label_names=u.label_names,
                 frame=u.frame,
+                tissue=u.tissue,
             )
         except MeshValidationError as exc:
             if exc.field == "max_triangles" or "triangles, more than" in exc.message:
@@ -308,9 +332,29 @@ def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, 
     return out
 
 
+def _parse_tissues(texts: list[str] | None, n_files: int) -> list[str | None]:
+    """One entry per file ('' for none); the names themselves are checked at ingest."""
+    if not texts:
+        return [None] * n_files
+    if len(texts) != n_files:
+        raise ProblemError(
+            "validation-error",
+            f"send one tissues entry per file ('' for a file that is not a tissue region; got "
+            f"{len(texts)} for {n_files} files)",
+            errors=[
+                {
+                    "field": "body.tissues",
+                    "message": "count must equal the number of files",
+                    "code": "count",
+                }
+            ],
+        )
+    return [t.strip() or None for t in texts]
+
+
 def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
-    """What an Idempotency-Key is bound to: every file's bytes, format, role, structure and
-    labels, and the name (the client's file name only through its extension)."""
+    """What an Idempotency-Key is bound to: every file's bytes, format, role, structure,
+    labels and tissue, and the name (the client's file name only through its extension)."""
     parts: list[dict[str, Any]] = [
         {
             "sha256": hashlib.sha256(u.data).hexdigest(),
@@ -326,6 +370,8 @@ def _upload_sha256(uploads: list[MeshUpload], name: str) -> str:
             part["frame"] = u.frame
         if u.volume:
             part["volume"] = u.volume
+        if u.tissue:
+            part["tissue"] = u.tissue
     text = json.dumps({"files": parts, "name": name}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -396,8 +442,11 @@ async def create_anatomy(
         ),
     ],
     roles: Annotated[
-        list[Literal["obstacle", "boundary"]] | None,
-        Form(description="Meshes: one per file, in the same order: obstacle or boundary"),
+        list[Literal["obstacle", "boundary", "tissue"]] | None,
+        Form(
+            description="Meshes: one per file, in the same order: obstacle, boundary or tissue "
+            "(a closed surface naming the tissue inside it; not an obstacle)"
+        ),
     ] = None,
     structures: Annotated[
         list[str] | None,
@@ -428,6 +477,14 @@ async def create_anatomy(
             "converted to LPS on upload). A label volume's frame comes from its header"
         ),
     ] = None,
+    tissues: Annotated[
+        list[str] | None,
+        Form(
+            description="Meshes, optional, one per file: the tissue inside a tissue structure "
+            '(a tissue-table name, e.g. tumour; "" for other files or to use the structure '
+            "name)"
+        ),
+    ] = None,
     idempotency_key: Annotated[
         str | None,
         Header(
@@ -442,6 +499,10 @@ async def create_anatomy(
     s = settings_of(request)
     kinds = _check_types(files)
     if any(kinds):
+        if tissues:
+            raise _field_problem(
+                "body.tissues", "applies to mesh uploads; a label volume's labels are its regions"
+            )
         return await _create_from_volume(
             request, response, files, kinds, roles, structures, label_names, label_table,
             frame, name, idempotency_key, principal,
@@ -468,12 +529,21 @@ async def create_anatomy(
             f"at most {s.max_files_per_anatomy} files per anatomy (CAPSTAN_MAX_FILES_PER_ANATOMY)",
         )
     names = _parse_label_names(label_names, len(files))
+    tissue_names = _parse_tissues(tissues, len(files))
     uploads = []
-    for f, role, structure, labels in zip(files, roles, structures, names, strict=True):
+    for f, role, structure, labels, tissue in zip(
+        files, roles, structures, names, tissue_names, strict=True
+    ):
         data = await f.read()
         uploads.append(
             MeshUpload(
-                data, f.filename or "", role, structure.strip(), labels, frame=frame or "LPS"
+                data,
+                f.filename or "",
+                role,
+                structure.strip(),
+                labels,
+                frame=frame or "LPS",
+                tissue=tissue,
             )
         )
     body_sha = await in_thread(_upload_sha256, uploads, name)

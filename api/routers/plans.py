@@ -120,6 +120,11 @@ class PlanRequest(PlanningProblem):
     def _consistent(self) -> PlanRequest:  # replaces PlanningProblem's (friction comes later)
         if self.parameter_set is not None and self.friction is not None:
             raise ValueError("give either parameter_set or friction, not both")
+        if self.tissues and self.friction is None:
+            raise ValueError(
+                "inline tissues go with inline friction (the default tissue); a parameter "
+                "set brings its own tissue table"
+            )
         if self.objective == "force" and self.parameter_set is None and self.friction is None:
             raise ValueError(
                 'objective \'force\' needs parameter_set (e.g. "default" or "shear-double/1")'
@@ -246,7 +251,9 @@ def _problem_fields(body: PlanRequest) -> dict[str, Any]:
     ways is a 422 naming the field)."""
     from services.planning.markups import MarkupsError, apply_markups, read_markups
 
-    fields = body.model_dump(exclude={"anatomy_id", "parameter_set", "friction", "markups"})
+    fields = body.model_dump(
+        exclude={"anatomy_id", "parameter_set", "friction", "markups", "tissues"}
+    )
     for part in ("target", "insertion"):
         if fields[part].get("position_mm") is None:
             del fields[part]["position_mm"]
@@ -264,7 +271,9 @@ def _problem_fields(body: PlanRequest) -> dict[str, Any]:
 
 
 def _canonical_sha256(body: PlanRequest) -> str:
-    text = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    # a request without tissues hashes as it did before the field existed
+    dumped = body.model_dump(mode="json", exclude={"tissues"} if body.tissues is None else None)
+    text = json.dumps(dumped, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -289,6 +298,7 @@ def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> Containmen
                 max_triangles=max_triangles,
                 label_names=u.label_names,
                 frame=u.frame,
+                tissue=u.tissue,
             )
             for u in store.mesh_uploads(tenant, anatomy_id)
         )
@@ -376,9 +386,14 @@ async def submit_plan(
             resolve_parameter_set, request, body.parameter_set, tenant, "body.parameter_set"
         )
         friction, param_record = resolved.parameters, resolved.record
+        tissues = resolved.tissues or None
+    else:
+        tissues = body.tissues
     fields = _problem_fields(body)
     try:
-        problem = PlanningProblem.model_validate({**fields, "friction": friction})
+        problem = PlanningProblem.model_validate(
+            {**fields, "friction": friction, "tissues": tissues}
+        )
     except ValidationError as exc:
         errs = field_errors(exc.errors(), prefix=("body",))
         raise ProblemError(

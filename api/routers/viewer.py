@@ -224,6 +224,8 @@ async def plan_scene(
                         mesh=_mesh_link(arec.id, s["name"]),
                     )
                     for s in arec.structures
+                    # the viewer draws obstacles and boundaries; tissue regions stay out
+                    if s["role"] in ("obstacle", "boundary")
                 ],
             )
     friction = problem.friction

@@ -149,6 +149,7 @@ def load_scene(
                             else {int(k): v for k, v in ref.label_names.items()}
                         ),
                         frame=scene.frame,
+                        tissue=ref.tissue,
                     )
                 )
             except MeshValidationError as exc:

@@ -35,6 +35,7 @@ from services.planning.meshes import MeshFields
 from services.planning.problem import InvalidProblemError, PreparedProblem, prepare
 from services.planning.search import Chain, FoundPlan, RgRrtSearch
 from services.planning.solution import build_solution
+from services.planning.tissues import PlanTissues, plan_tissues
 from services.planning.verify import certify_plan
 
 if TYPE_CHECKING:
@@ -144,19 +145,37 @@ def run_anytime(
     """
     t_prep = time.monotonic()
     mesh_fields: MeshFields | None = None
-    if anatomy is not None and len(anatomy.structures) > 0:
+    if anatomy is not None and anatomy.geometry_structures():
         mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared, certifier=certifier)
     prep = prepare(problem, mesh_fields)
+    regions = anatomy.tissue_regions() if anatomy is not None else []
+    tissues = plan_tissues(problem, prep.friction, regions)
     t0 = time.monotonic()
     if mesh_fields is not None:
         # the anatomy's preparation (stored at upload, or built once here): not search time
         prep.notes.append(f"anatomy prepared in {t0 - t_prep:.2f} s")
+    if tissues is not None:
+        prep.notes.append(
+            "each solution is also evaluated along the anatomy's tissue regions "
+            "(solution.tissues); the search optimised the default tissue's force"
+        )
+    elif problem.tissues:
+        prep.notes.append("tissue table not used: the anatomy has no tissue regions")
     if problem.objective == "force" and problem.options.max_detour is not None:
         outcome = _DetourCappedRun(
-            prep, mesh_fields, t0, on_solution, on_progress, should_cancel, initial_cost_bound
+            prep,
+            mesh_fields,
+            t0,
+            on_solution,
+            on_progress,
+            should_cancel,
+            initial_cost_bound,
+            tissues,
         ).run()
     else:
-        runner = _Runner(prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound)
+        runner = _Runner(
+            prep, t0, on_solution, on_progress, should_cancel, initial_cost_bound, tissues=tissues
+        )
         runner.incumbent = incumbent
         outcome = runner.run()
     return _explained(outcome, prep, mesh_fields)
@@ -186,6 +205,7 @@ class _DetourCappedRun:
         on_progress: Callable[[Progress], None] | None,
         should_cancel: Callable[[], bool] | None,
         initial_cost_bound: float,
+        tissues: PlanTissues | None = None,
     ) -> None:
         problem = prep.problem
         assert problem.options.max_detour is not None
@@ -207,6 +227,7 @@ class _DetourCappedRun:
             should_cancel,
             math.inf,
             time_limit_s=problem.time_limit_s,
+            tissues=tissues,
         )
         self.force = _Runner(
             prep,
@@ -215,6 +236,7 @@ class _DetourCappedRun:
             self._forward_progress if on_progress is not None else None,
             should_cancel,
             initial_cost_bound,
+            tissues=tissues,
         )
 
     # ------------------------------------------------------------------ callbacks
@@ -352,7 +374,10 @@ class _Runner:
         should_cancel: Callable[[], bool] | None,
         initial_cost_bound: float,
         time_limit_s: float | None = None,
+        tissues: PlanTissues | None = None,
     ) -> None:
+        self.tissues = tissues
+        """Evaluated on each certified plan for its report; the search never sees it."""
         # a run owns its problem and parameter vector: the detour cap lowers the length limit
         # of the force run (limit_length) without touching the caller's or the other run's
         self.prep = dataclasses.replace(prep, prm=prep.prm.copy())
@@ -450,7 +475,11 @@ class _Runner:
         cert = certify_plan(
             self.prep, found.segments, claimed_cost=found.cost, cost_bound=self.best_cost
         )
-        # the search stops early enough that a last plan can still be certified in time
+        tissues = None
+        if cert.ok and self.tissues is not None:
+            tissues = self.tissues.report(found.segments)
+        # the search stops early enough that a last plan can still be certified (and
+        # evaluated along its tissues) in time
         self.cert_reserve_s = max(self.cert_reserve_s, 1.5 * (time.monotonic() - t_cert))
         if not cert.ok:
             self.rejected += 1
@@ -460,6 +489,7 @@ class _Runner:
         value = self.prep.objective.cost(cert.length_mm, cert.max_normal_force_mN_per_mm)
         assert value is not None  # certification fails a force plan without a force model
         sol = build_solution(
+            tissues=tissues,
             index=len(self.solutions),
             found_at_s=self.elapsed(),
             iteration=self.alg.iterations,

@@ -45,6 +45,8 @@ class MeshUpload:
     """For a label volume (role ``volume``): its label table (``label_table``), whether the
     table was explicit (``strict``) and its header summary (``source``). A volume is turned
     into surfaces by the preparation, which stores them beside it (attach_surfaces)."""
+    tissue: str | None = None
+    """The tissue named by a ``tissue`` structure's upload (None: its structure name)."""
 
 
 VOLUME_ROLE = "volume"
@@ -166,6 +168,8 @@ def _file_entry(u: MeshUpload) -> dict[str, Any]:
         entry["frame"] = u.frame
     if u.volume:
         entry.update(u.volume)
+    if u.tissue:
+        entry["tissue"] = u.tissue
     return entry
 
 
@@ -324,6 +328,7 @@ class AnatomyStore:
                     names,
                     frame=f.get("frame", "LPS"),
                     volume=volume,
+                    tissue=f.get("tissue"),
                 )
             )
         return out
