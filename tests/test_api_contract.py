@@ -18,8 +18,19 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.problems import PROBLEM_BASE
+from services.stores.embedded import EmbeddedRedis
 
 Doc = dict[str, Any]
+
+
+@pytest.fixture(scope="module")
+def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """This module's own Redis: jobs these tests submit must stay queued, and a worker that
+    another module started on the session's Redis would take them."""
+    server = EmbeddedRedis(tmp_path_factory.mktemp("contract-redis"))
+    server.start()
+    yield server.url
+    server.stop()
 
 
 @pytest.fixture
