@@ -43,9 +43,10 @@ browsers:
 demo: $(STAMP)
 	$(BIN)/capstan demo
 
-## Installs, lints (ruff + mypy) and runs the whole test suite (what CI runs through .ci/run).
+## Installs, lints (ruff + mypy) and runs the whole test suite, two test files at a time (what CI
+## runs through .ci/run).
 test: install browsers lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check .
