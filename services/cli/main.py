@@ -52,13 +52,30 @@ app = typer.Typer(
     no_args_is_help=True,
     rich_markup_mode=None,
     pretty_exceptions_enable=False,
-    add_completion=False,
+    add_completion=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
     help="Capstan: force-aware steerable-needle planning.",
 )
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from services.version import capstan_version
+
+        typer.echo(f"capstan {capstan_version()}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the version and exit.",
+    ),
+) -> None:
     """Capstan: force-aware steerable-needle planning."""
 
 

@@ -372,6 +372,9 @@ def plan_command(
         signal.signal(signal.SIGINT, previous)
     if out is not None:
         _write_atomic(out, outcome.model_dump_json() + "\n")
+    elif quiet:
+        # nothing else would show the result: the outcome goes to stdout, for a pipe
+        typer.echo(outcome.model_dump_json())
     if plots is not None:
         _write_plots(outcome, problem, anatomy, plots, log)
     log(f"{outcome.status}: {outcome.message}")
