@@ -30,11 +30,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from services.settings import Settings, get_settings
+
+if TYPE_CHECKING:
+    from services.stores.api_keys import ApiKeyRecord
 
 PLANNING_FACTORY = "api.planning_app:create_app"
 FITTING_FACTORY = "api.fitting_app:create_app"
@@ -356,8 +359,10 @@ class Stack:
             self._lock = None
 
     def ensure_bootstrap_key(self) -> Path | None:
-        """Embedded mode, first start: one admin key for tenant ``default``, written once to
-        a 0600 file in the data dir (never printed)."""
+        """Embedded mode: while no live admin key exists, one admin key for tenant
+        ``default``, written once to a 0600 file in the data dir (never printed). None when
+        a live admin key exists already but its file is gone (another start made it, or
+        ``capstan keys create --admin``): the caller says how to get one."""
         if self.embedded is None:
             return None
         import redis
@@ -368,8 +373,10 @@ class Stack:
         client = redis.Redis.from_url(self.redis_url, decode_responses=True)
         try:
             store = ApiKeyStore(client)
-            if path.exists() or store.list():
-                return path if path.exists() else None
+            if path.exists():
+                return path
+            if any("admin" in r.scopes and r.revoked_at is None for r in store.list()):
+                return None
             token, _ = store.create(self.settings.default_tenant, {"admin"}, label="bootstrap")
         finally:
             client.close()
@@ -432,6 +439,11 @@ def serve_command(
             key_file = stack.ensure_bootstrap_key()
             if key_file is not None:
                 _err(f"admin API key for tenant '{settings.default_tenant}': see {key_file}")
+            elif stack.embedded is not None:
+                _err(
+                    "an admin API key exists already (its key file is gone); "
+                    "`capstan keys create --admin --force` makes another"
+                )
             print(f"api: {stack.api_url}", flush=True)
             if stack.fitting_url:
                 print(f"fitting: {stack.fitting_url}", flush=True)
@@ -518,6 +530,7 @@ def demo_command(
     stack = Stack(settings, ap, fp, quiet=True)
     stop = threading.Event()
     code = 0
+    demo_key: ApiKeyRecord | None = None
     with _signals_to(stop):
         try:
             _err(
@@ -533,7 +546,7 @@ def demo_command(
             from services.stores.api_keys import ApiKeyStore
 
             rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
-            token, _ = ApiKeyStore(rc).create(
+            token, demo_key = ApiKeyStore(rc).create(
                 "demo", {"plans:read", "plans:write", "models:read"}, label="demo"
             )
             rc.close()
@@ -570,8 +583,26 @@ def demo_command(
             _err(f"Error: {exc}")
             code = 1
         finally:
+            _revoke_demo_key(stack, demo_key)
             stack.stop()
     raise typer.Exit(code)
+
+
+def _revoke_demo_key(stack: Stack, key: ApiKeyRecord | None) -> None:
+    """The demo's key is its own: revoked when the demo ends, however it ends, so no demo
+    leaves a live ``plans:write`` key behind."""
+    if key is None:
+        return
+    import redis
+
+    from services.stores.api_keys import ApiKeyStore
+
+    with contextlib.suppress(Exception):  # the stack may be down already: nothing to revoke
+        rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
+        try:
+            ApiKeyStore(rc).revoke(key.key_id)
+        finally:
+            rc.close()
 
 
 def register(app: typer.Typer) -> None:
