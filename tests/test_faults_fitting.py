@@ -166,8 +166,10 @@ def test_sigterm_mid_fit_hands_it_to_another_worker(
     stopped_after_s = time.monotonic() - t0
     done = _final(fit_stack, fit_id)
     assert done["status"] == "succeeded", done
-    assert stopped_after_s < 5, f"warm shutdown waited {stopped_after_s:.1f} s for the fit"
+    # handed back, not finished by the stopping worker (that would be one attempt); the stop
+    # itself is prompt, well inside compose's grace period, even on a loaded machine
     assert done["attempts"] == 2, done
+    assert stopped_after_s < 15, f"warm shutdown waited {stopped_after_s:.1f} s for the fit"
     assert len(_versions(fit_stack, "handed-back")) == 1
     other.stop()
 

@@ -14,6 +14,7 @@ import importlib
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -115,6 +116,16 @@ def _sse_frames(text: str) -> list[dict[str, str]]:
     return frames
 
 
+def _roles_item(models: Any) -> Any:
+    """The generated enum of an anatomy upload's roles (its name follows the schema's shape:
+    ``...RolesItem`` for a list, ``...RolesType0Item`` for an optional one)."""
+    found = [
+        getattr(models, n) for n in dir(models) if re.fullmatch(r"BodyCreateAnatomyRoles\w*Item", n)
+    ]
+    assert len(found) == 1, [n for n in dir(models) if n.startswith("BodyCreateAnatomy")]
+    return found[0]
+
+
 def test_generated_client_uploads_plans_streams_and_reads_the_best(
     generated: ModuleType, planning_service: Any, tenant: str, api_key: Callable[..., str]
 ) -> None:
@@ -128,7 +139,7 @@ def test_generated_client_uploads_plans_streams_and_reads_the_best(
         files=[
             types.File(payload=io.BytesIO(_sphere_stl((23, 20, 30), 4.0)), file_name="vessel.stl")
         ],
-        roles=[models.BodyCreateAnatomyRolesItem("obstacle")],
+        roles=[_roles_item(models)("obstacle")],
         structures=["vessel"],
     )
     created = _module("api.anatomies.create_anatomy").sync_detailed(client=client, body=body)

@@ -28,7 +28,12 @@ def _plan(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
 
 
 def _one_line_error(proc: subprocess.CompletedProcess[str]) -> str:
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    # a process that found no cached kernels says it compiled them (an info line, not an error)
+    lines = [
+        line
+        for line in proc.stderr.splitlines()
+        if line.strip() and not line.startswith("compiled planner kernels")
+    ]
     assert "Traceback" not in proc.stderr
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("Error: ")

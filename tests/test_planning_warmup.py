@@ -51,6 +51,7 @@ print(json.dumps({"compiled": compiled, "solutions": counts}))
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # compiles every kernel from an empty cache: minutes on 2 busy cores
 def test_no_kernel_compiles_inside_a_job_after_warmup(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "CAPSTAN_NUMBA_CACHE_BASE"}
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "empty-cache")
