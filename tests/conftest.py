@@ -240,9 +240,10 @@ def wait_worker(
     redis_url: str, proc: ServiceProc, queues: tuple[str, ...], timeout_s: float, known: set[str]
 ) -> str:
     from services.stores.keys import get_keys
+    from services.stores.redis_conn import sync_client
     from services.stores.workers import live_workers
 
-    client = redis.Redis.from_url(redis_url, decode_responses=True)
+    client = sync_client(redis_url, decode_responses=True)
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:

@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 
 from kombu.transport import redis as kombu_redis
 
-from services.stores.redis_conn import is_storage_full
+from services.stores.redis_conn import celery_broker, is_storage_full
 
 T = TypeVar("T")
 
@@ -91,9 +91,28 @@ class Channel(kombu_redis.Channel):
 
 
 class Transport(kombu_redis.Transport):
-    """``broker_transport`` of the Celery app (worker/celery_app.py)."""
+    """``broker_transport`` of the Celery app (worker/celery_app.py) on a single Redis."""
 
     Channel = Channel
 
 
+class SentinelChannel(kombu_redis.SentinelChannel):
+    QoS = QoS
+
+
+class SentinelTransport(kombu_redis.SentinelTransport):
+    """``broker_transport`` when ``REDIS_URL`` names a Sentinel set: kombu's Sentinel
+    transport (it asks the sentinels for the primary on every reconnect) with the same
+    bookkeeping writes that wait out a full Redis."""
+
+    Channel = SentinelChannel
+
+
 TRANSPORT = f"{__name__}:Transport"
+SENTINEL_TRANSPORT = f"{__name__}:SentinelTransport"
+
+
+def broker_config(redis_url: str) -> tuple[str, str, dict[str, Any]]:
+    """``(broker_url, broker_transport, extra transport options)`` for ``REDIS_URL``."""
+    url, options = celery_broker(redis_url)
+    return url, (SENTINEL_TRANSPORT if options else TRANSPORT), options

@@ -26,7 +26,7 @@ from services.settings import get_settings
 from services.stores import workers as worker_store
 from services.stores.keys import get_keys
 from worker import metrics as worker_metrics
-from worker.broker import TRANSPORT
+from worker.broker import broker_config
 
 PLANNING_QUEUE = "planning"
 UNENQUEUED_GRACE_S = 30.0
@@ -69,12 +69,13 @@ def make_celery() -> Celery:
     s = get_settings()
     app = Celery("capstan", include=_includes())
     longest_s = max(s.max_time_limit_s, s.fitting_max_time_s)
+    broker_url, transport, sentinel_options = broker_config(s.redis_url or _UNSET_BROKER)
     app.conf.update(
-        broker_url=s.redis_url or _UNSET_BROKER,
+        broker_url=broker_url,
         # kombu's Redis transport whose bookkeeping writes wait out a full Redis
         # (worker/broker.py); any other Redis error in the consumer restarts the consumer
         # instead of ending the worker.
-        broker_transport=TRANSPORT,
+        broker_transport=transport,
         broker_channel_error_retry=True,
         result_backend=None,
         task_ignore_result=True,
@@ -103,6 +104,7 @@ def make_celery() -> Celery:
             "socket_timeout": s.redis_socket_timeout_s,
             "socket_connect_timeout": s.redis_socket_timeout_s,
             "retry_on_timeout": True,
+            **sentinel_options,
         },
         worker_hijack_root_logger=False,
         worker_send_task_events=False,
@@ -123,10 +125,15 @@ def ensure_broker() -> None:
     test-suite, a CLI that sets REDIS_URL late) would otherwise publish to the old broker.
     Call before ``apply_async`` from API code; cheap when nothing changed.
     """
-    url = get_settings().redis_url or _UNSET_BROKER
+    url, transport, sentinel_options = broker_config(get_settings().redis_url or _UNSET_BROKER)
     if celery_app.conf.broker_url == url:
         return
     celery_app.conf.broker_url = url
+    celery_app.conf.broker_transport = transport
+    options = dict(celery_app.conf.broker_transport_options or {})
+    options.pop("master_name", None)
+    options.pop("sentinel_kwargs", None)
+    celery_app.conf.broker_transport_options = {**options, **sentinel_options}
     pool = celery_app._pool
     if pool is not None:
         with contextlib.suppress(Exception):
@@ -187,8 +194,10 @@ def worker_redis(binary: bool = False) -> Any:
         from redis.backoff import ExponentialBackoff
         from redis.retry import Retry
 
+        from services.stores.redis_conn import sync_client
+
         s = get_settings()
-        client = redis.Redis.from_url(
+        client = sync_client(
             s.redis_url or _UNSET_BROKER,
             decode_responses=not binary,
             socket_timeout=s.redis_socket_timeout_s,

@@ -23,6 +23,7 @@ from services.settings import ALL_SCOPES, get_settings
 from services.stores import audit
 from services.stores.api_keys import ApiKeyError, ApiKeyStore, parse_token
 from services.stores.keys import get_keys, is_valid_id
+from services.stores.redis_conn import sync_client
 
 EXIT_NOT_FOUND = 1
 EXIT_BAD_INPUT = 2
@@ -51,7 +52,7 @@ def _client() -> redis.Redis:
             "REDIS_URL is not set; export the URL of the service's Redis (with `capstan serve`, "
             "the `redis:` line it prints on stderr)"
         )
-    client = redis.Redis.from_url(url, decode_responses=True, socket_connect_timeout=5)
+    client = sync_client(url, decode_responses=True, socket_connect_timeout=5)
     try:
         client.ping()
     except redis.RedisError as exc:

@@ -278,12 +278,11 @@ class Stack:
         raise StackError(f"{child.name} did not become healthy")
 
     def _wait_worker(self, worker: Child, deadline: float) -> None:
-        import redis
-
         from services.stores.keys import get_keys
+        from services.stores.redis_conn import sync_client
         from services.stores.workers import live_workers
 
-        client = redis.Redis.from_url(self.redis_url, decode_responses=True)
+        client = sync_client(self.redis_url, decode_responses=True)
         try:
             while time.monotonic() < deadline:
                 self._check_alive()
@@ -365,12 +364,11 @@ class Stack:
         ``capstan keys create --admin``): the caller says how to get one."""
         if self.embedded is None:
             return None
-        import redis
-
         from services.stores.api_keys import ApiKeyStore
+        from services.stores.redis_conn import sync_client
 
         path = self.settings.data_dir / BOOTSTRAP_KEY_FILE
-        client = redis.Redis.from_url(self.redis_url, decode_responses=True)
+        client = sync_client(self.redis_url, decode_responses=True)
         try:
             store = ApiKeyStore(client)
             if path.exists():
@@ -541,11 +539,10 @@ def demo_command(
             print(f"api: {stack.api_url}", flush=True)
             if stack.fitting_url:
                 print(f"fitting: {stack.fitting_url}", flush=True)
-            import redis
-
             from services.stores.api_keys import ApiKeyStore
+            from services.stores.redis_conn import sync_client
 
-            rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
+            rc = sync_client(stack.redis_url, decode_responses=True)
             token, demo_key = ApiKeyStore(rc).create(
                 "demo", {"plans:read", "plans:write", "models:read"}, label="demo"
             )
@@ -593,12 +590,11 @@ def _revoke_demo_key(stack: Stack, key: ApiKeyRecord | None) -> None:
     leaves a live ``plans:write`` key behind."""
     if key is None:
         return
-    import redis
-
     from services.stores.api_keys import ApiKeyStore
+    from services.stores.redis_conn import sync_client
 
     with contextlib.suppress(Exception):  # the stack may be down already: nothing to revoke
-        rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
+        rc = sync_client(stack.redis_url, decode_responses=True)
         try:
             ApiKeyStore(rc).revoke(key.key_id)
         finally:

@@ -28,8 +28,10 @@ ALL_SCOPES = "plans:read,plans:write,anatomies:write,models:read,models:write"
 
 
 def make_key(url: str, tenant: str, scopes: str = ALL_SCOPES, prefix: str = "capstan") -> str:
-    """A real API key stored (hashed) in the Redis at ``url``."""
-    client = redis.Redis.from_url(url, decode_responses=True)
+    """A real API key stored (hashed) in the Redis at ``url`` (a server or a Sentinel set)."""
+    from services.stores.redis_conn import sync_client
+
+    client = sync_client(url, decode_responses=True)
     try:
         token, _ = ApiKeyStore(client, RedisKeys(prefix)).create(tenant, set(scopes.split(",")))
     finally:
