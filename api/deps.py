@@ -16,6 +16,7 @@ from services.settings import Settings
 from services.stores.anatomies import AnatomyStore
 from services.stores.keys import RedisKeys
 from services.stores.plans import PlanStore
+from services.stores.redis_conn import ReplicaWait
 
 T = TypeVar("T")
 
@@ -46,7 +47,13 @@ def app_state_store(request: Request, name: str, make: Callable[[], T]) -> T:
 
 def plan_store(request: Request) -> PlanStore:
     return app_state_store(
-        request, "plan_store", lambda: PlanStore(request.app.state.redis, keys_of(request))
+        request,
+        "plan_store",
+        lambda: PlanStore(
+            request.app.state.redis,
+            keys_of(request),
+            ReplicaWait.from_settings(request.app.state.settings),
+        ),
     )
 
 

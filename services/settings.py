@@ -46,6 +46,19 @@ class Settings(BaseSettings):
         "to redis_socket_timeout_s) for a free one instead of opening more. Event streams hold "
         "none while idle, so this does not grow with open streams",
     )
+    redis_wait_replicas: int = Field(
+        default=0,
+        ge=0,
+        description="Replicas that must acknowledge a job's acceptance and a parameter set's "
+        "creation (Redis WAIT) before the API answers; 0 = no wait. With a Sentinel set "
+        "(docs/operations.md), 1 keeps those writes through a failover",
+    )
+    redis_wait_timeout_ms: int = Field(
+        default=1000,
+        ge=1,
+        description="How long such a write waits for its replicas; past it the answer goes "
+        "out anyway (the write is on the primary) and a warning is logged",
+    )
     key_prefix: str = Field(default="capstan", pattern=r"^[A-Za-z0-9_.-]+$")
 
     # --- Local files -----------------------------------------------------------------------

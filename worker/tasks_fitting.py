@@ -21,6 +21,7 @@ from services.stores.datasets import DatasetStore, FitJobStore
 from services.stores.keys import get_keys
 from services.stores.leases import LeaseKeeper
 from services.stores.parameter_sets import ParameterSetRegistry
+from services.stores.redis_conn import ReplicaWait
 from worker import metrics
 from worker.celery_app import (
     FITTING_QUEUE,
@@ -71,7 +72,7 @@ def run_fit(tenant: str, job_id: str) -> str:
             job_id,
             jobs=jobs,
             datasets=DatasetStore(client, keys),
-            registry=ParameterSetRegistry(client, keys),
+            registry=ParameterSetRegistry(client, keys, ReplicaWait.from_settings(s)),
             max_attempts=s.max_job_attempts,
             max_time_limit_s=s.fitting_max_time_s,
             should_drain=lambda: bool(client.exists(drain_key)),

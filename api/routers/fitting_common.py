@@ -15,6 +15,7 @@ from services.stores.parameter_sets import (
     RecordIntegrityError,
     RegistryError,
 )
+from services.stores.redis_conn import ReplicaWait
 
 READ = "models:read"
 WRITE = "models:write"
@@ -24,7 +25,11 @@ def registry(request: Request) -> ParameterSetRegistry:
     return app_state_store(
         request,
         "pset_registry",
-        lambda: ParameterSetRegistry(request.app.state.redis, keys_of(request)),
+        lambda: ParameterSetRegistry(
+            request.app.state.redis,
+            keys_of(request),
+            ReplicaWait.from_settings(request.app.state.settings),
+        ),
     )
 
 

@@ -43,6 +43,7 @@ from services.forcemodel.presets import PRESETS
 from services.forcemodel.tissues import DEFAULT_TISSUE, TissueTable, is_valid_tissue_name
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, is_valid_name, new_id
 from services.stores.pagination import MAX_LIST_INDEX
+from services.stores.redis_conn import ReplicaWait, run_script
 
 LITERATURE_REFERENCE = (
     "Bentley, Rucker, Reddy, Salzman, Kuntz: Safer Motion Planning of Steerable Needles via a "
@@ -307,9 +308,15 @@ return {'OK', ''}
 class ParameterSetRegistry:
     """Registry bound to one Redis client (sync, ``decode_responses=True``)."""
 
-    def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
+    def __init__(
+        self,
+        client: redis.Redis,
+        keys: RedisKeys | None = None,
+        replica_wait: ReplicaWait | None = None,
+    ) -> None:
         self.r = client
         self.k = keys or get_keys()
+        self.replica_wait = replica_wait  # WAIT after a version's creation
         self._create = client.register_script(_CREATE_LUA)
         self._alias = client.register_script(_ALIAS_LUA)
         self._deprecate = client.register_script(_DEPRECATE_LUA)
@@ -495,16 +502,13 @@ class ParameterSetRegistry:
                     **tissue_json,
                 }
             )
-            status, value = self._create(
-                keys=keys,
-                args=[
-                    version,
-                    pset_id,
-                    body,
-                    _sha256(body),
-                    name,
-                    "1" if idempotency_token else "0",
-                ],
+            status, value = run_script(
+                self.r,
+                self._create,
+                keys,
+                [version, pset_id, body, _sha256(body), name, "1" if idempotency_token else "0"],
+                self.replica_wait,
+                f"parameter set {pset_id}",
             )
             if status == "OK":
                 return self._decode(tenant, body, _sha256(body), None)

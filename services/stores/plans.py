@@ -28,6 +28,7 @@ from services.settings import Settings
 from services.stores.keys import RedisKeys, get_keys, is_valid_id, is_valid_tenant
 from services.stores.leases import LeasedKind, holder_id, lapsed_here, reap_lapsed, reap_unsent
 from services.stores.pagination import index_member, member_id
+from services.stores.redis_conn import ReplicaWait, run_script
 
 TERMINAL = ("succeeded", "no_solution", "failed", "cancelled")
 STATUSES = ("queued", "running", *TERMINAL)
@@ -457,9 +458,15 @@ class StartResult:
 class PlanStore:
     """Sync store (workers, and the API through its thread pool for writes)."""
 
-    def __init__(self, client: redis.Redis, keys: RedisKeys | None = None) -> None:
+    def __init__(
+        self,
+        client: redis.Redis,
+        keys: RedisKeys | None = None,
+        replica_wait: ReplicaWait | None = None,
+    ) -> None:
         self.r = client
         self.k = keys or get_keys()
+        self.replica_wait = replica_wait  # WAIT after a job's acceptance
         self._submit = client.register_script(_SUBMIT)
         self._start = client.register_script(_START)
         self._add = client.register_script(_ADD_SOLUTION)
@@ -527,8 +534,10 @@ class PlanStore:
         for name, value in fields.items():
             flat += [name, value]
         idem_key = k.idempotency(tenant, idempotency_key_sha256) if idempotency_key_sha256 else ""
-        res = self._submit(
-            keys=[
+        res = run_script(
+            self.r,
+            self._submit,
+            [
                 k.plan(tenant, plan_id),
                 k.plan_events(tenant, plan_id),
                 k.plan_index(tenant),
@@ -539,7 +548,7 @@ class PlanStore:
                 k.unenqueued_plans(),
                 k.plan_tenants(),
             ],
-            args=[
+            [
                 plan_id,
                 fields["index_member"],
                 str(max_active),
@@ -551,6 +560,8 @@ class PlanStore:
                 str(len(fields)),
                 *flat,
             ],
+            self.replica_wait,
+            f"accepted job {plan_id}",
         )
         outcome, detail = res[0], res[1]
         if outcome == "idem":
