@@ -76,6 +76,31 @@ def test_celery_broker_of_a_sentinel_url_uses_kombus_sentinel_form() -> None:
     assert conn.password == "pw" and conn.virtual_host == "2"
 
 
+def test_replica_wait_without_replicas_still_answers_and_warns(
+    redis_client: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A lone server (the session's Redis) never confirms: the job is still accepted, stored
+    once, and the warning says it was not confirmed."""
+    import json
+
+    from services.stores.keys import RedisKeys, new_id
+    from services.stores.plans import PlanStore
+
+    keys = RedisKeys(f"waitprobe{os.getpid()}")  # a prefix no worker of the session serves
+    store = PlanStore(redis_client, keys, ReplicaWait(1, 50))
+    plan_id = new_id("plan")
+    with caplog.at_level(logging.WARNING, logger="capstan.stores.redis"):
+        res = store.submit(
+            "t", plan_id, problem_json=json.dumps(sphere_scene("length")), objective="length",
+            time_limit_s=1.0, body_sha256="0" * 64, anatomy_id=None, parameter_set=None,
+            max_active=10, idempotency_key_sha256=None, idempotency_ttl_s=60,
+        )  # fmt: skip
+    assert res.outcome == "ok"
+    assert redis_client.hget(keys.plan("t", plan_id), "status") == "queued"
+    assert f"accepted job {plan_id}: 0 of 1 replica(s) confirmed within 50 ms" in caplog.text
+    redis_client.delete(*redis_client.keys(f"{keys.p}:*"))
+
+
 @dataclass
 class Stack:
     cluster: SentinelCluster
