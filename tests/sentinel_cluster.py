@@ -114,21 +114,6 @@ class SentinelCluster:
         )
         return int(port)
 
-    def failover(self, timeout_s: float = 30.0) -> int:
-        """Ask a sentinel to promote the replica; returns the new primary's port once the
-        sentinels report it and it accepts writes."""
-        old = self.primary_port()
-        self.client(self.sentinel_ports[0]).execute_command("SENTINEL", "FAILOVER", MASTER_NAME)
-        _wait(
-            lambda: (
-                self.primary_port() != old
-                and self.client(self.primary_port()).info("replication")["role"] == "master"
-            ),
-            timeout_s,
-            "failover to finish",
-        )
-        return self.primary_port()
-
     def stop(self) -> None:
         for p in reversed(self.procs):
             if p.poll() is None:
