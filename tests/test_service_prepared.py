@@ -107,7 +107,11 @@ def test_second_worker_plans_from_the_stored_preparation_and_delete_removes_it(
         assert "stored preparation loaded" in st["message"], st["message"]
         # loaded, not rebuilt: B's local copy is byte for byte the shared one
         (local,) = _local_files(dir_b)
-        manifest_field = next(f for f in client.hkeys(shared) if f.endswith(b":manifest"))
+        manifest_field = next(
+            f
+            for f in client.hkeys(shared)
+            if f.endswith(b":manifest") and not f.startswith(b"containment-")
+        )
         manifest = json.loads(client.hget(shared, manifest_field))
         assert local.stat().st_size == manifest["bytes"]
         assert worker_b.alive()

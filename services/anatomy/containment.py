@@ -10,10 +10,16 @@ those labels, and an insertion point there is usable when one of them is the ent
 (the needle starts in the structure it leaves). :class:`ContainmentCache` keeps the
 parsed triangles per anatomy content hash (immutable), so an API process parses each anatomy
 once rather than per request.
+
+The index is also an artefact of its own (:meth:`ContainmentIndex.to_bytes`): the worker that
+prepares an anatomy writes it beside the prepared anatomy, so the API reads a few arrays
+instead of parsing every mesh on the plan request.
 """
 
 from __future__ import annotations
 
+import io
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -24,7 +30,13 @@ import numpy as np
 from services.anatomy.ingest import Anatomy, Role
 from services.anatomy.kernels import FloatArray, winding_number
 
-__all__ = ["ContainmentCache", "ContainmentIndex"]
+__all__ = ["ContainmentCache", "ContainmentFormatError", "ContainmentIndex"]
+
+_FORMAT = "capstan-containment/1"
+
+
+class ContainmentFormatError(ValueError):
+    """Bytes that are not a containment artefact of this format (damaged, or another one)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +83,48 @@ class ContainmentIndex:
                     )
                 )
         return ContainmentIndex(closed)
+
+    def to_bytes(self) -> bytes:
+        """An uncompressed npz: the parts' names, roles and labels as JSON, one float32
+        triangle array per part (mesh files carry float32 or are read into float64 from text
+        with far fewer digits than float32 keeps at anatomical scales). No pickled objects."""
+        meta = {
+            "format": _FORMAT,
+            "parts": [
+                {"name": p.name, "structure": p.structure, "role": p.role, "labels": p.labels}
+                for p in self.parts
+            ],
+        }
+        arrays: dict[str, np.ndarray] = {
+            f"t{i}": p.triangles.astype(np.float32) for i, p in enumerate(self.parts)
+        }
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        return buf.getvalue()
+
+    @staticmethod
+    def from_bytes(data: bytes) -> ContainmentIndex:
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                meta = json.loads(npz["meta"].tobytes())
+                if meta.get("format") != _FORMAT:
+                    raise ContainmentFormatError(f"not {_FORMAT}: {meta.get('format')!r}")
+                parts = [
+                    _ClosedPart(
+                        m["name"],
+                        m["structure"],
+                        m["role"],
+                        np.ascontiguousarray(npz[f"t{i}"], dtype=np.float64),
+                        tuple(m["labels"]),
+                    )
+                    for i, m in enumerate(meta["parts"])
+                ]
+        except ContainmentFormatError:
+            raise
+        except Exception as exc:  # zip, JSON or key errors of a damaged copy
+            raise ContainmentFormatError(f"unreadable containment artefact: {exc}") from None
+        return ContainmentIndex(parts)
 
     @property
     def triangle_count(self) -> int:
@@ -141,6 +195,20 @@ class ContainmentCache:
         self._loading: dict[str, threading.Lock] = {}
 
     def get(self, content_hash: str, load: Callable[[], Anatomy]) -> ContainmentIndex:
+        """The index of the anatomy ``load`` parses (checked against ``content_hash``)."""
+
+        def build() -> ContainmentIndex:
+            anatomy = load()
+            if anatomy.content_hash != content_hash:
+                raise RuntimeError("stored mesh bytes do not match the anatomy's content hash")
+            return ContainmentIndex.from_anatomy(anatomy)
+
+        return self.get_index(content_hash, build)
+
+    def get_index(
+        self, content_hash: str, load: Callable[[], ContainmentIndex]
+    ) -> ContainmentIndex:
+        """The cached index, else ``load()`` once (concurrent callers wait for it)."""
         with self._lock:
             hit = self._items.get(content_hash)
             if hit is not None:
@@ -152,10 +220,7 @@ class ContainmentCache:
                 hit = self._items.get(content_hash)
             if hit is not None:
                 return hit
-            anatomy = load()
-            if anatomy.content_hash != content_hash:
-                raise RuntimeError("stored mesh bytes do not match the anatomy's content hash")
-            index = ContainmentIndex.from_anatomy(anatomy)
+            index = load()
             with self._lock:
                 self._items[content_hash] = index
                 self._items.move_to_end(content_hash)

@@ -143,7 +143,8 @@ class RedisKeys:
         return f"{self.anatomy(tenant, anatomy_id)}:mesh:{int(index)}"
 
     def anatomy_prepared(self, tenant: str, anatomy_id: str) -> str:
-        """Hash: the prepared anatomy in chunks, ``{params}:c{i}`` and ``{params}:manifest``
+        """Hash: the prepared anatomy in chunks, ``{params}:c{i}`` and ``{params}:manifest``,
+        and its containment artefact as ``containment-{content hash}:c{i}`` / ``:manifest``
         (services.stores.prepared). Also built as ``<anatomy key> .. ':prepared'`` in the
         anatomy's delete script."""
         return f"{self.anatomy(tenant, anatomy_id)}:prepared"

@@ -37,7 +37,7 @@ from services.anatomy.prepared import (
 )
 from services.stores.keys import RedisKeys, get_keys
 
-__all__ = ["CHUNK_BYTES", "LocalPreparedCache", "PreparedStore", "owner_of"]
+__all__ = ["CHUNK_BYTES", "LocalPreparedCache", "PreparedStore", "containment_key", "owner_of"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,12 @@ _SUFFIX = ".prep.npz"
 def owner_of(tenant: str, anatomy_id: str) -> str:
     """Local cache owner name of a stored anatomy (both parts are validated key components)."""
     return f"{tenant}.{anatomy_id}"
+
+
+def containment_key(content_hash: str) -> str:
+    """Field prefix of an anatomy's containment artefact (services/anatomy/containment.py) in
+    its prepared hash: it depends on the meshes only, not on the preparation parameters."""
+    return f"containment-{content_hash}"
 
 
 class LocalPreparedCache:
@@ -165,14 +171,17 @@ class PreparedStore:
 
     def put(self, tenant: str, anatomy_id: str, params_key: str, data: bytes) -> None:
         """Chunks first, the manifest last: a reader never sees a partial copy."""
+        self._put_shared(tenant, anatomy_id, params_key, data)
+        if self.local is not None:
+            self.local.put(owner_of(tenant, anatomy_id), params_key, data)
+
+    def _put_shared(self, tenant: str, anatomy_id: str, prefix: str, data: bytes) -> None:
         key = self._hash_key(tenant, anatomy_id)
         chunks = [data[i : i + CHUNK_BYTES] for i in range(0, len(data), CHUNK_BYTES)] or [b""]
         for i, chunk in enumerate(chunks):
-            self.rb.hset(key, f"{params_key}:c{i}", chunk)
+            self.rb.hset(key, f"{prefix}:c{i}", chunk)
         manifest = {"chunks": len(chunks), "bytes": len(data), "crc32": zlib.crc32(data)}
-        self.rb.hset(key, f"{params_key}:manifest", json.dumps(manifest).encode())
-        if self.local is not None:
-            self.local.put(owner_of(tenant, anatomy_id), params_key, data)
+        self.rb.hset(key, f"{prefix}:manifest", json.dumps(manifest).encode())
 
     def _get_shared(self, tenant: str, anatomy_id: str, params_key: str) -> bytes | None:
         key = self._hash_key(tenant, anatomy_id)
@@ -212,6 +221,16 @@ class PreparedStore:
                 target=self.local.put, args=(owner, params_key, data), daemon=True
             ).start()
         return prepared
+
+    def put_containment(self, tenant: str, anatomy_id: str, content_hash: str, data: bytes) -> None:
+        """The containment artefact, in the shared hash only: the API reads it once per
+        process and content hash, and an API machine keeps no disk cache."""
+        self._put_shared(tenant, anatomy_id, containment_key(content_hash), data)
+
+    def get_containment(self, tenant: str, anatomy_id: str, content_hash: str) -> bytes | None:
+        """The artefact's bytes; None when it was never written (an anatomy prepared by an
+        older version) or its copy is damaged."""
+        return self._get_shared(tenant, anatomy_id, containment_key(content_hash))
 
     def delete(self, tenant: str, anatomy_id: str) -> None:
         """Shared and local copies (the anatomy's delete script also drops the shared hash)."""
