@@ -165,6 +165,30 @@ class Settings(BaseSettings):
         "(shared in proportion to their size; exceeded only to stay within half a voxel)",
     )
     max_time_limit_s: float = Field(default=600.0, gt=0, description="cap on a job's time_limit_s")
+    max_spheres: int = Field(
+        default=5000,
+        ge=1,
+        description="inline spheres per plan (422 past it): their arrays are built for every "
+        "job before its time limit starts, and the problem is stored with the plan",
+    )
+    preparation_budget_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="longest a planning job may spend loading its anatomy and building its "
+        "scene (sphere arrays, mesh fields) before the search; past it the job fails",
+    )
+    mesh_parse_concurrency: int = Field(
+        default=1,
+        ge=1,
+        description="mesh files an API process parses at once (each takes about ten times "
+        "its size in memory while parsed)",
+    )
+    mesh_parse_queue: int = Field(
+        default=16,
+        ge=0,
+        description="uploads waiting for a parse slot per API process; past it 503 with "
+        "Retry-After",
+    )
     max_queued_jobs_per_tenant: int = Field(default=200, ge=1)
     idempotency_ttl_s: int = Field(default=24 * 3600, ge=60)
 
@@ -213,6 +237,12 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"CAPSTAN_VISIBILITY_TIMEOUT_S={self.visibility_timeout_s} must exceed the longest "
                 f"job incl. backstops ({longest_s:.0f} s)"
+            )
+        if self.preparation_budget_s >= self.task_soft_margin_s:
+            raise ValueError(
+                f"CAPSTAN_PREPARATION_BUDGET_S={self.preparation_budget_s:g} must be below "
+                f"CAPSTAN_TASK_SOFT_MARGIN_S={self.task_soft_margin_s:g}: the job ends itself "
+                "before the worker's backstop stops it"
             )
         if self.page_limit_default > self.page_limit_max:
             raise ValueError("CAPSTAN_PAGE_LIMIT_DEFAULT must not exceed CAPSTAN_PAGE_LIMIT_MAX")

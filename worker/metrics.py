@@ -127,6 +127,7 @@ JOB_KINDS = ("plan", "fit")
 FAILURE_REASONS: dict[str, tuple[str, ...]] = {
     "plan": (
         "invalid_problem",
+        "preparation_overrun",
         "time_limit_backstop",
         "anatomy_missing",
         "internal_error",

@@ -114,9 +114,19 @@ def _build_and_store(
 
     prepared = prepare_anatomy(anatomy, preparation_parameters())
     store.put(tenant, anatomy_id, key, to_bytes(prepared))
+    _store_containment(store, tenant, anatomy_id, anatomy)
     if AnatomyStore(worker_redis(), worker_redis(binary=True)).get(tenant, anatomy_id) is None:
         store.delete(tenant, anatomy_id)  # deleted meanwhile: keep nothing of it
     return prepared
+
+
+def _store_containment(store: PreparedStore, tenant: str, anatomy_id: str, anatomy: Any) -> None:
+    """The closed parts' triangles for the API's submit-time containment pre-check, so that no
+    API process parses the meshes of an anatomy (services/anatomy/containment.py)."""
+    from services.anatomy.containment import ContainmentIndex
+
+    index = ContainmentIndex.from_anatomy(anatomy)
+    store.put_containment(tenant, anatomy_id, anatomy.content_hash, index.to_bytes())
 
 
 @celery_app.task(name=PREPARE_ANATOMY, acks_late=True, reject_on_worker_lost=True)
@@ -179,6 +189,7 @@ def _prepare(
         prepared = prepare(anatomy, params)
         data = to_bytes(prepared)
         fields.put(tenant, anatomy_id, params.key(anatomy.content_hash), data)
+        _store_containment(fields, tenant, anatomy_id, anatomy)
     except (MeshValidationError, VolumeError) as exc:
         metrics.failed("anatomy_preparation", "mesh_invalid")
         store.finish_preparation(tenant, anatomy_id, attempt, "failed", error=exc.message)
@@ -401,7 +412,11 @@ class PlanJob:
                 metrics.failed("plan", self.failure_reason or "planner_failed")
 
     def _run(self) -> str:
-        from services.planning.anytime import InvalidProblemError, run_anytime
+        from services.planning.anytime import (
+            InvalidProblemError,
+            PreparationOverrunError,
+            run_anytime,
+        )
 
         plan = self.store.get(self.tenant, self.plan_id)
         if plan is None:
@@ -453,10 +468,15 @@ class PlanJob:
             problem = problem.model_copy(update={"time_limit_s": remaining_s})
             anatomy = prepared = certifier = None
             loaded = ""
+            budget_s = self.settings.preparation_budget_s
             if plan.anatomy_id:
                 t_load = time.monotonic()
                 anatomy, prepared, certifier, source = load_geometry(self.tenant, plan.anatomy_id)
-                loaded = f"; {source} preparation loaded in {time.monotonic() - t_load:.2f} s"
+                load_s = time.monotonic() - t_load
+                loaded = f"; {source} preparation loaded in {load_s:.2f} s"
+                if load_s > budget_s:
+                    raise PreparationOverrunError("loading the anatomy", load_s, budget_s)
+                budget_s -= load_s
             outcome = run_anytime(
                 problem,
                 anatomy,
@@ -467,7 +487,15 @@ class PlanJob:
                 prepared=prepared,
                 certifier=certifier,
                 incumbent=self._stored_best(),
+                preparation_budget_s=budget_s,
             )
+        except PreparationOverrunError as exc:
+            self.failure_reason = "preparation_overrun"
+            finish(
+                "failed",
+                f"{exc.message} (CAPSTAN_PREPARATION_BUDGET_S); solutions found so far are kept",
+            )
+            return "failed"
         except InvalidProblemError as exc:
             self.failure_reason = "invalid_problem"
             finish("failed", f"the problem cannot be planned: {exc.message}")

@@ -15,6 +15,7 @@ from pydantic import BaseModel, Field, ValidationError
 from api.auth import Principal, audit_write, require
 from api.deps import anatomy_store, in_thread, settings_of
 from api.idempotency import key_sha256, replayed_id
+from api.parse_gate import parse_gate_of
 from api.problems import ProblemError, problem_responses
 from api.response_headers import header_responses
 from schemas.planning import MeshRef
@@ -530,32 +531,35 @@ async def create_anatomy(
         )
     names = _parse_label_names(label_names, len(files))
     tissue_names = _parse_tissues(tissues, len(files))
-    uploads = []
-    for f, role, structure, labels, tissue in zip(
-        files, roles, structures, names, tissue_names, strict=True
-    ):
-        data = await f.read()
-        uploads.append(
-            MeshUpload(
-                data,
-                f.filename or "",
-                role,
-                structure.strip(),
-                labels,
-                frame=frame or "LPS",
-                tissue=tissue,
+    # The files stay in the request's spooled temporary files until this request may parse.
+    async with parse_gate_of(request).slot():
+        uploads = []
+        for f, role, structure, labels, tissue in zip(
+            files, roles, structures, names, tissue_names, strict=True
+        ):
+            data = await f.read()
+            await f.close()  # the spooled copy is no longer needed
+            uploads.append(
+                MeshUpload(
+                    data,
+                    f.filename or "",
+                    role,
+                    structure.strip(),
+                    labels,
+                    frame=frame or "LPS",
+                    tissue=tissue,
+                )
             )
+        body_sha = await in_thread(_upload_sha256, uploads, name)
+        store = anatomy_store(request)
+        idem_sha = key_sha256(idempotency_key)
+        tenant = principal.tenant
+        if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
+            return await _replay(request, response, tenant, existing, body_sha)  # nothing parsed
+        meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
+        return await _store_and_enqueue(
+            request, response, principal, uploads, meta, content_hash, name, body_sha, idem_sha
         )
-    body_sha = await in_thread(_upload_sha256, uploads, name)
-    store = anatomy_store(request)
-    idem_sha = key_sha256(idempotency_key)
-    tenant = principal.tenant
-    if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
-        return await _replay(request, response, tenant, existing, body_sha)  # nothing parsed
-    meta, content_hash = await in_thread(_ingest, uploads, s.max_triangles_per_anatomy)
-    return await _store_and_enqueue(
-        request, response, principal, uploads, meta, content_hash, name, body_sha, idem_sha
-    )
 
 
 def _field_problem(loc: str, message: str) -> ProblemError:
@@ -601,20 +605,22 @@ async def _create_from_volume(
             )
     fmt = kinds[0]
     assert fmt is not None
-    data = await files[0].read()
-    entry, content_hash = await in_thread(
-        _check_volume, data, fmt, label_table, frame, s.max_volume_voxels
-    )
-    uploads = [MeshUpload(data, f"volume.{fmt}", VOLUME_ROLE, "", None, volume=entry)]
-    body_sha = await in_thread(_upload_sha256, uploads, name)
-    store = anatomy_store(request)
-    idem_sha = key_sha256(idempotency_key)
-    tenant = principal.tenant
-    if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
-        return await _replay(request, response, tenant, existing, body_sha)
-    return await _store_and_enqueue(
-        request, response, principal, uploads, [], content_hash, name, body_sha, idem_sha
-    )
+    async with parse_gate_of(request).slot():  # a volume's header is read under the gate too
+        data = await files[0].read()
+        await files[0].close()
+        entry, content_hash = await in_thread(
+            _check_volume, data, fmt, label_table, frame, s.max_volume_voxels
+        )
+        uploads = [MeshUpload(data, f"volume.{fmt}", VOLUME_ROLE, "", None, volume=entry)]
+        body_sha = await in_thread(_upload_sha256, uploads, name)
+        store = anatomy_store(request)
+        idem_sha = key_sha256(idempotency_key)
+        tenant = principal.tenant
+        if idem_sha and (existing := await in_thread(store.idempotent, tenant, idem_sha)):
+            return await _replay(request, response, tenant, existing, body_sha)
+        return await _store_and_enqueue(
+            request, response, principal, uploads, [], content_hash, name, body_sha, idem_sha
+        )
 
 
 async def _store_and_enqueue(

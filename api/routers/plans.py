@@ -33,6 +33,7 @@ from api.deps import (
 from api.event_hub import Entry, EventHub, StreamSlots, entry_order
 from api.idempotency import key_sha256, replayed_id
 from api.negotiation import accepts, choose_media_type
+from api.parse_gate import parse_gate_of
 from api.problems import ProblemError, field_errors, is_outage, problem_responses
 from api.response_headers import header_responses
 from schemas.jobs import JobError, job_error, rfc3339
@@ -278,9 +279,15 @@ def _canonical_sha256(body: PlanRequest) -> str:
 
 
 def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> ContainmentIndex | None:
-    """The stored anatomy's closed parts, parsed once per content hash in this process; None
-    when it is unknown or not ready (the submit script refuses those with their own error)."""
+    """The stored anatomy's closed parts, read once per content hash in this process; None
+    when it is unknown or not ready (the submit script refuses those with their own error).
+
+    Read from the containment artefact the preparing worker stored beside the prepared
+    anatomy, so a plan request never parses meshes. An anatomy prepared before that artefact
+    existed has none: its meshes are parsed here, under the process's parse gate."""
+    from services.anatomy.containment import ContainmentFormatError
     from services.anatomy.ingest import Anatomy, load_mesh
+    from services.stores.prepared import PreparedStore
 
     store = anatomy_store(request)
     rec = store.get(tenant, anatomy_id)
@@ -303,10 +310,25 @@ def _anatomy_index(request: Request, tenant: str, anatomy_id: str) -> Containmen
             for u in store.mesh_uploads(tenant, anatomy_id)
         )
 
+    def load() -> ContainmentIndex:
+        prepared = PreparedStore(request.app.state.redis_bin, None, keys_of(request))
+        data = prepared.get_containment(tenant, anatomy_id, rec.content_hash)
+        if data is not None:
+            try:
+                return ContainmentIndex.from_bytes(data)
+            except ContainmentFormatError as exc:
+                log.warning("containment artefact of %s unreadable (%s)", anatomy_id, exc)
+        log.info("anatomy %s has no containment artefact: parsing its meshes", anatomy_id)
+        with parse_gate_of(request).hold():
+            anatomy = parse()
+        if anatomy.content_hash != rec.content_hash:
+            raise RuntimeError("stored mesh bytes do not match the anatomy's content hash")
+        return ContainmentIndex.from_anatomy(anatomy)
+
     cache = getattr(request.app.state, "containment_cache", None)
     if cache is None:
         cache = request.app.state.containment_cache = ContainmentCache()
-    return cache.get(rec.content_hash, parse)
+    return cache.get_index(rec.content_hash, load)
 
 
 def _precheck(problem: PlanningProblem, anatomy: ContainmentIndex | None) -> None:
@@ -368,6 +390,16 @@ async def submit_plan(
             "limit-exceeded",
             f"body.time_limit_s: {msg}",
             errors=[{"field": "body.time_limit_s", "message": msg, "code": "limit"}],
+        )
+    if len(body.spheres) > s.max_spheres:
+        msg = (
+            f"at most {s.max_spheres} spheres on this server (CAPSTAN_MAX_SPHERES; got "
+            f"{len(body.spheres)}); merge small obstacles or upload them as a mesh anatomy"
+        )
+        raise ProblemError(
+            "limit-exceeded",
+            f"body.spheres: {msg}",
+            errors=[{"field": "body.spheres", "message": msg, "code": "limit"}],
         )
     body_sha = _canonical_sha256(body)
     idem_sha = key_sha256(idempotency_key)

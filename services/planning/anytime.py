@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from services.anatomy.ingest import Anatomy
     from services.planning.diagnose import MeshGeometry
 
-__all__ = ["InvalidProblemError", "run_anytime"]
+__all__ = ["InvalidProblemError", "PreparationOverrunError", "run_anytime"]
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,17 @@ def _make_alg(prep: PreparedProblem) -> Alg:
     return OmplRrtSearch(prep, prep.problem.seed)
 
 
+class PreparationOverrunError(RuntimeError):
+    """The job's preparation took longer than its budget; the search did not start."""
+
+    def __init__(self, step: str, spent_s: float, budget_s: float) -> None:
+        self.message = (
+            f"preparation took {spent_s:.1f} s (up to {step}), more than the budget of "
+            f"{budget_s:g} s; simplify the scene (fewer spheres, a smaller anatomy)"
+        )
+        super().__init__(self.message)
+
+
 def run_anytime(
     problem: PlanningProblem,
     anatomy: Anatomy | None = None,
@@ -128,6 +139,7 @@ def run_anytime(
     prepared: PreparedAnatomy | None = None,
     certifier: Certifier | None = None,
     incumbent: Solution | None = None,
+    preparation_budget_s: float = math.inf,
 ) -> PlanOutcome:
     """Plan until the time limit; report each strictly improved certified solution.
 
@@ -141,13 +153,25 @@ def run_anytime(
     the anatomy's stored preparation (:mod:`services.anatomy.prepared`, built at upload); when
     it is not given it is built here first, which takes seconds and is not search time.
     ``certifier``: the anatomy's exact checker when the caller has built it already.
+    ``preparation_budget_s`` bounds that preparation, so that a job's wall time stays within
+    its time limit plus the budget: it is checked after each preparation step (the steps
+    themselves are compiled code and cannot be interrupted), and an overrun raises
+    :class:`PreparationOverrunError` before any search.
     Raises :class:`InvalidProblemError` for scenes that cannot be planned.
     """
     t_prep = time.monotonic()
+
+    def check_budget(step: str) -> None:
+        spent_s = time.monotonic() - t_prep
+        if spent_s > preparation_budget_s:
+            raise PreparationOverrunError(step, spent_s, preparation_budget_s)
+
     mesh_fields: MeshFields | None = None
     if anatomy is not None and anatomy.geometry_structures():
         mesh_fields = MeshFields.build(anatomy, problem, prepared=prepared, certifier=certifier)
+        check_budget("the anatomy's mesh fields")
     prep = prepare(problem, mesh_fields)
+    check_budget("the scene (obstacle arrays)")
     regions = anatomy.tissue_regions() if anatomy is not None else []
     tissues = plan_tissues(problem, prep.friction, regions)
     t0 = time.monotonic()
