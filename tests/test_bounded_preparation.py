@@ -240,7 +240,7 @@ def test_the_plan_request_reads_the_containment_artefact_and_never_parses_meshes
     assert inside.status_code == 422, inside.text
     assert "'wall'" in inside.json()["detail"]
     outside = c.post(
-        "/v1/plans", json={**_scene([30, 30, 120]), "anatomy_id": anatomy_id}, headers=headers
+        "/v1/plans", json={**_scene([30, 30, 98]), "anatomy_id": anatomy_id}, headers=headers
     )
     assert outside.status_code == 422 and "outside the boundary" in outside.json()["detail"]
 
