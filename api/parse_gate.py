@@ -77,11 +77,12 @@ class ParseGate:
             self.active += 1
 
     def _exit(self) -> None:
+        # Free this parse's memory before the next one may start, not alongside it.
+        gc.collect()
+        _trim()
         with self._lock:
             self.active -= 1
         self._sem.release()
-        gc.collect()
-        _trim()
 
     @contextlib.contextmanager
     def hold(self) -> Iterator[None]:
