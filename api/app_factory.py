@@ -43,7 +43,7 @@ from api.response_headers import RESPONSE_HEADERS
 from api.shutdown import ShutdownNotice
 from services.observability.logs import configure_logging
 from services.observability.tracing import api_telemetry, configure_tracing
-from services.settings import Settings, get_settings
+from services.settings import Settings, SettingsError, exit_on_bad_settings, get_settings
 from services.stores.health import probe_writable
 from services.stores.keys import get_keys
 from services.stores.redis_conn import (
@@ -458,8 +458,12 @@ def create_service_app(
     """Build a Capstan service app. Feature routers carry their own ``/v1`` prefix and one
     tag each, described in ``openapi_tags`` (the probes' and operations' tags are added here).
     ``queues`` are the Celery queues this API feeds: their depth and live workers are in its
-    ``/metrics``."""
-    s = settings or get_settings()
+    ``/metrics``. An invalid setting ends the process here (one line, exit 2), before
+    uvicorn binds a port."""
+    try:
+        s = settings or get_settings()
+    except SettingsError as exc:
+        exit_on_bad_settings(exc)
     configure_logging(s.log_level)
     provider = configure_tracing(s, f"capstan-{'-'.join(queues) or 'service'}-api")
 

@@ -8,11 +8,21 @@ convention of every Redis host); everything else is ``CAPSTAN_<NAME>``.
 from __future__ import annotations
 
 import os
+import sys
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NoReturn
+from urllib.parse import urlsplit
 
-from pydantic import AliasChoices, Field, SecretStr, model_validator
+from pydantic import (
+    AliasChoices,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ALL_SCOPES: frozenset[str] = frozenset(
@@ -36,6 +46,7 @@ class Settings(BaseSettings):
         default=None,
         validation_alias=AliasChoices("REDIS_URL", "CAPSTAN_REDIS_URL"),
         description="redis://host:port/db; None starts an embedded Redis (capstan serve only).",
+        examples=["redis://localhost:6379/0"],
     )
     redis_socket_timeout_s: float = Field(default=5.0, gt=0)
     redis_max_connections: int = Field(default=2000, ge=10)
@@ -204,6 +215,18 @@ class Settings(BaseSettings):
         default=10, ge=0, le=19, description="CPU niceness of pool processes: APIs stay responsive"
     )
 
+    @field_validator("redis_url")
+    @classmethod
+    def _redis_url_is_a_url(cls, value: str | None) -> str | None:
+        """Checked here, not at the first connection: a process with a broken URL must refuse
+        to start instead of failing deep inside its first Redis call."""
+        if value is None:
+            return None
+        problem = redis_url_problem(value)
+        if problem:
+            raise ValueError(problem)
+        return value
+
     @model_validator(mode="after")
     def _visibility_above_longest_job(self) -> Settings:
         """A broker redelivers after the visibility timeout: it must outlive every job."""
@@ -233,10 +256,100 @@ class Settings(BaseSettings):
         return self.data_dir / "redis"
 
 
+REDIS_URL_SCHEMES = ("redis", "rediss", "unix")
+
+
+def redis_url_problem(url: str) -> str | None:
+    """What is wrong with a Redis URL (None if nothing), in the words of the setting."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as exc:
+        return f"not a valid URL ({exc})"
+    if parts.scheme not in REDIS_URL_SCHEMES:
+        got = f"scheme {parts.scheme!r}" if parts.scheme else "no scheme"
+        return f"must start with redis://, rediss:// or unix:// ({got})"
+    if parts.scheme == "unix":
+        return None if parts.path else "a unix:// URL needs a socket path"
+    if not parts.hostname:
+        return "needs a host, as in redis://host:6379/0"
+    if port == 0:
+        return "port 0 is not a Redis port"
+    db = parts.path.strip("/")
+    if db and not db.isdigit():
+        return f"the database after the host must be a number ({db!r})"
+    return None
+
+
+class SettingsError(ValueError):
+    """A setting from the environment is invalid; ``str()`` is one line naming it."""
+
+
+def describe_settings_error(exc: ValidationError, model: type[BaseSettings]) -> str:
+    """One line for the first invalid setting: its variable, what is wrong, an example.
+
+    The value itself is not repeated: a setting such as REDIS_URL may hold a password.
+    """
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    name = str(first["loc"][0]) if first["loc"] else ""
+    msg = str(first["msg"]).removeprefix("Value error, ")
+    more = f" (and {len(errors) - 1} more invalid)" if len(errors) > 1 else ""
+    found = _field_of(name, model)
+    if found is None:
+        return f"invalid settings: {msg}{more}"
+    variable, field = found
+    example = _example_value(field)
+    hint = f", e.g. {variable}={example}" if example is not None else ""
+    return f"invalid setting {variable}: {msg}{hint}{more}"
+
+
+def _field_of(loc: str, model: type[BaseSettings]) -> tuple[str, FieldInfo] | None:
+    """The environment variable and field an error location names (a field name, or one of
+    its aliases when the value came in through an alias such as REDIS_URL)."""
+    prefix = str(model.model_config.get("env_prefix", ""))
+    for name, field in model.model_fields.items():
+        alias = field.validation_alias
+        choices = [str(c) for c in alias.choices] if isinstance(alias, AliasChoices) else []
+        if loc == name or loc in choices:
+            return (choices[0] if choices else f"{prefix}{name}".upper()), field
+    return None
+
+
+def _example_value(field: FieldInfo) -> str | None:
+    if field.examples:
+        return str(field.examples[0])
+    if field.is_required() or field.default_factory is not None:
+        return None
+    default = field.default
+    if default is None or isinstance(default, SecretStr):
+        return None
+    if isinstance(default, bool):
+        return "true" if default else "false"
+    return str(default)
+
+
+def load_settings() -> Settings:
+    """Settings from the environment; SettingsError (one line) if a value is invalid."""
+    try:
+        return Settings()
+    except ValidationError as exc:
+        raise SettingsError(describe_settings_error(exc, Settings)) from None
+
+
+def exit_on_bad_settings(exc: SettingsError) -> NoReturn:
+    """How every process (CLI, API, worker) refuses a bad setting at start-up: the line on
+    stderr and exit status 2, the usage-error status of the command line."""
+    print(f"Error: {exc}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
-    """Process-wide settings; tests call ``get_settings.cache_clear()`` after changing env."""
-    return Settings()
+    """Process-wide settings; tests call ``get_settings.cache_clear()`` after changing env.
+
+    Raises SettingsError for an invalid environment (not cached, so a fixed env is re-read)."""
+    return load_settings()
 
 
 class ClientSettings(BaseSettings):
@@ -259,5 +372,10 @@ class ClientSettings(BaseSettings):
 
 
 def get_client_settings() -> ClientSettings:
-    """Read afresh on every call: a command line runs once, and tests change the env."""
-    return ClientSettings()
+    """Read afresh on every call: a command line runs once, and tests change the env.
+
+    Raises SettingsError (one line) for an invalid value."""
+    try:
+        return ClientSettings()
+    except ValidationError as exc:
+        raise SettingsError(describe_settings_error(exc, ClientSettings)) from None

@@ -22,7 +22,7 @@ from celery.exceptions import Reject
 from kombu import Queue
 
 from services.observability import logs, tracing
-from services.settings import get_settings
+from services.settings import SettingsError, exit_on_bad_settings, get_settings
 from services.stores import workers as worker_store
 from services.stores.keys import get_keys
 from worker import metrics as worker_metrics
@@ -66,7 +66,12 @@ def _includes() -> list[str]:
 
 
 def make_celery() -> Celery:
-    s = get_settings()
+    """The app, built at import: an invalid setting ends the worker here, as one line with
+    exit status 2, before Celery starts connecting."""
+    try:
+        s = get_settings()
+    except SettingsError as exc:
+        exit_on_bad_settings(exc)
     app = Celery("capstan", include=_includes())
     longest_s = max(s.max_time_limit_s, s.fitting_max_time_s)
     app.conf.update(
