@@ -9,44 +9,26 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
 
 from schemas.forcemodel import ForceEvaluationOut, PathIn, TissuesAlongIn, tissue_table
+from services.cli.errors import (
+    EXIT_INTERNAL,
+    InputError,
+    fail,
+    format_validation_error,
+    reject_constant,
+)
 from services.forcemodel.evaluate import DEFAULT_SAMPLES_PER_MM, evaluate
 from services.forcemodel.presets import PRESET_NAMES, get_preset
 from services.forcemodel.tissues import evaluate_tissues
 
-EXIT_BAD_INPUT = 2
-EXIT_INTERNAL = 1
 MAX_INPUT_BYTES = 64 * 1024 * 1024
-
-
-class InputError(Exception):
-    """A problem with the user's input, reported as one line."""
-
-
-def _fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
-    one_line = " ".join(message.split())
-    typer.echo(f"Error: {one_line}", err=True)
-    raise typer.Exit(code)
-
-
-def _reject_constant(name: str) -> Any:
-    raise InputError(f"invalid JSON: {name} is not a valid number (finite values only)")
-
-
-def format_validation_error(exc: ValidationError, root: str = "input") -> str:
-    """One line for a pydantic error: first problem with its location, plus a count."""
-    errors = exc.errors(include_url=False)
-    first = errors[0]
-    loc = ".".join(str(p) for p in first["loc"]) or root
-    msg = first["msg"]
-    more = len(errors) - 1
-    suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-    return f"{loc}: {msg}{suffix}"
+_fail = fail
+_reject_constant = reject_constant
 
 
 def _read_json(source: str) -> Any:

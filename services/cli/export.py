@@ -23,7 +23,7 @@ from typing import Annotated
 
 import typer
 
-from services.cli.evaluate import _fail
+from services.cli.errors import fail as _fail
 from services.stores.keys import is_valid_id
 
 EXIT_API = 1

@@ -26,14 +26,10 @@ from types import FrameType
 from typing import Annotated, Any
 
 import typer
-from pydantic import ValidationError
 
-from services.cli.evaluate import (  # the same one-line error plumbing as capstan evaluate
-    InputError,
-    _fail,
-    _reject_constant,
-    format_validation_error,
-)
+from services.cli.errors import InputError, format_validation_error
+from services.cli.errors import fail as _fail
+from services.cli.errors import reject_constant as _reject_constant
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -77,13 +73,16 @@ def load_scene(
 
     ``markups`` (3D Slicer ``.mrk.json`` files) override the scene's target position,
     insertion point, insertion direction and entry candidates, like the other options."""
+    data = _read_json(scene_path, "scene", MAX_SCENE_BYTES)
+    if not isinstance(data, dict):
+        raise InputError(f"scene {scene_path} must be a JSON object")
+    # Only once the file is read: an unreadable scene fails without these imports' cost.
+    from pydantic import ValidationError
+
     from schemas.forcemodel import FrictionParameters
     from schemas.planning import PlanningProblem, PlanningScene
     from services.forcemodel.presets import PRESET_NAMES, get_preset
 
-    data = _read_json(scene_path, "scene", MAX_SCENE_BYTES)
-    if not isinstance(data, dict):
-        raise InputError(f"scene {scene_path} must be a JSON object")
     notes: list[str] = []
     if time_limit_s is not None:
         data["time_limit_s"] = time_limit_s
@@ -165,6 +164,8 @@ def load_scene(
 
 
 def _apply_markup_files(data: dict[str, Any], paths: list[Path]) -> dict[str, Any]:
+    from pydantic import ValidationError
+
     from schemas.markups import PlanMarkups
     from services.planning.markups import MarkupsError, apply_markups, read_markups
 
