@@ -28,6 +28,7 @@ from services.fitting.fit import (
 )
 from services.fitting.ranking import RankingResult
 from services.fitting.runs import RunData, RunValidationError, ShearStatus
+from services.forcemodel import bounds
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
 from services.forcemodel.tissues import DEFAULT_TISSUE, MAX_TISSUES
 
@@ -321,7 +322,9 @@ class FitRequest(_Strict):
     )
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     f_shear_mN_per_mm: PositiveFloat = Field(
-        default=DEFAULT_F_SHEAR_MN_PER_MM, description="Fixed f_shear of shear fits."
+        default=DEFAULT_F_SHEAR_MN_PER_MM,
+        description="Fixed f_shear of shear fits (mN/mm), plausible range "
+        f"{bounds.SHEAR_FORCE_MIN_MN_PER_MM:g} to {bounds.SHEAR_FORCE_MAX_MN_PER_MM:g}.",
     )
     kappa_max_per_mm: PositiveFloat = Field(default=DEFAULT_KAPPA_MAX_PER_MM, le=1.0)
     time_limit_s: PositiveFloat = Field(default=120.0, description="Whole job, incl. curve.")
@@ -329,6 +332,14 @@ class FitRequest(_Strict):
     n_permutations: int = Field(default=10_000, ge=1, le=1_000_000)
     data_size_curve: DataSizeCurveIn | None = None
     note: str | None = Field(default=None, max_length=2000)
+
+    @field_validator("f_shear_mN_per_mm")
+    @classmethod
+    def _plausible_f_shear(cls, value: float) -> float:
+        problem = bounds.shear_force_problem(value)
+        if problem:
+            raise ValueError(problem)
+        return value
 
     def to_job_options(self) -> FitJobOptions:
         curve = None

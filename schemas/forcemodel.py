@@ -10,8 +10,9 @@ import math
 from typing import Annotated, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
+from services.forcemodel import bounds
 from services.forcemodel.evaluate import ForceEvaluation
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
 from services.forcemodel.path import SegmentPath
@@ -54,14 +55,28 @@ class SegmentIn(_Strict):
         description=f"Curvature (1/mm), >= 0 and <= {MAX_CURVATURE_PER_MM:g}.",
     )
     mu: NonNegativeFloat | None = Field(
-        default=None, description="Tissue friction coefficient override (single models)."
+        default=None,
+        le=bounds.MU_MAX,
+        description="Tissue friction coefficient override (single models), at most "
+        f"{bounds.MU_MAX:g}.",
     )
     f_c_mN_per_mm: NonNegativeFloat | None = Field(
-        default=None, description="Tissue squeezing pressure override (single models)."
+        default=None,
+        le=bounds.F_C_MAX_MN_PER_MM,
+        description="Tissue squeezing pressure override (single models); mu * f_c is 0 or "
+        f"{bounds.MU_F_C_MIN_MN_PER_MM:g} to {bounds.MU_F_C_MAX_MN_PER_MM:g} mN/mm.",
     )
     spinning: StrictBool | None = Field(
         default=None, description="Commanded rotation state (robot runs)."
     )
+
+    @model_validator(mode="after")
+    def _plausible_product(self) -> Self:
+        if self.mu is not None and self.f_c_mN_per_mm is not None:
+            problem = bounds.mu_f_c_problem(self.mu, self.f_c_mN_per_mm)
+            if problem:
+                raise ValueError(problem)
+        return self
 
 
 class PathIn(_Strict):
@@ -128,18 +143,69 @@ class PathIn(_Strict):
         return cls(segments=segs)
 
 
+_FP_RANGE = f"plausible range {bounds.PIERCE_FORCE_MIN_MN:g} to {bounds.PIERCE_FORCE_MAX_MN:g}"
+_MU_RANGE = (
+    f"0 to {bounds.MU_MAX:g}; mu * f_c is 0 or {bounds.MU_F_C_MIN_MN_PER_MM:g} to "
+    f"{bounds.MU_F_C_MAX_MN_PER_MM:g} mN/mm"
+)
+
+
 class FrictionParameters(_Strict):
-    """Wire form of :class:`services.forcemodel.model.FrictionModel` (same field names)."""
+    """Wire form of :class:`services.forcemodel.model.FrictionModel` (same field names).
+
+    Values outside the plausible ranges (docs/science.md) are refused with a message naming
+    the likely unit mistake; the fits only produce values inside them."""
 
     kind: Literal["single", "double"]
-    pierce_force_rot_mN: PositiveFloat
-    pierce_force_norot_mN: PositiveFloat
-    mu_rot: NonNegativeFloat
-    mu_norot: NonNegativeFloat
-    f_c_rot_mN_per_mm: NonNegativeFloat
-    f_c_norot_mN_per_mm: NonNegativeFloat
-    kappa_max_per_mm: PositiveFloat = DEFAULT_KAPPA_MAX_PER_MM
-    shear_force_mN_per_mm: PositiveFloat | None = None
+    pierce_force_rot_mN: PositiveFloat = Field(description=f"F_p,rot (mN), {_FP_RANGE} mN.")
+    pierce_force_norot_mN: PositiveFloat = Field(description=f"F_p,norot (mN), {_FP_RANGE} mN.")
+    mu_rot: NonNegativeFloat = Field(description=f"Friction coefficient, {_MU_RANGE}.")
+    mu_norot: NonNegativeFloat = Field(description=f"Friction coefficient, {_MU_RANGE}.")
+    f_c_rot_mN_per_mm: NonNegativeFloat = Field(
+        description=f"Squeezing pressure (mN/mm), at most {bounds.F_C_MAX_MN_PER_MM:g}."
+    )
+    f_c_norot_mN_per_mm: NonNegativeFloat = Field(
+        description=f"Squeezing pressure (mN/mm), at most {bounds.F_C_MAX_MN_PER_MM:g}."
+    )
+    kappa_max_per_mm: PositiveFloat = Field(
+        default=DEFAULT_KAPPA_MAX_PER_MM,
+        le=MAX_CURVATURE_PER_MM,
+        description=f"Needle maximum curvature (1/mm), at most {MAX_CURVATURE_PER_MM:g}.",
+    )
+    shear_force_mN_per_mm: PositiveFloat | None = Field(
+        default=None,
+        description=f"f_shear (mN/mm), plausible range {bounds.SHEAR_FORCE_MIN_MN_PER_MM:g} to "
+        f"{bounds.SHEAR_FORCE_MAX_MN_PER_MM:g} mN/mm.",
+    )
+
+    @field_validator("pierce_force_rot_mN", "pierce_force_norot_mN")
+    @classmethod
+    def _plausible_pierce_force(cls, value: float) -> float:
+        return _plausible(value, bounds.pierce_force_problem(value))
+
+    @field_validator("mu_rot", "mu_norot")
+    @classmethod
+    def _plausible_mu(cls, value: float) -> float:
+        return _plausible(value, bounds.mu_problem(value))
+
+    @field_validator("f_c_rot_mN_per_mm", "f_c_norot_mN_per_mm")
+    @classmethod
+    def _plausible_f_c(cls, value: float) -> float:
+        return _plausible(value, bounds.f_c_problem(value))
+
+    @field_validator("shear_force_mN_per_mm")
+    @classmethod
+    def _plausible_shear_force(cls, value: float | None) -> float | None:
+        return None if value is None else _plausible(value, bounds.shear_force_problem(value))
+
+    @model_validator(mode="after")
+    def _plausible_products(self) -> Self:
+        for chain in ("rot", "norot"):
+            mu = getattr(self, f"mu_{chain}")
+            problem = bounds.mu_f_c_problem(mu, getattr(self, f"f_c_{chain}_mN_per_mm"))
+            if problem:
+                raise ValueError(f"{chain} chain: {problem}")
+        return self
 
     @model_validator(mode="after")
     def _single_is_consistent(self) -> Self:
@@ -162,7 +228,9 @@ class FrictionParameters(_Strict):
 
     @classmethod
     def from_model(cls, model: FrictionModel) -> FrictionParameters:
-        return cls(
+        """The wire form of a domain model, not re-checked against the plausible ranges: a
+        parameter set stored before they existed must still be readable."""
+        return cls.model_construct(
             kind=model.kind,
             pierce_force_rot_mN=model.pierce_force_rot_mN,
             pierce_force_norot_mN=model.pierce_force_norot_mN,
@@ -240,6 +308,12 @@ class TissuesAlongIn(_Strict):
     intervals: TissueIntervals
 
 
+def _plausible(value: float, problem: str | None) -> float:
+    if problem:
+        raise ValueError(problem)
+    return value
+
+
 def _nan_to_none(values: np.ndarray) -> list[float | None]:
     return [None if math.isnan(v) else v for v in values.tolist()]
 
@@ -264,6 +338,48 @@ class ForceProfileSamplesOut(BaseModel):
         description="Tissue at each sample (a sample on a crossing appears once per side); "
         "only when tissue intervals were given.",
     )
+
+
+class CurvatureWarningOut(BaseModel):
+    """Segments bent tighter than the needle's kappa_max: the force model still evaluates
+    them (it holds for any curvature), but the needle cannot follow such a path, so the
+    profile describes a path it will not take. kappa_max also decides the double model's
+    chains, which is why it is reported rather than refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    code: Literal["curvature-above-kappa-max"] = "curvature-above-kappa-max"
+    message: str
+    kappa_max_per_mm: float
+    segments: list[int] = Field(description="Indices (base -> tip, from 0) of the segments.")
+    excess_per_mm: list[float] = Field(
+        description="curvature_per_mm - kappa_max_per_mm of each listed segment."
+    )
+
+
+def curvature_warnings(path: PathIn, kappa_max_per_mm: float) -> list[CurvatureWarningOut]:
+    """A warning listing every segment whose curvature exceeds kappa_max (none: [])."""
+    above = [
+        (i, seg.curvature_per_mm - kappa_max_per_mm)
+        for i, seg in enumerate(path.segments)
+        if seg.curvature_per_mm > kappa_max_per_mm
+    ]
+    if not above:
+        return []
+    worst_i, worst = max(above, key=lambda item: item[1])
+    message = (
+        f"{len(above)} segment{'s' if len(above) > 1 else ''} bend tighter than kappa_max "
+        f"{kappa_max_per_mm:g} 1/mm (worst: segment {worst_i}, by {worst:g} 1/mm); the "
+        "needle cannot follow this path"
+    )
+    return [
+        CurvatureWarningOut(
+            message=message,
+            kappa_max_per_mm=kappa_max_per_mm,
+            segments=[i for i, _ in above],
+            excess_per_mm=[d for _, d in above],
+        )
+    ]
 
 
 class ForceEvaluationOut(BaseModel):

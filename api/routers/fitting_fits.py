@@ -83,6 +83,15 @@ def start_fit(
             "body.method",
             f"{method.value} needs sheared runs; the dataset has none",
         )
+    usable = meta.n_runs if method.objective == "force" else meta.n_sheared + meta.n_not_sheared
+    if body.n_fit_runs is not None and body.n_fit_runs > usable:
+        # Refused, not capped: a hold-out over no runs would still read as a result.
+        raise _field_problem(
+            "validation-error",
+            "body.n_fit_runs",
+            f"{body.n_fit_runs} fit runs asked for, but the dataset has only {usable} runs "
+            f"{method.value} can use; give at most {usable} (or leave it out to fit all)",
+        )
     registry(request).ensure_presets()
     job = fit_jobs(request).create(principal.tenant, body, created_by=principal.key_id)
     from worker.tasks_fitting import enqueue_fit

@@ -12,11 +12,13 @@ from api.auth import Principal, require
 from api.deps import in_thread, resolve_parameter_set
 from api.problems import ProblemError, problem_responses
 from schemas.forcemodel import (
+    CurvatureWarningOut,
     ForceEvaluationOut,
     FrictionParameters,
     NamedTissues,
     PathIn,
     TissueIntervals,
+    curvature_warnings,
     tissue_table,
 )
 
@@ -70,6 +72,11 @@ class ForceProfileOut(ForceEvaluationOut):
 
     parameter_set: dict[str, object] | None = None
     """The exact registry version used (None for inline friction)."""
+    warnings: list[CurvatureWarningOut] = Field(
+        default_factory=list,
+        description="What the numbers do not say on their own: segments bent tighter than "
+        "kappa_max (docs/integrating.md, force profiles). Empty when there is nothing to add.",
+    )
 
 
 def _field_problem(field: str, exc: ValueError) -> ProblemError:
@@ -166,4 +173,10 @@ async def force_profile(
         tissues = resolved.tissues
     assert friction is not None
     out = await in_thread(_evaluate, body, friction, tissues)
-    return ForceProfileOut(**out.model_dump(), parameter_set=record)
+    # Assembled from the validated parts without re-validating them: a stored parameter set
+    # from before the plausible ranges must still evaluate.
+    return ForceProfileOut.model_construct(
+        **dict(out),
+        parameter_set=record,
+        warnings=curvature_warnings(body.path, friction.kappa_max_per_mm),
+    )

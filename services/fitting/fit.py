@@ -15,8 +15,9 @@ ordering parameters on their boundary exactly when the data want equality):
   one shared f_c = (mu_rot f_c) / mu_rot.
 
 Every parameter is therefore strictly positive (log space), F_p_rot <= F_p_norot and
-mu_rot <= mu_norot always. The log parameters also get wide physical bounds so a trial
-step cannot overflow the exponentials (e.g. mu in [1e-8, 10]).
+mu_rot <= mu_norot always. The parameters are also bounded, inside the plausible ranges of
+``services.forcemodel.bounds``, so a trial step cannot overflow the exponentials and every
+fitted set is accepted by the wire contract.
 
 Residuals. Force fits: predicted minus measured F_ins at every sample (mN). Shear fits
 (mm): for a sheared run, predicted minus labelled shear depth, where the prediction is
@@ -48,6 +49,7 @@ from scipy.optimize import OptimizeResult, least_squares
 from services.fitting import engine
 from services.fitting.ranking import DEFAULT_N_PERMUTATIONS, RankingResult, ranking
 from services.fitting.runs import FloatArray, RunData, ShearStatus
+from services.forcemodel import bounds
 from services.forcemodel.model import DEFAULT_KAPPA_MAX_PER_MM, FrictionModel
 from services.forcemodel.presets import PRESETS
 
@@ -58,11 +60,28 @@ PARAMETRISATION_DOUBLE = (
     "F_p_norot = F_p_rot (1 + rho_F), mu_norot = mu_rot (1 + rho_mu), rho >= 0, shared f_c"
 )
 
-# Physical bounds of the log parameters (wide; they only stop overflow).
-_LN_FP = (math.log(1e-3), math.log(1e6))
-_LN_MU = (math.log(1e-8), math.log(10.0))
-_LN_MUFC = (math.log(1e-6), math.log(1e5))
-_RHO = (0.0, 1e3)
+# The search box: inside the plausible ranges of services/forcemodel/bounds.py, so every fitted
+# set passes the wire contract. In the double parametrisation F_p_norot = F_p_rot (1 + rho_F)
+# and mu_norot = mu_rot (1 + rho_mu), so rho <= _RHO_MAX and the rot chain's upper bounds a
+# factor (1 + _RHO_MAX) below the plausible maxima keep the norot chain inside them too;
+# mu_norot f_c = (1 + rho_mu) mu_rot f_c likewise. f_c = (mu f_c) / mu is at most
+# _MUFC_MAX / _MU_MIN <= bounds.F_C_MAX_MN_PER_MM.
+_RHO_MAX = 9.0
+_MU_MIN = 1e-6
+_MUFC_MAX = bounds.MU_F_C_MAX_MN_PER_MM / (1.0 + _RHO_MAX)
+
+
+def _ln_range(low: float, high: float) -> tuple[float, float]:
+    """Log bounds shrunk by a relative 1e-9, so exp() rounding at a bound stays inside."""
+    return math.log(low) + 1e-9, math.log(high) - 1e-9
+
+
+_LN_FP = _ln_range(bounds.PIERCE_FORCE_MIN_MN, bounds.PIERCE_FORCE_MAX_MN)
+_LN_FP_ROT = _ln_range(bounds.PIERCE_FORCE_MIN_MN, bounds.PIERCE_FORCE_MAX_MN / (1.0 + _RHO_MAX))
+_LN_MU = _ln_range(_MU_MIN, bounds.MU_MAX)
+_LN_MU_ROT = _ln_range(_MU_MIN, bounds.MU_MAX / (1.0 + _RHO_MAX))
+_LN_MUFC = _ln_range(bounds.MU_F_C_MIN_MN_PER_MM, _MUFC_MAX)
+_RHO = (0.0, _RHO_MAX * (1.0 - 1e-9))
 _PARAM_NAMES_SINGLE = ("F_p", "mu", "mu f_c")
 _PARAM_NAMES_DOUBLE = ("F_p_rot", "rho_F", "mu_rot", "rho_mu", "mu_rot f_c")
 
@@ -196,8 +215,8 @@ def _n_params(double: bool) -> int:
 
 def _bounds(double: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     if double:
-        lo = [_LN_FP[0], _RHO[0], _LN_MU[0], _RHO[0], _LN_MUFC[0]]
-        hi = [_LN_FP[1], _RHO[1], _LN_MU[1], _RHO[1], _LN_MUFC[1]]
+        lo = [_LN_FP_ROT[0], _RHO[0], _LN_MU_ROT[0], _RHO[0], _LN_MUFC[0]]
+        hi = [_LN_FP_ROT[1], _RHO[1], _LN_MU_ROT[1], _RHO[1], _LN_MUFC[1]]
     else:
         lo = [_LN_FP[0], _LN_MU[0], _LN_MUFC[0]]
         hi = [_LN_FP[1], _LN_MU[1], _LN_MUFC[1]]
@@ -249,12 +268,12 @@ def model_to_theta(model: FrictionModel, double: bool) -> FloatArray:
     A model violating the ordering is projected onto it (rho = 0); a double model given
     to a single fit uses its rot values; an unshared f_c uses the rot chain's.
     """
-    fp_rot = max(model.pierce_force_rot_mN, 1e-3)
-    mu_rot = max(model.mu_rot, 1e-8)
-    mufc = max(mu_rot * model.f_c_rot_mN_per_mm, 1e-6)
+    fp_rot = max(model.pierce_force_rot_mN, bounds.PIERCE_FORCE_MIN_MN)
+    mu_rot = max(model.mu_rot, _MU_MIN)
+    mufc = max(mu_rot * model.f_c_rot_mN_per_mm, bounds.MU_F_C_MIN_MN_PER_MM)
     if double:
         rho_f = max(model.pierce_force_norot_mN / fp_rot - 1.0, 0.0)
-        rho_mu = max(max(model.mu_norot, 1e-8) / mu_rot - 1.0, 0.0)
+        rho_mu = max(max(model.mu_norot, _MU_MIN) / mu_rot - 1.0, 0.0)
         theta = np.array([math.log(fp_rot), rho_f, math.log(mu_rot), rho_mu, math.log(mufc)])
     else:
         theta = np.array([math.log(fp_rot), math.log(mu_rot), math.log(mufc)])
@@ -568,7 +587,8 @@ def fit(
 
 
 def estimate_f_shear(runs: Sequence[RunData], kernel_params: FloatArray) -> float | None:
-    """Mean predicted peak f_perp at the labelled shear depths (None: no sheared run)."""
+    """Mean predicted peak f_perp at the labelled shear depths (None: no sheared run, or a
+    mean outside the plausible f_shear range, which no posted parameter set may carry)."""
     sheared = [r for r in runs if r.sheared and r.shear_depth_mm is not None]
     if not sheared:
         return None
@@ -576,7 +596,9 @@ def estimate_f_shear(runs: Sequence[RunData], kernel_params: FloatArray) -> floa
     depth = np.array([r.shear_depth_mm for r in sheared], dtype=np.float64)
     values = engine.max_normal_force_at(batch, np.arange(len(sheared)), depth, kernel_params)
     value = float(np.mean(values))
-    return value if math.isfinite(value) and value > 0.0 else None
+    if not math.isfinite(value) or bounds.shear_force_problem(value) is not None:
+        return None
+    return value
 
 
 # ---------------------------------------------------------------------------- ranking
@@ -725,6 +747,14 @@ def run_fit_job(
     if len(set(ids)) != len(ids):
         raise FitError("run IDs must be unique within a dataset")
     method = options.method
+    n_eligible = sum(1 for r in runs if method.eligible(r))
+    if options.n_fit_runs is not None and options.n_fit_runs > n_eligible:
+        # Refused, not capped: the caller asked for held-out runs, and a hold-out score over
+        # none would read as a result.
+        raise FitError(
+            f"n_fit_runs = {options.n_fit_runs} but only {n_eligible} runs are eligible for "
+            f"{method.value}; give at most {n_eligible} (or none to fit all, holding none out)"
+        )
     fit_set, holdout = split_runs(runs, method, options.n_fit_runs, options.seed)
     main_span = (0.0, 0.4 if options.data_size else 1.0)
     result = fit(
