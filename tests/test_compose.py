@@ -67,9 +67,10 @@ def check_command(argv: list[str]) -> None:
         else:
             raise AssertionError(f"unexpected python invocation {argv}")
     elif prog == "capstan":
+        from services.cli.main import LAZY_COMMANDS
         from services.cli.main import app as cli
 
-        names = {c.name for c in cli.registered_commands}
+        names = set(LAZY_COMMANDS) | {c.name for c in cli.registered_commands}
         assert argv[1] in names, argv
     else:
         raise AssertionError(f"{prog} is not a program this project provides")
