@@ -203,19 +203,19 @@ def test_force_profiles_warn_about_segments_above_kappa_max(
     assert r.status_code == 200 and r.json()["warnings"] == []
 
 
-def test_capstan_fit_refuses_more_fit_runs_than_the_dataset_has(tmp_path: Path) -> None:
+def test_capstan_fit_refuses_more_fit_runs_than_the_dataset_has() -> None:
+    """In-process (the console script's own app): a subprocess would spend its time
+    importing scipy and numba before the refusal."""
+    from typer.testing import CliRunner
+
+    from services.cli.main import app
+
     dataset = REPO / "examples" / "datasets" / "synthetic-35-runs.json"
     n_runs = len(json.loads(dataset.read_text())["runs"])
-    proc = subprocess.run(
-        [PYTHON, "-m", "services.cli.main", "fit", str(dataset), "--n-fit", "500"],
-        env=_env({}, tmp_path),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 2, proc.stderr
-    assert proc.stdout == ""
-    (line,) = proc.stderr.strip().splitlines()
+    res = CliRunner().invoke(app, ["fit", str(dataset), "--n-fit", "500"])
+    assert res.exit_code == 2, res.output
+    assert res.stdout == ""
+    (line,) = res.stderr.strip().splitlines()
     assert f"only {n_runs} runs are eligible" in line and "500" in line
 
 
