@@ -248,7 +248,7 @@ def test_wrong_extension() -> None:
     assert err.field == "filename"
     _refused(ply_ascii(BOX.vertices, BOX.faces), "box.stl", "PLY but the name ends in .stl")
     _refused(obj_text(BOX.vertices, BOX.faces), "box.ply", "OBJ but the name ends in .ply")
-    err = _refused(binary_stl(BOX_TRIS), "box.step", r"\.stl, \.obj or \.ply")
+    err = _refused(binary_stl(BOX_TRIS), "box.step", r"\.stl, \.obj, \.ply, \.vtk or \.vtp")
     assert err.field == "filename"
 
 

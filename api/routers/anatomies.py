@@ -212,7 +212,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
     return [describe_structure(s) for s in structures], anatomy.content_hash
 
 
-MESH_TYPES = (".stl", ".obj", ".ply")
+MESH_TYPES = (".stl", ".obj", ".ply", ".vtk", ".vtp")
 VOLUME_TYPES = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
 ACCEPTED_TYPES = MESH_TYPES + VOLUME_TYPES
 
@@ -395,7 +395,7 @@ async def _replay(
     operation_id="createAnatomy",
     status_code=201,
     response_model=AnatomyOut,
-    summary="Upload an anatomy (STL/OBJ/PLY files, each with a role and a name, or one "
+    summary="Upload an anatomy (STL/OBJ/PLY/VTK/VTP files, each with a role and a name, or one "
     "NIfTI/NRRD label volume with a label table; honours Idempotency-Key)",
     openapi_extra={
         "requestBody": {
@@ -437,8 +437,8 @@ async def create_anatomy(
     files: Annotated[
         list[UploadFile],
         File(
-            description="Mesh files (.stl, .obj, .ply, in mm), or one label volume (.nii, "
-            ".nii.gz, .nrrd, .seg.nrrd); anything else is 415"
+            description="Mesh files (.stl, .obj, .ply, .vtk, .vtp, in mm), or one label volume "
+            "(.nii, .nii.gz, .nrrd, .seg.nrrd); anything else is 415"
         ),
     ],
     roles: Annotated[
@@ -474,7 +474,8 @@ async def create_anatomy(
         Literal["LPS", "RAS"] | None,
         Form(
             description="Meshes: the patient frame of their coordinates (default LPS; RAS is "
-            "converted to LPS on upload). A label volume's frame comes from its header"
+            "converted to LPS on upload); a .vtk/.vtp stating SPACE uses its own. A label "
+            "volume's frame comes from its header"
         ),
     ] = None,
     tissues: Annotated[

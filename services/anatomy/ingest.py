@@ -1,4 +1,4 @@
-"""Mesh ingest: parse an uploaded STL/OBJ/PLY and refuse anything the planner cannot trust.
+"""Mesh ingest: parse an uploaded STL/OBJ/PLY/VTK/VTP and refuse anything the planner cannot trust.
 
 trimesh is lenient by design (an empty Scene for random bytes, truncated binary STL or an
 empty file; NaN vertices silently dropped with their faces on processing), so this module
@@ -31,7 +31,9 @@ only says which tissue parameters apply where the needle runs through it."""
 
 if TYPE_CHECKING:
     from services.anatomy.tissue_regions import TissueRegion
-FORMATS = {".stl": "stl", ".obj": "obj", ".ply": "ply"}
+FORMATS = {".stl": "stl", ".obj": "obj", ".ply": "ply", ".vtk": "vtk", ".vtp": "vtp"}
+VTK_FORMATS = ("vtk", "vtp")
+"""Read by services.anatomy.vtk_models (not trimesh); they may state their own frame."""
 
 # Distinct non-zero attribute words above this are treated as colour data, not labels.
 MAX_LABELS = 64
@@ -360,6 +362,8 @@ _KIND_NAMES = {
     "stl-ascii": "ASCII STL",
     "ply": "PLY",
     "obj": "OBJ",
+    "vtk": "legacy VTK",
+    "vtp": "VTK XML PolyData",
 }
 
 
@@ -597,11 +601,56 @@ def load_mesh(
         raise _fail(f"frame must be one of {', '.join(FRAMES)}", field="frame")
     ext = "." + filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
     if ext not in FORMATS:
-        raise _fail("file name must end in .stl, .obj or .ply", field="filename")
+        raise _fail("file name must end in .stl, .obj, .ply, .vtk or .vtp", field="filename")
     fmt = FORMATS[ext]
     if not data:
         raise _fail("file is empty")
+    attrs: npt.NDArray[np.uint16] | None = None
+    if fmt in VTK_FORMATS:
+        kind = fmt
+        verts, faces, frame = _read_vtk(data, fmt, frame, max_triangles)
+    else:
+        kind, verts, faces, attrs = _read_with_trimesh(data, fmt, ext, max_triangles)
+    got = len(faces)
+    if got == 0:
+        raise _fail("the file contains no triangles; upload a surface mesh")
+    _check_count(got, max_triangles)
+    if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise _fail("the file does not describe a triangle mesh")
+    _require_finite(verts, _KIND_NAMES[kind])
+    verts = to_lps(verts, frame)
+    if faces.min() < 0 or faces.max() >= len(verts):
+        raise _fail("a face refers to a vertex that does not exist; re-export the mesh")
+    _check_degenerate(verts, faces)
+    return _validated(verts, faces, data, kind, role, structure, tissue, attrs, label_names, frame)
 
+
+def _read_vtk(
+    data: bytes, fmt: str, frame: str, max_triangles: int
+) -> tuple[FloatArray, IntArray, str]:
+    """Vertices, triangles and frame of a VTK model. The file's own ``SPACE`` wins over the
+    upload's default LPS; an upload that says RAS for a file stating LPS is refused."""
+    from services.anatomy.vtk_models import VtkModelError, read_vtk_model
+
+    try:
+        model = read_vtk_model(data, fmt, max_triangles)
+    except VtkModelError as exc:
+        raise _fail(exc.message) from None
+    if model.space is not None:
+        if frame != "LPS" and frame != model.space:
+            raise _fail(
+                f"the file states SPACE={model.space}, not {frame}; leave frame out for a "
+                "model that states its own frame",
+                field="frame",
+            )
+        frame = model.space
+    return model.vertices_mm, model.faces, frame
+
+
+def _read_with_trimesh(
+    data: bytes, fmt: str, ext: str, max_triangles: int
+) -> tuple[str, FloatArray, IntArray, npt.NDArray[np.uint16] | None]:
+    """STL, OBJ and PLY: the raw bytes checked here, then parsed by trimesh."""
     kind = _sniff(data)
     expected_kinds = {"stl": ("stl-binary", "stl-ascii"), "obj": ("obj",), "ply": ("ply",)}[fmt]
     if kind not in expected_kinds:
@@ -648,15 +697,23 @@ def load_mesh(
             f"only {got} of the {expected} declared triangles could be read; "
             "the file is inconsistent, re-export it"
         )
-    _check_count(got, max_triangles)
-    if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise _fail("the file does not describe a triangle mesh")
-    _require_finite(verts, _KIND_NAMES[kind])
-    verts = to_lps(verts, frame)
-    if faces.min() < 0 or faces.max() >= len(verts):
-        raise _fail("a face refers to a vertex that does not exist; re-export the mesh")
-    _check_degenerate(verts, faces)
+    return kind, verts, faces, attrs
 
+
+def _validated(
+    verts: FloatArray,
+    faces: IntArray,
+    data: bytes,
+    kind: str,
+    role: Role,
+    structure: str,
+    tissue: str | None,
+    attrs: npt.NDArray[np.uint16] | None,
+    label_names: Mapping[int, str] | None,
+    frame: str,
+) -> Structure:
+    """The topology checks shared by every format, on LPS vertices."""
+    got = len(faces)
     mesh = trimesh.Trimesh(verts, faces, process=True)  # merge duplicates for topology
     if len(mesh.faces) != got:
         raise _fail("internal error: triangle count changed while merging vertices")
