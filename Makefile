@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install browsers demo test lint lock clean
+.PHONY: install browsers demo demo-volume test lint lock clean
 
 $(STAMP): requirements.lock requirements-dev.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -42,6 +42,11 @@ browsers:
 ## Main job: the whole stack on an embedded Redis, planning the bundled example over HTTP.
 demo: $(STAMP)
 	$(BIN)/capstan demo
+
+## The lung phantom from its NIfTI label volume and Slicer markups; writes the best needle as
+## a markups curve (lung-volume-best.mrk.json).
+demo-volume: $(STAMP)
+	$(BIN)/capstan demo --from-volume --out lung-volume-best.mrk.json
 
 ## Installs, lints (ruff + mypy) and runs the whole test suite, two test files at a time (what CI
 ## runs through .ci/run).

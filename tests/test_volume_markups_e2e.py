@@ -76,3 +76,24 @@ def test_nifti_and_markups_in_markups_curve_out(
     assert curve["type"] == "Curve" and curve["coordinateSystem"] == "LPS"
     got = np.array([cp["position"] for cp in curve["controlPoints"]])
     np.testing.assert_allclose(got, np.asarray(best["points_mm"]), atol=1e-6, rtol=0)
+
+
+def test_the_bundled_markups_give_the_transbronchial_pose() -> None:
+    """examples/lung/points.mrk.json is the transbronchial scene's target and insertion pose,
+    so the volume demo plans the same case as the mesh scene."""
+    from schemas.markups import PlanMarkups
+    from services.cli.demo_volume import EXAMPLE_DIR, volume_problem
+    from services.planning.markups import read_markups
+
+    scene = json.loads((EXAMPLE_DIR / "transbronchial.json").read_text())
+    body = volume_problem("ana-1", 3.0, "force")
+    assert body["anatomy_id"] == "ana-1" and "meshes" not in body
+    assert "position_mm" not in body["target"] and "direction" not in body["insertion"]
+    jsonschema_rs.Draft7Validator(SCHEMA).validate(body["markups"]["documents"][0])
+    points = read_markups(PlanMarkups.model_validate(body["markups"]))
+    assert points.target_mm == tuple(scene["target"]["position_mm"])
+    assert points.insertion_mm == tuple(scene["insertion"]["position_mm"])
+    direction = np.asarray(scene["insertion"]["direction"], dtype=np.float64)
+    np.testing.assert_allclose(
+        points.insertion_direction, direction / np.linalg.norm(direction), atol=1e-4
+    )

@@ -37,6 +37,8 @@ import typer
 from services.settings import Settings, get_settings
 
 if TYPE_CHECKING:
+    import httpx
+
     from services.stores.api_keys import ApiKeyRecord
 
 PLANNING_FACTORY = "api.planning_app:create_app"
@@ -521,10 +523,26 @@ def demo_command(
     ] = 8.0,
     api_port: ApiPort = 0,
     fitting_port: FittingPort = 0,
+    from_volume: Annotated[
+        bool,
+        typer.Option(
+            "--from-volume",
+            help="Plan the lung phantom from its NIfTI label volume and markups "
+            "(examples/lung) instead, and write the best needle as a markups curve",
+        ),
+    ] = False,
+    out: Annotated[
+        Path,
+        typer.Option("--out", help="With --from-volume: where the markups curve goes"),
+    ] = Path("lung-volume-best.mrk.json"),
 ) -> None:
     """Start the stack (as `capstan serve`), plan the bundled example through the HTTP API with
-    the force objective and with the length objective, print the improving costs, stop."""
+    the force objective and with the length objective, print the improving costs, stop.
+    With --from-volume: upload the lung label volume, plan from the markups with the force
+    objective, write the best solution as a Slicer markups curve."""
     import httpx
+
+    from services.cli.demo_volume import DemoError
 
     settings, ap, fp = _settings_with_ports(api_port, fitting_port)
     stack = Stack(settings, ap, fp, quiet=True)
@@ -546,14 +564,17 @@ def demo_command(
             from services.stores.api_keys import ApiKeyStore
 
             rc = redis.Redis.from_url(stack.redis_url, decode_responses=True)
-            token, demo_key = ApiKeyStore(rc).create(
-                "demo", {"plans:read", "plans:write", "models:read"}, label="demo"
-            )
+            scopes = {"plans:read", "plans:write", "models:read"}
+            if from_volume:
+                scopes.add("anatomies:write")
+            token, demo_key = ApiKeyStore(rc).create("demo", scopes, label="demo")
             rc.close()
             headers = {"Authorization": f"Bearer {token}"}
             results: dict[str, dict[str, Any]] = {}
             with httpx.Client(base_url=stack.api_url, headers=headers, timeout=30) as client:
-                for objective in ("force", "length"):
+                if from_volume:
+                    _volume_demo(client, time_limit_s, out, stop)
+                for objective in () if from_volume else ("force", "length"):
                     if stop.is_set():
                         break
                     body = {**_demo_scene(), "objective": objective, "time_limit_s": time_limit_s}
@@ -579,13 +600,37 @@ def demo_command(
                     f"{f['length_mm']:.2f} vs {ln['length_mm']:.2f} mm",
                     flush=True,
                 )
-        except (StackError, httpx.HTTPError) as exc:
+        except (StackError, DemoError, httpx.HTTPError) as exc:
             _err(f"Error: {exc}")
             code = 1
         finally:
             _revoke_demo_key(stack, demo_key)
             stack.stop()
     raise typer.Exit(code)
+
+
+def _volume_demo(
+    client: httpx.Client, time_limit_s: float, out: Path, stop: threading.Event
+) -> None:
+    """The --from-volume demo on a started stack (services/cli/demo_volume.py)."""
+    from services.cli.demo_volume import DemoError, upload_volume, volume_problem, write_best_curve
+
+    anatomy = upload_volume(client, stop)
+    r = client.post("/v1/plans", json=volume_problem(anatomy["id"], time_limit_s, "force"))
+    if r.status_code != 202:
+        raise DemoError(f"plan refused: {r.status_code} {r.text}")
+    plan = r.json()
+    print(f"plan {plan['id']} (force objective, {time_limit_s:g} s, from the markups):", flush=True)
+    final = _follow(client, plan["id"], "force")
+    print(f"  -> {final['status']}: {final['message']}", flush=True)
+    if final["status"] != "succeeded":
+        raise DemoError("the plan found no solution")
+    best = write_best_curve(client, plan["id"], out)
+    print(
+        f"best needle ({len(best['points_mm'])} points, {best['cost']['length_mm']:.2f} mm, LPS) "
+        f"written to {out}",
+        flush=True,
+    )
 
 
 def _revoke_demo_key(stack: Stack, key: ApiKeyRecord | None) -> None:
