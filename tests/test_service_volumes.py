@@ -150,7 +150,7 @@ def _anatomy_ids(c: TestClient, auth: dict[str, str]) -> list[str]:
     return [a["id"] for a in c.get("/v1/anatomies", headers=auth).json()["items"]]
 
 
-@pytest.mark.parametrize("fname", ["scan.dcm", "model.step", "notes.txt", "noextension"])
+@pytest.mark.parametrize("fname", ["scan.mha", "model.step", "notes.txt", "noextension"])
 def test_unsupported_file_types_are_415_naming_the_accepted_ones(
     client: TestClient, auth: dict[str, str], fname: str
 ) -> None:

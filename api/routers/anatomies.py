@@ -213,7 +213,7 @@ def _ingest(uploads: list[MeshUpload], max_triangles: int) -> tuple[list[dict[st
 
 
 MESH_TYPES = (".stl", ".obj", ".ply", ".vtk", ".vtp")
-VOLUME_TYPES = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
+VOLUME_TYPES = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd", ".dcm")
 ACCEPTED_TYPES = MESH_TYPES + VOLUME_TYPES
 
 
@@ -438,7 +438,8 @@ async def create_anatomy(
         list[UploadFile],
         File(
             description="Mesh files (.stl, .obj, .ply, .vtk, .vtp, in mm), or one label volume "
-            "(.nii, .nii.gz, .nrrd, .seg.nrrd); anything else is 415"
+            "(.nii, .nii.gz, .nrrd, .seg.nrrd) or DICOM RT Structure Set (.dcm); anything else "
+            "is 415"
         ),
     ],
     roles: Annotated[

@@ -45,8 +45,11 @@ VOLUME_FORMATS: dict[str, str] = {
     ".nii.gz": "nii.gz",
     ".nii": "nii",
     ".nrrd": "nrrd",
+    ".dcm": "rtstruct",
 }
-"""File name endings of label volumes -> format (longest ending first)."""
+"""File name endings of label volumes -> format (longest ending first). A ``.dcm`` must be
+an RT Structure Set: its contours are rasterised into a label volume
+(services/anatomy/rtstruct.py)."""
 
 MAX_TABLE_ENTRIES = 256
 MAX_TABLE_CHARS = 65_536
@@ -233,6 +236,10 @@ def read_header(data: bytes, fmt: str) -> VolumeHeader:
     """The header of a label volume (cheap: reads no voxels); raises VolumeError."""
     if not data:
         raise VolumeError("file is empty")
+    if fmt == "rtstruct":
+        from services.anatomy import rtstruct
+
+        return rtstruct.read_header(data)
     if fmt in ("nii", "nii.gz"):
         hdr = _nifti_header(_nifti_bytes(data, fmt, 544))
         shape = _three_d(hdr.get_data_shape(), "the NIfTI file")
@@ -298,6 +305,10 @@ def parse_label_table(text: str | None, header: VolumeHeader) -> tuple[dict[int,
     explicit table: every label it names must then have voxels.
     """
     if text is None or not text.strip():
+        if header.format == "rtstruct":
+            from services.anatomy import rtstruct
+
+            return rtstruct.default_table(header), False
         return dict(DEFAULT_LUNG_TABLE), False
     if len(text) > MAX_TABLE_CHARS:
         raise _table_error(f"is longer than {MAX_TABLE_CHARS} characters")
@@ -335,7 +346,7 @@ def parse_label_table(text: str | None, header: VolumeHeader) -> tuple[dict[int,
         missing = sorted(set(table) - known)
         if missing:
             raise _table_error(
-                f"names label(s) {missing} that are not segments of this .seg.nrrd (its "
+                f"names label(s) {missing} that are not segments of this file (its "
                 f"segments are {sorted(known)})"
             )
     return table, True
@@ -370,9 +381,16 @@ def table_from_json(obj: Mapping[str, Mapping[str, str]]) -> dict[int, LabelRule
 # voxels
 
 
-def read_labels(data: bytes, header: VolumeHeader) -> npt.NDArray[np.integer[Any]]:
+def read_labels(
+    data: bytes, header: VolumeHeader, table: Mapping[int, LabelRule] | None = None
+) -> npt.NDArray[np.integer[Any]]:
     """The label of every voxel, indexed [i, j, k] like the header's matrix; raises
-    VolumeError for a truncated file or non-integer labels."""
+    VolumeError for a truncated file or non-integer labels. An RT Structure Set is drawn
+    from its contours, only the ROIs of ``table``."""
+    if header.format == "rtstruct":
+        from services.anatomy import rtstruct
+
+        return rtstruct.read_labels(data, header, table or {})
     try:
         if header.format in ("nii", "nii.gz"):
             import nibabel as nib
@@ -644,7 +662,7 @@ def structures_from_volume(
     volume-wide notes. Raises VolumeError, or MeshValidationError for a surface the mesh
     checks refuse (the same checks as an uploaded mesh)."""
     header = read_header(data, fmt)
-    labels = read_labels(data, header)
+    labels = read_labels(data, header, table)
     extraction = extract_surfaces(
         labels, header, table, strict=strict, triangle_budget=triangle_budget
     )
