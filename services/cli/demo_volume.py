@@ -81,7 +81,7 @@ def upload_volume(client: httpx.Client, stop: threading.Event) -> dict[str, Any]
 def write_best_curve(client: httpx.Client, plan_id: str, out: Path) -> dict[str, Any]:
     """The plan's best solution as a Slicer markups curve (LPS) in ``out``; the solution."""
     url = f"/v1/plans/{plan_id}/solutions/best"
-    r = client.get(url, headers={"Accept": MRK})
+    r = client.get(url, headers={"Accept": MRK}, timeout=120)
     if r.status_code != 200:
         raise DemoError(f"no best solution to export: {r.status_code} {r.text}")
     out.parent.mkdir(parents=True, exist_ok=True)

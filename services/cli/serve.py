@@ -485,10 +485,10 @@ def _demo_scene() -> dict[str, Any]:
     return dict(DEMO_SCENE)
 
 
-def _follow(client: Any, plan_id: str, objective: str) -> dict[str, Any]:
+def _follow(client: Any, plan_id: str, objective: str, timeout_s: float = 60) -> dict[str, Any]:
     """Print each improved solution as it arrives over SSE; return the final plan."""
     unit = "mN/mm" if objective == "force" else "mm"
-    with client.stream("GET", f"/v1/plans/{plan_id}/events", timeout=60) as r:
+    with client.stream("GET", f"/v1/plans/{plan_id}/events", timeout=timeout_s) as r:
         event, data = "", ""
         for line in r.iter_lines():
             if line.startswith("event: "):
@@ -609,6 +609,10 @@ def demo_command(
     raise typer.Exit(code)
 
 
+VOLUME_DEMO_TIMEOUT_S = 600.0
+"""HTTP timeout of the volume demo's plan submission and event stream."""
+
+
 def _volume_demo(
     client: httpx.Client, time_limit_s: float, out: Path, stop: threading.Event
 ) -> None:
@@ -616,12 +620,14 @@ def _volume_demo(
     from services.cli.demo_volume import DemoError, upload_volume, volume_problem, write_best_curve
 
     anatomy = upload_volume(client, stop)
-    r = client.post("/v1/plans", json=volume_problem(anatomy["id"], time_limit_s, "force"))
+    # the API checks the problem against the anatomy's 430k triangles: slow on a busy machine
+    body = volume_problem(anatomy["id"], time_limit_s, "force")
+    r = client.post("/v1/plans", json=body, timeout=VOLUME_DEMO_TIMEOUT_S)
     if r.status_code != 202:
         raise DemoError(f"plan refused: {r.status_code} {r.text}")
     plan = r.json()
     print(f"plan {plan['id']} (force objective, {time_limit_s:g} s, from the markups):", flush=True)
-    final = _follow(client, plan["id"], "force")
+    final = _follow(client, plan["id"], "force", VOLUME_DEMO_TIMEOUT_S)
     print(f"  -> {final['status']}: {final['message']}", flush=True)
     if final["status"] != "succeeded":
         raise DemoError("the plan found no solution")
