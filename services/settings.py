@@ -25,6 +25,8 @@ from pydantic import (
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.redis_url import SENTINEL_SCHEME, InvalidRedisUrlError, sentinel_target
+
 ALL_SCOPES: frozenset[str] = frozenset(
     {"plans:read", "plans:write", "anatomies:write", "models:read", "models:write", "admin"}
 )
@@ -300,15 +302,12 @@ class Settings(BaseSettings):
 
 
 REDIS_URL_SCHEMES = ("redis", "rediss", "unix", "redis+sentinel")
-SENTINEL_SCHEME = "redis+sentinel"
 
 
 def redis_url_problem(url: str) -> str | None:
     """What is wrong with a Redis URL (None if nothing), in the words of the setting."""
     if url.startswith(SENTINEL_SCHEME + "://"):
         # several sentinel hosts: not a URL urlsplit can take apart (one parser owns the form)
-        from services.stores.redis_conn import InvalidRedisUrlError, sentinel_target
-
         try:
             sentinel_target(url)
         except InvalidRedisUrlError as exc:

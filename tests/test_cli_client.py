@@ -99,7 +99,8 @@ def test_submit_watch_get_through_the_real_stack(
         text = _capstan("watch", plan_id, env=env)  # the whole stream again, for people
         assert text.returncode == 0
         lines = text.stdout.splitlines()
-        assert len(lines) == len(events)
+        # a finished plan's stream keeps its status and solution events, not its progress
+        assert len(lines) == len([e for e in events if e["event"] != "progress"])
         assert lines[0] == "status queued: queued"
         assert lines[-1].startswith("status succeeded: ") and lines[-1].endswith("[final]")
         assert sum(line.startswith("solution ") for line in lines) == len(solutions)

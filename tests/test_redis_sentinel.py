@@ -22,15 +22,8 @@ from typing import Any
 import httpx
 import pytest
 
-from services.stores.redis_conn import (
-    InvalidRedisUrlError,
-    ReplicaWait,
-    SentinelTarget,
-    celery_broker,
-    run_script,
-    sentinel_target,
-    sync_client,
-)
+from services.redis_url import InvalidRedisUrlError, SentinelTarget, sentinel_target
+from services.stores.redis_conn import ReplicaWait, celery_broker, run_script, sync_client
 from tests.badinput.support import (
     assert_strictly_improving,
     bearer,

@@ -536,6 +536,7 @@ def demo_command(
 ) -> None:
     """Start the stack (as `capstan serve`), plan the bundled example through the HTTP API with
     the force objective and with the length objective, print the improving costs, stop.
+
     With --from-volume: upload the lung label volume, plan from the markups with the force
     objective, write the best solution as a Slicer markups curve."""
     import httpx
