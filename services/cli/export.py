@@ -15,34 +15,19 @@ or could not be reached.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from services.cli.errors import fail as _fail
+from services.cli.files import write_atomic
 from services.stores.keys import is_valid_id
 
 EXIT_API = 1
 FORMATS = ("json", "mrk", "vtp", "stl", "csv", "rtstruct")
 _FILENAME = re.compile(r'filename="([A-Za-z0-9_.-]+)"')
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def export_command(
@@ -91,7 +76,7 @@ def export_command(
         # The JSON answer names no file: it is the Solution itself, which knows its index.
         out = Path(match.group(1) if match else f"{plan_id}-solution-{r.json()['index']}.json")
     try:
-        _write_atomic(out, r.content)
+        write_atomic(out, r.content)
     except OSError as exc:
         _fail(f"--out {out}: cannot write: {exc.strerror or exc}")
     typer.echo(str(out))

@@ -17,10 +17,8 @@ stderr, no traceback), 1 internal error.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
-import tempfile
 from pathlib import Path
 from types import FrameType
 from typing import Annotated, Any
@@ -30,6 +28,7 @@ import typer
 from services.cli.errors import InputError, format_validation_error
 from services.cli.errors import fail as _fail
 from services.cli.errors import reject_constant as _reject_constant
+from services.cli.files import write_atomic
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -183,20 +182,6 @@ def _apply_markup_files(data: dict[str, Any], paths: list[Path]) -> dict[str, An
         raise InputError(f"--markups: {exc}") from None
 
 
-def _write_atomic(path: Path, payload: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _fmt(v: float | None, unit: str, digits: int = 4) -> str:
     return "-" if v is None else f"{v:.{digits}g} {unit}"
 
@@ -290,7 +275,7 @@ def plan_command(
         doc = {"status": status, "message": "in progress", "solutions": [
             s.model_dump(mode="json") for s in solutions
         ]}  # fmt: skip
-        _write_atomic(out, json.dumps(doc) + "\n")
+        write_atomic(out, json.dumps(doc) + "\n")
 
     live: Any = None
     state: dict[str, Any] = {"progress": None}
@@ -372,7 +357,7 @@ def plan_command(
     finally:
         signal.signal(signal.SIGINT, previous)
     if out is not None:
-        _write_atomic(out, outcome.model_dump_json() + "\n")
+        write_atomic(out, outcome.model_dump_json() + "\n")
     elif quiet:
         # nothing else would show the result: the outcome goes to stdout, for a pipe
         typer.echo(outcome.model_dump_json())
