@@ -291,23 +291,28 @@ MAX_LABEL_NAMES_CHARS = 65_536
 """Longest ``label_names`` entry read (64 labels of 200-character names fit easily)."""
 
 
-def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, str] | None]:
-    """One JSON object per file (``""`` for a file without labels), keys attribute words."""
-    if not texts:
-        return [None] * n_files
+def _one_per_file(field: str, texts: list[str], n_files: int, empty_means: str) -> None:
+    """A per-file form list must have exactly one entry per file (``""`` for ``empty_means``)."""
     if len(texts) != n_files:
         raise ProblemError(
             "validation-error",
-            f"send one label_names entry per file ('' for a file without labels; got "
+            f"send one {field} entry per file ('' for {empty_means}; got "
             f"{len(texts)} for {n_files} files)",
             errors=[
                 {
-                    "field": "body.label_names",
+                    "field": f"body.{field}",
                     "message": "count must equal the number of files",
                     "code": "count",
                 }
             ],
         )
+
+
+def _parse_label_names(texts: list[str] | None, n_files: int) -> list[dict[int, str] | None]:
+    """One JSON object per file (``""`` for a file without labels), keys attribute words."""
+    if not texts:
+        return [None] * n_files
+    _one_per_file("label_names", texts, n_files, "a file without labels")
     out: list[dict[int, str] | None] = []
     for i, text in enumerate(texts):
         if not text.strip():
@@ -337,19 +342,7 @@ def _parse_tissues(texts: list[str] | None, n_files: int) -> list[str | None]:
     """One entry per file ('' for none); the names themselves are checked at ingest."""
     if not texts:
         return [None] * n_files
-    if len(texts) != n_files:
-        raise ProblemError(
-            "validation-error",
-            f"send one tissues entry per file ('' for a file that is not a tissue region; got "
-            f"{len(texts)} for {n_files} files)",
-            errors=[
-                {
-                    "field": "body.tissues",
-                    "message": "count must equal the number of files",
-                    "code": "count",
-                }
-            ],
-        )
+    _one_per_file("tissues", texts, n_files, "a file that is not a tissue region")
     return [t.strip() or None for t in texts]
 
 
